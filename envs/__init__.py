@@ -1,0 +1,22 @@
+"""Goal-conditioned tasks behind one interface (`envs.core`), and the registry
+that maps task names to them. Agents import only `envs.core`."""
+
+from __future__ import annotations
+
+from envs.core import AutoResetGoalEnv, GoalEnv, GoalSpec, JaxGoalTask, State, VmapGoalEnv
+
+TASKS = ("point", "point_sparse")
+
+
+def make_env(name: str, **options) -> GoalEnv:
+    """The batched env for a task name. Options go to the task's config."""
+    if name in ("point", "point_sparse"):
+        from envs.point import PointConfig, PointTask
+
+        if name == "point_sparse":
+            options = {"reward_type": "sparse", **options}
+        return VmapGoalEnv(PointTask(PointConfig(**options)))
+    raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
+
+
+__all__ = ["AutoResetGoalEnv", "GoalEnv", "GoalSpec", "JaxGoalTask", "State", "VmapGoalEnv", "TASKS", "make_env"]

@@ -1,0 +1,212 @@
+"""The goal-env interface every task implements and every agent uses.
+
+An agent only ever sees a *batched* `GoalEnv`: `reset(keys[B]) -> State` and
+`step(state, action[B, A]) -> State`. Pure-JAX tasks write the single-env
+version (`JaxGoalTask`) and are lifted with `VmapGoalEnv`; host-simulated tasks
+implement the batched form directly (one host callback per step).
+
+Observation, achieved goal and desired goal are kept apart, so MSR and HER
+address the goal by name rather than by slicing a flat vector.
+
+Episodes: `step` never resets. `AutoResetGoalEnv` starts a new episode where
+the previous one ended and keeps what an off-policy learner needs to bootstrap
+through a time limit in `State.final_obs` / `State.final_achieved_goal`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class State:
+    """One env (or a batch of them, with a leading axis on every field).
+
+    `terminated` ends an episode for good (no bootstrap); `truncated` only cuts it
+    (time limit: the learner bootstraps from the value of the final observation).
+    """
+
+    obs: jax.Array  # [..., obs_dim] float32
+    achieved_goal: jax.Array  # [..., goal_dim]
+    desired_goal: jax.Array  # [..., goal_dim]
+    reward: jax.Array  # [...] float32, reward of the transition that led here
+    terminated: jax.Array  # [...] bool
+    truncated: jax.Array  # [...] bool
+    success: jax.Array  # [...] bool, is_success(achieved_goal, desired_goal)
+    step_count: jax.Array  # [...] int32, steps taken in the current episode
+    sim: Any  # task-specific pytree (positions, velocities, ...)
+    # Set by AutoResetGoalEnv: the observation the episode actually ended in
+    # (equals obs where no episode ended on this step).
+    final_obs: jax.Array
+    final_achieved_goal: jax.Array
+
+    @property
+    def done(self) -> jax.Array:
+        return jnp.logical_or(self.terminated, self.truncated)
+
+
+@dataclasses.dataclass(frozen=True)
+class GoalSpec:
+    """What a task declares about its goals (SPEC §3, first paragraph)."""
+
+    goal_low: tuple[float, ...]
+    goal_high: tuple[float, ...]
+    distance_threshold: tuple[float, ...]  # δ, per goal dimension, in goal units
+    msr_epsilon: tuple[float, ...]  # the paper's default ε' for this task
+    # Two goal dimensions spanned by the adjacent-goal grid of the evaluation.
+    grid_dims: tuple[int, int] = (0, 1)
+
+    @property
+    def goal_dim(self) -> int:
+        return len(self.goal_low)
+
+
+class GoalEnv(Protocol):
+    """Batched goal env, as agents see it."""
+
+    obs_dim: int
+    goal_dim: int
+    action_dim: int
+    max_episode_steps: int
+    spec: GoalSpec
+
+    def reset(self, keys: jax.Array) -> State: ...
+
+    def step(self, state: State, action: jax.Array) -> State: ...
+
+    def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array: ...
+
+    def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array: ...
+
+    # Whether reaching the goal ends the episode; HER recomputes terminations with it.
+    terminate_on_success: bool
+
+
+class JaxGoalTask:
+    """Base for single-env pure-JAX tasks. Subclasses define the fields of
+    `GoalEnv` and `reset_one(key) -> State`, `step_one(state, action) -> State`.
+
+    `step_one` must compute `reward`, `success` and `terminated` from the new
+    state; the time limit (`truncated`) is applied here by `step`.
+    """
+
+    obs_dim: int
+    goal_dim: int
+    action_dim: int
+    max_episode_steps: int
+    spec: GoalSpec
+    terminate_on_success: bool = True
+
+    def reset_one(self, key: jax.Array) -> State:
+        raise NotImplementedError
+
+    def step_one(self, state: State, action: jax.Array) -> State:
+        raise NotImplementedError
+
+    def compute_reward(self, achieved_goal, desired_goal):
+        raise NotImplementedError
+
+    def is_success(self, achieved_goal, desired_goal):
+        raise NotImplementedError
+
+    def sample_goal(self, key: jax.Array) -> jax.Array:
+        low = jnp.asarray(self.spec.goal_low, jnp.float32)
+        high = jnp.asarray(self.spec.goal_high, jnp.float32)
+        return jax.random.uniform(key, low.shape, minval=low, maxval=high)
+
+    def with_time_limit(self, state: State) -> State:
+        truncated = jnp.logical_and(state.step_count >= self.max_episode_steps, ~state.terminated)
+        return state.replace(truncated=truncated)
+
+
+def make_state(obs, achieved_goal, desired_goal, reward, terminated, success, step_count, sim) -> State:
+    """A State with the auto-reset fields filled by their no-reset values."""
+    return State(
+        obs=obs,
+        achieved_goal=achieved_goal,
+        desired_goal=desired_goal,
+        reward=jnp.asarray(reward, jnp.float32),
+        terminated=jnp.asarray(terminated, bool),
+        truncated=jnp.zeros_like(jnp.asarray(terminated, bool)),
+        success=jnp.asarray(success, bool),
+        step_count=jnp.asarray(step_count, jnp.int32),
+        sim=sim,
+        final_obs=obs,
+        final_achieved_goal=achieved_goal,
+    )
+
+
+class VmapGoalEnv:
+    """Lifts a single-env `JaxGoalTask` to the batched `GoalEnv` interface."""
+
+    def __init__(self, task: JaxGoalTask):
+        self.task = task
+        for name in ("obs_dim", "goal_dim", "action_dim", "max_episode_steps", "spec", "terminate_on_success"):
+            setattr(self, name, getattr(task, name))
+        self._reset = jax.vmap(task.reset_one)
+        self._step = jax.vmap(lambda s, a: task.with_time_limit(task.step_one(s, a)))
+
+    def reset(self, keys: jax.Array) -> State:
+        return self._reset(keys)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        return self._step(state, action)
+
+    def compute_reward(self, achieved_goal, desired_goal):
+        return self.task.compute_reward(achieved_goal, desired_goal)
+
+    def is_success(self, achieved_goal, desired_goal):
+        return self.task.is_success(achieved_goal, desired_goal)
+
+
+class AutoResetGoalEnv:
+    """Starts a new episode in every env whose episode ended on this step.
+
+    The returned state carries the *new* episode's observation in `obs` and the
+    observation the old episode ended in in `final_obs`; `reward`, `terminated`,
+    `truncated` and `success` still describe the transition that just happened.
+    A batched env that can restart episodes more cheaply itself (a host pool
+    does it inside its one callback) provides `step_autoreset` with the same
+    signature, and it is used instead.
+    """
+
+    def __init__(self, env: GoalEnv):
+        self.env = env
+        for name in ("obs_dim", "goal_dim", "action_dim", "max_episode_steps", "spec", "terminate_on_success"):
+            setattr(self, name, getattr(env, name))
+
+    def compute_reward(self, achieved_goal, desired_goal):
+        return self.env.compute_reward(achieved_goal, desired_goal)
+
+    def is_success(self, achieved_goal, desired_goal):
+        return self.env.is_success(achieved_goal, desired_goal)
+
+    def reset(self, keys: jax.Array) -> State:
+        return self.env.reset(keys)
+
+    def step(self, state: State, action: jax.Array, reset_keys: jax.Array) -> State:
+        """`reset_keys[B]`: fresh keys for the episodes that restart."""
+        if hasattr(self.env, "step_autoreset"):
+            return self.env.step_autoreset(state, action, reset_keys)
+        nxt = self.env.step(state, action)
+        fresh = self.env.reset(reset_keys)
+        done = nxt.done
+
+        def pick(new, old):
+            d = done.reshape(done.shape + (1,) * (new.ndim - done.ndim))
+            return jnp.where(d, new, old)
+
+        restarted = jax.tree.map(pick, fresh, nxt)
+        return restarted.replace(
+            reward=nxt.reward,
+            terminated=nxt.terminated,
+            truncated=nxt.truncated,
+            success=nxt.success,
+            final_obs=nxt.obs,
+            final_achieved_goal=nxt.achieved_goal,
+        )
