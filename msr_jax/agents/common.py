@@ -1,0 +1,109 @@
+"""Pieces shared by the agents: episode bookkeeping, MSR wiring, chunking."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from msr_jax.msr import MSRConfig, msr_loss
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Running returns per env, and what finished in the current chunk."""
+
+    running_return: jax.Array  # [E]
+    finished: jax.Array  # scalar: episodes that ended this chunk
+    return_sum: jax.Array
+    success_sum: jax.Array
+
+    @staticmethod
+    def zeros(num_envs: int) -> "EpisodeStats":
+        z = jnp.float32(0.0)
+        return EpisodeStats(jnp.zeros(num_envs), z, z, z)
+
+    def record(self, reward, done, success) -> "EpisodeStats":
+        ret = self.running_return + reward
+        d = done.astype(jnp.float32)
+        return EpisodeStats(
+            running_return=ret * (1.0 - d),
+            finished=self.finished + d.sum(),
+            return_sum=self.return_sum + (ret * d).sum(),
+            success_sum=self.success_sum + (success & done).astype(jnp.float32).sum(),
+        )
+
+    def new_chunk(self) -> "EpisodeStats":
+        z = jnp.float32(0.0)
+        return self.replace(finished=z, return_sum=z, success_sum=z)
+
+    def summary(self) -> dict:
+        n = jnp.maximum(self.finished, 1.0)
+        return {
+            "episodes": self.finished,
+            "return_mean": jnp.where(self.finished > 0, self.return_sum / n, jnp.nan),
+            "success_rate": jnp.where(self.finished > 0, self.success_sum / n, jnp.nan),
+        }
+
+
+def msr_hparams(msr: MSRConfig, spec) -> dict:
+    """The traced MSR hyper-parameters (vmappable: one value per run)."""
+    eps = spec.msr_epsilon if msr.epsilon is None else msr.epsilon
+    eps = jnp.broadcast_to(jnp.asarray(eps, jnp.float32), (spec.goal_dim,))
+    return {"epsilon": eps, "beta": jnp.float32(msr.beta), "strength": jnp.float32(msr.strength)}
+
+
+def validate_msr_epsilon(msr: MSRConfig, goal_dim: int) -> None:
+    if msr.epsilon is None or isinstance(msr.epsilon, (int, float)):
+        return
+    if len(msr.epsilon) not in (1, goal_dim):
+        raise ValueError(
+            f"msr.epsilon: needs 1 or {goal_dim} values (one per goal dimension), got {len(msr.epsilon)}"
+        )
+
+
+def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
+    """L_MSR and its diagnostics, or zeros when MSR is off."""
+    if not msr.enabled:
+        z = jnp.float32(0.0)
+        return z, {"msr_loss": z, "msr_kl": z, "msr_active": z}
+    low = jnp.asarray(spec.goal_low, jnp.float32) if msr.clip_to_goal_box else None
+    high = jnp.asarray(spec.goal_high, jnp.float32) if msr.clip_to_goal_box else None
+    loss, info = msr_loss(
+        policy_fn,
+        params,
+        obs,
+        goal,
+        key,
+        epsilon=hp["epsilon"],
+        beta=hp["beta"],
+        num_perturbations=msr.num_perturbations,
+        strength=hp["strength"],
+        goal_low=low,
+        goal_high=high,
+        margin=msr.margin,
+        stop_gradient_clean=msr.stop_gradient_clean,
+    )
+    return loss, {"msr_loss": loss, "msr_kl": info["kl_mean"], "msr_active": info["active_fraction"]}
+
+
+def chunk_layout(total_steps: int, num_envs: int, chunk_steps: int) -> tuple[int, int]:
+    """(vector steps per chunk, number of chunks) covering `total_steps` env
+    steps; every chunk has the same length so it compiles once."""
+    per_chunk = max(1, chunk_steps // num_envs)
+    num_chunks = max(1, math.ceil(total_steps / (per_chunk * num_envs)))
+    return per_chunk, num_chunks
+
+
+def check_positive(cfg, *names: str) -> None:
+    for name in names:
+        value = getattr(cfg, name)
+        if not value > 0:
+            raise ValueError(f"{type(cfg).__name__}.{name}: must be > 0, got {value}")
+
+
+def replace(cfg, **changes):
+    return dataclasses.replace(cfg, **changes)

@@ -1,0 +1,229 @@
+"""GC-PPO (and MSR-GC-PPO: L_MSR added to the loss of every minibatch).
+
+One chunk = `rollouts_per_chunk` iterations of: collect `n_steps` from each of
+`num_envs` envs, GAE, then `epochs` passes of shuffled minibatches. Rewards of
+time-limit truncations are bootstrapped with γ·V(final obs), so a cut episode
+is not mistaken for a terminated one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs.core import AutoResetGoalEnv, GoalEnv, State
+from msr_jax.agents.common import (
+    EpisodeStats,
+    check_positive,
+    chunk_layout,
+    msr_hparams,
+    msr_term,
+    validate_msr_epsilon,
+)
+from msr_jax.msr import MSRConfig
+from msr_jax.networks import GaussianActor, ValueNetwork, gaussian_entropy, gaussian_log_prob
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    num_envs: int = 64
+    total_steps: int = 1_000_000
+    chunk_steps: int = 65_536  # env steps per jitted chunk (a whole number of rollouts)
+    n_steps: int = 64  # rollout length per env
+    epochs: int = 5
+    minibatch_size: int = 512
+    gamma: float = 0.95
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.0
+    max_grad_norm: float = 0.5
+    lr: float = 3e-4
+    anneal_lr: bool = True
+    hidden: tuple[int, ...] = (256, 256)
+    activation: str = "tanh"
+    log_std_init: float = 0.0
+    normalize_advantage: bool = True
+    msr: MSRConfig = MSRConfig()
+
+    def __post_init__(self):
+        check_positive(self, "num_envs", "total_steps", "chunk_steps", "n_steps", "epochs",
+                       "minibatch_size", "lr", "clip", "max_grad_norm")
+        if not 0.0 <= self.gamma < 1.0:
+            raise ValueError(f"PPOConfig.gamma: must be in [0, 1), got {self.gamma}")
+        if not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError(f"PPOConfig.gae_lambda: must be in [0, 1], got {self.gae_lambda}")
+        rollout = self.num_envs * self.n_steps
+        if rollout % self.minibatch_size:
+            raise ValueError(
+                f"PPOConfig.minibatch_size: must divide num_envs*n_steps = {rollout}, got {self.minibatch_size}"
+            )
+        if not self.hidden or any(h <= 0 for h in self.hidden):
+            raise ValueError(f"PPOConfig.hidden: needs positive layer widths, got {self.hidden}")
+
+
+@struct.dataclass
+class TrainState:
+    params: dict  # {"actor": ..., "critic": ...}
+    opt_state: optax.OptState
+    env_state: State
+    stats: EpisodeStats
+    msr_hp: dict
+    rng: jax.Array
+    step: jax.Array  # vector env steps taken
+    updates: jax.Array  # minibatch gradient steps taken
+
+
+class Agent(NamedTuple):
+    init: Callable
+    train_chunk: Callable
+    train: Callable
+    num_chunks: int
+    steps_per_chunk: int
+    policy_dist: Callable
+    act: Callable
+    params_of: Callable
+
+
+@struct.dataclass
+class Rollout:
+    obs: jax.Array
+    goal: jax.Array
+    action: jax.Array
+    log_prob: jax.Array
+    value: jax.Array
+    reward: jax.Array  # with the truncation bootstrap folded in
+    done: jax.Array
+
+
+def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
+    validate_msr_epsilon(cfg.msr, env.goal_dim)
+    env = AutoResetGoalEnv(env)
+    E, T = cfg.num_envs, cfg.n_steps
+    rollout_steps = E * T
+    rollouts_per_chunk, num_chunks = chunk_layout(cfg.total_steps, rollout_steps, cfg.chunk_steps)
+    num_minibatches = rollout_steps // cfg.minibatch_size
+    total_updates = num_chunks * rollouts_per_chunk * cfg.epochs * num_minibatches
+
+    actor = GaussianActor(env.action_dim, cfg.hidden, cfg.activation, cfg.log_std_init)
+    critic = ValueNetwork(cfg.hidden, cfg.activation)
+    lr = optax.linear_schedule(cfg.lr, 0.0, total_updates) if cfg.anneal_lr else cfg.lr
+    tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=1e-5))
+
+    def policy_dist(actor_params, obs, goal):
+        return actor.apply(actor_params, obs, goal)
+
+    def act(actor_params, obs, goal):
+        return jnp.clip(policy_dist(actor_params, obs, goal)[0], -1.0, 1.0)
+
+    def init(rng, msr_hp=None) -> TrainState:
+        rng, k_env, k_a, k_c = jax.random.split(rng, 4)
+        env_state = env.reset(jax.random.split(k_env, E))
+        obs, goal = env_state.obs, env_state.desired_goal
+        params = {"actor": actor.init(k_a, obs, goal), "critic": critic.init(k_c, obs, goal)}
+        return TrainState(
+            params=params, opt_state=tx.init(params), env_state=env_state,
+            stats=EpisodeStats.zeros(E),
+            msr_hp=msr_hparams(cfg.msr, env.spec) if msr_hp is None else msr_hp,
+            rng=rng, step=jnp.int32(0), updates=jnp.int32(0),
+        )
+
+    def collect(ts: TrainState, _):
+        rng, k_act, k_reset = jax.random.split(ts.rng, 3)
+        s = ts.env_state
+        mean, log_std = policy_dist(ts.params["actor"], s.obs, s.desired_goal)
+        action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
+        log_prob = gaussian_log_prob(action, mean, log_std)
+        value = critic.apply(ts.params["critic"], s.obs, s.desired_goal)
+        # The env clips; the log-probability is of the unclipped sample.
+        nxt = env.step(s, jnp.clip(action, -1.0, 1.0), jax.random.split(k_reset, E))
+        cut = nxt.truncated & ~nxt.terminated
+        final_value = critic.apply(ts.params["critic"], nxt.final_obs, s.desired_goal)
+        reward = nxt.reward + cfg.gamma * jnp.where(cut, final_value, 0.0)
+        ts = ts.replace(env_state=nxt, rng=rng, step=ts.step + 1,
+                        stats=ts.stats.record(nxt.reward, nxt.done, nxt.success))
+        return ts, Rollout(s.obs, s.desired_goal, action, log_prob, value, reward, nxt.done)
+
+    def gae(traj: Rollout, last_value):
+        def back(carry, x):
+            adv_next, v_next = carry
+            reward, value, done = x
+            nonterminal = 1.0 - done.astype(jnp.float32)
+            delta = reward + cfg.gamma * v_next * nonterminal - value
+            adv = delta + cfg.gamma * cfg.gae_lambda * nonterminal * adv_next
+            return (adv, value), adv
+
+        _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value),
+                              (traj.reward, traj.value, traj.done), reverse=True)
+        return adv, adv + traj.value
+
+    def loss_fn(params, mb: Rollout, adv, ret, msr_hp, key):
+        mean, log_std = policy_dist(params["actor"], mb.obs, mb.goal)
+        log_prob = gaussian_log_prob(mb.action, mean, log_std)
+        ratio = jnp.exp(log_prob - mb.log_prob)
+        if cfg.normalize_advantage:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv).mean()
+        value = critic.apply(params["critic"], mb.obs, mb.goal)
+        v_loss = 0.5 * ((value - ret) ** 2).mean()
+        entropy = gaussian_entropy(log_std).mean()
+        reg, info = msr_term(cfg.msr, msr_hp, env.spec, policy_dist, params["actor"], mb.obs, mb.goal, key)
+        total = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy + reg
+        return total, {"pg_loss": pg, "v_loss": v_loss, "entropy": entropy,
+                       "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(), **info}
+
+    def iteration(ts: TrainState, _):
+        ts, traj = jax.lax.scan(collect, ts, None, length=T)
+        last_value = critic.apply(ts.params["critic"], ts.env_state.obs, ts.env_state.desired_goal)
+        adv, ret = gae(traj, last_value)
+        flat = jax.tree.map(lambda x: x.reshape((rollout_steps,) + x.shape[2:]), (traj, adv, ret))
+
+        def epoch(carry, key):
+            params, opt_state = carry
+            k_perm, k_msr = jax.random.split(key)
+            perm = jax.random.permutation(k_perm, rollout_steps)
+            shaped = jax.tree.map(
+                lambda x: x[perm].reshape((num_minibatches, cfg.minibatch_size) + x.shape[1:]), flat
+            )
+
+            def minibatch(carry, xs):
+                params, opt_state = carry
+                (mb, mb_adv, mb_ret), key = xs
+                (_, info), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                    params, mb, mb_adv, mb_ret, ts.msr_hp, key
+                )
+                updates, opt_state = tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), info
+
+            return jax.lax.scan(minibatch, (params, opt_state),
+                                (shaped, jax.random.split(k_msr, num_minibatches)))
+
+        rng, k_epochs = jax.random.split(ts.rng)
+        (params, opt_state), info = jax.lax.scan(epoch, (ts.params, ts.opt_state),
+                                                 jax.random.split(k_epochs, cfg.epochs))
+        ts = ts.replace(params=params, opt_state=opt_state, rng=rng,
+                        updates=ts.updates + cfg.epochs * num_minibatches)
+        return ts, jax.tree.map(jnp.mean, info)
+
+    def train_chunk(ts: TrainState):
+        ts = ts.replace(stats=ts.stats.new_chunk())
+        ts, info = jax.lax.scan(iteration, ts, None, length=rollouts_per_chunk)
+        metrics = jax.tree.map(jnp.mean, info)
+        metrics.update(ts.stats.summary())
+        metrics["env_steps"] = ts.step * E
+        return ts, metrics
+
+    def train(rng):
+        ts = init(rng)
+        return jax.lax.scan(lambda ts, _: train_chunk(ts), ts, None, length=num_chunks)
+
+    return Agent(
+        init=init, train_chunk=train_chunk, train=train, num_chunks=num_chunks,
+        steps_per_chunk=rollouts_per_chunk * rollout_steps, policy_dist=policy_dist, act=act,
+        params_of=lambda ts: ts.params["actor"],
+    )

@@ -1,0 +1,112 @@
+"""Flax modules. Every network takes the observation and the goal apart and
+concatenates them itself, so MSR can perturb the goal by name."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
+
+
+def _activation(name: str):
+    if name not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got {name!r}")
+    return ACTIVATIONS[name]
+
+
+class MLP(nn.Module):
+    hidden: Sequence[int]
+    out_dim: int
+    activation: str = "relu"
+    out_scale: float = 1.0  # orthogonal-init gain of the last layer
+
+    @nn.compact
+    def __call__(self, x):
+        act = _activation(self.activation)
+        for width in self.hidden:
+            x = act(nn.Dense(width, kernel_init=nn.initializers.orthogonal(jnp.sqrt(2.0)))(x))
+        return nn.Dense(self.out_dim, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+
+
+class SquashedGaussianActor(nn.Module):
+    """SAC actor: (obs, goal) -> (mean, log_std) of the pre-tanh Gaussian."""
+
+    action_dim: int
+    hidden: Sequence[int] = (256, 256)
+    activation: str = "relu"
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+
+    @nn.compact
+    def __call__(self, obs, goal):
+        out = MLP(self.hidden, 2 * self.action_dim, self.activation, out_scale=0.01)(
+            jnp.concatenate([obs, goal], axis=-1)
+        )
+        mean, log_std = jnp.split(out, 2, axis=-1)
+        # Smooth squash into [min, max] keeps gradients alive at the bounds.
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (jnp.tanh(log_std) + 1.0)
+        return mean, log_std
+
+
+class GaussianActor(nn.Module):
+    """PPO actor: state-dependent mean, state-independent log_std (as SB3)."""
+
+    action_dim: int
+    hidden: Sequence[int] = (256, 256)
+    activation: str = "tanh"
+    log_std_init: float = 0.0
+
+    @nn.compact
+    def __call__(self, obs, goal):
+        mean = MLP(self.hidden, self.action_dim, self.activation, out_scale=0.01)(
+            jnp.concatenate([obs, goal], axis=-1)
+        )
+        log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.action_dim,))
+        return mean, jnp.broadcast_to(log_std, mean.shape)
+
+
+class ValueNetwork(nn.Module):
+    hidden: Sequence[int] = (256, 256)
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, obs, goal):
+        return MLP(self.hidden, 1, self.activation)(jnp.concatenate([obs, goal], axis=-1))[..., 0]
+
+
+class TwinQNetwork(nn.Module):
+    """Two independent Q heads, (obs, goal, action) -> q[2, ...]."""
+
+    hidden: Sequence[int] = (256, 256)
+    activation: str = "relu"
+
+    @nn.compact
+    def __call__(self, obs, goal, action):
+        x = jnp.concatenate([obs, goal, action], axis=-1)
+        q1 = MLP(self.hidden, 1, self.activation)(x)[..., 0]
+        q2 = MLP(self.hidden, 1, self.activation)(x)[..., 0]
+        return jnp.stack([q1, q2])
+
+
+def tanh_gaussian_sample(key, mean, log_std):
+    """Reparameterised sample of tanh(N(mean, std)) and its log-probability."""
+    std = jnp.exp(log_std)
+    u = mean + std * jax.random.normal(key, mean.shape)
+    action = jnp.tanh(u)
+    log_prob = gaussian_log_prob(u, mean, log_std)
+    # log|d tanh(u)/du| = 2 (log 2 − u − softplus(−2u)), the stable form.
+    log_prob -= jnp.sum(2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
+    return action, log_prob
+
+
+def gaussian_log_prob(x, mean, log_std):
+    z = (x - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def gaussian_entropy(log_std):
+    return jnp.sum(log_std + 0.5 * (1.0 + jnp.log(2.0 * jnp.pi)), axis=-1)
