@@ -3,7 +3,11 @@ that maps task names to them. Agents import only `envs.core`."""
 
 from __future__ import annotations
 
-from envs.core import AutoResetGoalEnv, GoalEnv, GoalSpec, JaxGoalTask, State, VmapGoalEnv
+from envs import xla_cpu
+
+xla_cpu.apply()  # before any jax backend starts
+
+from envs.core import AutoResetGoalEnv, GoalEnv, GoalSpec, JaxGoalTask, State, VmapGoalEnv  # noqa: E402
 
 TASKS = ("point", "point_sparse")
 

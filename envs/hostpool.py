@@ -1,0 +1,667 @@
+"""A pool of host simulators in worker processes, behind ONE batched call per step.
+
+Why processes: simulators such as JSBSim hold the GIL, so threads do not run
+them in parallel. Each worker process owns a contiguous slice of the batch;
+actions, masks, seeds and results live in one shared-memory block (numpy views
+on both sides) and a pipe per worker only carries a few bytes of signalling.
+
+Inside a jitted loop the whole pool is one `io_callback(ordered=True)` per step
+(`HostPool.jax_step`): ordered, so XLA never elides, duplicates or reorders it
+inside `lax.scan`. A per-env (vmapped) callback would cost ~0.1 ms per env.
+
+Host simulator protocol (what `factory(env_index)` returns, in the worker):
+
+    sim.reset(seed: int) -> Mapping[str, array-like]   # the fields of `result_spec`
+    sim.step(action: np.ndarray) -> Mapping[str, array-like]
+    sim.close()                                          # optional
+
+Per call, env i is first reset (if `reset_mask[i]`, with `seeds[i]`), then
+stepped (if `step_mask[i]`); its result row is what the last of the two
+returned. Rows of envs neither reset nor stepped keep their previous values.
+The factory must be picklable; it may carry `action_shape` and `result_spec`
+attributes instead of passing them to `HostPool`.
+
+Determinism: workers hold no rng; every reset gets its seed from the caller,
+per env, so results do not depend on the worker count.
+
+Faults: a worker that dies (EOF on its pipe) or hangs (no answer within
+`step_timeout`) is killed, restarted, its envs reset (with this call's seeds)
+and flagged in the result's `restarted` bool array. A Python exception inside a
+simulator is not a fault of the process: it is re-raised here as
+`HostSimError` with the worker's traceback.
+
+Workers are plain `python -c` processes (not `multiprocessing`), so they neither
+re-import the parent's `__main__` (train.py) nor this package's `__init__`
+(which imports JAX): a worker starts in ~0.3 s with ~30 MB instead of seconds
+and ~180 MB. They ignore SIGINT (Ctrl-C reaches the parent, whose shutdown
+stops them), and exit on their own when the parent dies (EOF on the pipe, or
+a changed parent pid). The parent closes them on `close()`, on garbage
+collection and at interpreter exit (weakref finalizer, which runs at exit).
+"""
+
+from __future__ import annotations
+
+import mmap
+import os
+import pickle
+import subprocess
+import sys
+import threading
+import time
+import traceback
+import weakref
+from multiprocessing.connection import Connection, Pipe, wait
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+__all__ = ["HostPool", "HostSimError", "ToySimFactory", "split_slices"]
+
+_ALIGN = 64
+_INPUTS = ("actions", "seeds", "reset_mask", "step_mask")
+
+
+class HostSimError(RuntimeError):
+    """A host simulator raised inside a worker (its traceback is in the message)."""
+
+
+def split_slices(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
+    """Contiguous, near-equal slices [lo, hi) of the batch, one per worker."""
+    bounds = np.linspace(0, num_envs, num_workers + 1).round().astype(int)
+    return [(int(bounds[i]), int(bounds[i + 1])) for i in range(num_workers)]
+
+
+# ----------------------------------------------------------------------------- shared block
+
+
+def _layout(num_envs: int, action_shape, action_dtype, result_spec) -> tuple[dict, int]:
+    """name -> (offset, shape, dtype) for every array in the shared block."""
+    fields = {
+        "actions": ((num_envs, *action_shape), np.dtype(action_dtype)),
+        "seeds": ((num_envs,), np.dtype(np.uint32)),
+        "reset_mask": ((num_envs,), np.dtype(np.bool_)),
+        "step_mask": ((num_envs,), np.dtype(np.bool_)),
+    }
+    for name, (shape, dtype) in result_spec.items():
+        if name in fields or name == "restarted":
+            raise ValueError(f"HostPool: result field name {name!r} is reserved")
+        fields["r:" + name] = ((num_envs, *tuple(shape)), np.dtype(dtype))
+    layout, offset = {}, 0
+    for name, (shape, dtype) in fields.items():
+        layout[name] = (offset, shape, dtype.str)
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        offset += -(-max(nbytes, 1) // _ALIGN) * _ALIGN
+    return layout, max(offset, _ALIGN)
+
+
+def _views(buf, layout) -> dict[str, np.ndarray]:
+    out = {}
+    for name, (offset, shape, dtype) in layout.items():
+        count = int(np.prod(shape, dtype=np.int64))
+        out[name] = np.frombuffer(buf, dtype=np.dtype(dtype), count=count, offset=offset).reshape(shape)
+    return out
+
+
+class _SharedBlock:
+    """Anonymous shared memory handed to workers as a file descriptor.
+
+    Linux: memfd (no name, nothing to unlink, cannot leak even if every process
+    is SIGKILLed). Elsewhere: multiprocessing.shared_memory, whose resource
+    tracker unlinks the segment if this process dies without closing it.
+    """
+
+    def __init__(self, size: int):
+        self.size = size
+        self._shm = None
+        if hasattr(os, "memfd_create"):
+            self.fd = os.memfd_create("msr-hostpool")
+            os.ftruncate(self.fd, size)
+        else:  # pragma: no cover - macOS
+            from multiprocessing import shared_memory
+
+            self._shm = shared_memory.SharedMemory(create=True, size=size)
+            self.fd = self._shm._fd
+        self.mm = mmap.mmap(self.fd, size)
+
+    def close(self):
+        try:
+            self.mm.close()
+        except BufferError:  # a view is still alive somewhere; the OS frees it at exit
+            return
+        if self._shm is not None:  # pragma: no cover
+            self._shm.close()
+            self._shm.unlink()
+        else:
+            os.close(self.fd)
+
+
+# ----------------------------------------------------------------------------- worker side
+
+# Runs as `python -c _BOOT <hostpool.py> <package> <package dir> <conn fd> <mem fd> <parent pid>`.
+# A stub package module lets `envs.hostpool` and the factory's module (e.g.
+# `envs.vvc.jsbsim_sim`) import without executing `envs/__init__.py`.
+_BOOT = r"""
+import signal, sys, types, importlib.util
+signal.signal(signal.SIGINT, signal.SIG_IGN)
+path, pkg, pkg_dir = sys.argv[1], sys.argv[2], sys.argv[3]
+if pkg:
+    stub = types.ModuleType(pkg)
+    stub.__path__ = [pkg_dir]
+    stub.__package__ = pkg
+    sys.modules[pkg] = stub
+    mod = importlib.import_module(pkg + ".hostpool")
+else:
+    spec = importlib.util.spec_from_file_location("_hostpool_worker", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+mod._worker_main(int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6]))
+"""
+
+
+def _worker_main(conn_fd: int, mem_fd: int, parent_pid: int) -> None:
+    conn = Connection(conn_fd)
+    try:
+        payload = pickle.loads(conn.recv_bytes())
+    except EOFError:
+        return
+    for p in reversed(payload["sys_path"]):
+        if p not in sys.path:
+            sys.path.insert(0, p)
+    mm = mmap.mmap(mem_fd, payload["size"])
+    os.close(mem_fd)
+    views = _views(mm, payload["layout"])
+    lo, hi = payload["slice"]
+    result_names = [n[2:] for n in payload["layout"] if n.startswith("r:")]
+    sims = []
+    try:
+        try:
+            factory = pickle.loads(payload["factory"])
+            sims = [factory(i) for i in range(lo, hi)]
+            if payload["initial_reset"]:
+                seeds = views["seeds"]
+                for j, i in enumerate(range(lo, hi)):
+                    _write(views, result_names, i, sims[j].reset(int(seeds[i])))
+        except BaseException:
+            conn.send_bytes(b"E" + bytes(8) + traceback.format_exc().encode())
+            return
+        conn.send_bytes(b"R")
+        _serve(conn, views, sims, lo, hi, result_names, parent_pid)
+    finally:
+        for sim in sims:
+            close = getattr(sim, "close", None)
+            if close is not None:
+                try:
+                    close()
+                except Exception:
+                    pass
+        del views
+        try:
+            mm.close()
+        except BufferError:
+            pass
+
+
+def _write(views, names, i, result: Mapping[str, Any]) -> None:
+    for name in names:
+        views["r:" + name][i] = result[name]
+
+
+def _serve(conn, views, sims, lo, hi, names, parent_pid) -> None:
+    actions, seeds = views["actions"], views["seeds"]
+    reset_mask, step_mask = views["reset_mask"], views["step_mask"]
+    while True:
+        # Poll with a timeout so an orphaned worker notices its parent is gone
+        # even if some other process still holds the parent's end of the pipe.
+        if not conn.poll(0.5):
+            if os.getppid() != parent_pid:
+                return
+            continue
+        try:
+            msg = conn.recv_bytes()
+        except (EOFError, OSError):
+            return
+        kind, seq = msg[:1], msg[1:9]
+        if kind == b"Q":
+            return
+        if kind != b"S":
+            continue
+        try:
+            for j, i in enumerate(range(lo, hi)):
+                res = None
+                if reset_mask[i]:
+                    res = sims[j].reset(int(seeds[i]))
+                if step_mask[i]:
+                    res = sims[j].step(actions[i])
+                if res is not None:
+                    _write(views, names, i, res)
+            reply = b"D" + seq
+        except Exception:
+            reply = b"E" + seq + traceback.format_exc().encode()
+        try:
+            conn.send_bytes(reply)
+        except (BrokenPipeError, OSError):
+            return
+
+
+# ----------------------------------------------------------------------------- parent side
+
+
+class _Worker:
+    __slots__ = ("index", "lo", "hi", "proc", "conn")
+
+    def __init__(self, index, lo, hi):
+        self.index, self.lo, self.hi = index, lo, hi
+        self.proc: subprocess.Popen | None = None
+        self.conn: Connection | None = None
+
+
+class _Resources:
+    """Everything that must be released; referenced by the finalizer, not the pool."""
+
+    def __init__(self, block: _SharedBlock):
+        self.block = block
+        self.workers: list[_Worker] = []
+        self.views: dict[str, np.ndarray] = {}
+        self.closed = False
+
+    def kill_worker(self, w: _Worker, graceful: bool = False, timeout: float = 2.0) -> None:
+        if w.conn is not None and graceful:
+            try:
+                w.conn.send_bytes(b"Q")
+            except (OSError, ValueError):
+                pass
+        if w.proc is not None:
+            try:
+                w.proc.wait(timeout=timeout if graceful else 0.0)
+            except subprocess.TimeoutExpired:
+                w.proc.kill()
+                try:
+                    w.proc.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:  # pragma: no cover - unkillable (D state)
+                    pass
+        if w.conn is not None:
+            try:
+                w.conn.close()
+            except OSError:
+                pass
+        w.proc, w.conn = None, None
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        for w in self.workers:  # ask all first, then wait: they quit in parallel
+            if w.conn is not None:
+                try:
+                    w.conn.send_bytes(b"Q")
+                except (OSError, ValueError):
+                    pass
+        for w in self.workers:
+            self.kill_worker(w, graceful=True)
+        self.views.clear()
+        self.block.close()
+
+
+def _package_of_this_module() -> tuple[str, str]:
+    """('envs', '/path/to/envs') when imported as envs.hostpool; ('', '') standalone."""
+    if "." not in __name__:
+        return "", ""
+    pkg = __name__.split(".")[0]
+    return pkg, os.path.dirname(os.path.abspath(__file__))
+
+
+class HostPool:
+    """`num_envs` host simulators split over `num_workers` processes.
+
+    Args:
+      factory: picklable callable `factory(env_index) -> sim` (see module doc).
+      num_envs: batch size B.
+      num_workers: processes (default `os.cpu_count()`, at most B).
+      action_shape / action_dtype: per-env action (default from the factory).
+      result_spec: `{name: (shape, dtype)}` per env (default from the factory).
+        Dtypes should be JAX-friendly (float32, int32, uint32, bool).
+      step_timeout: seconds a worker may take for one call before it is
+        declared hung, killed and restarted.
+      start_timeout: seconds a worker may take to build its simulators.
+      max_restarts: consecutive failed restarts of one worker before giving up.
+      worker_env: extra environment variables for the workers.
+    """
+
+    def __init__(
+        self,
+        factory: Callable[[int], Any],
+        num_envs: int,
+        *,
+        num_workers: int | None = None,
+        action_shape: tuple[int, ...] | None = None,
+        action_dtype=None,
+        result_spec: Mapping[str, tuple[tuple[int, ...], Any]] | None = None,
+        step_timeout: float = 60.0,
+        start_timeout: float = 300.0,
+        max_restarts: int = 3,
+        worker_env: Mapping[str, str] | None = None,
+    ):
+        if num_envs <= 0:
+            raise ValueError(f"HostPool: num_envs must be > 0, got {num_envs}")
+        num_workers = (os.cpu_count() or 1) if num_workers is None else int(num_workers)
+        if num_workers <= 0:
+            raise ValueError(f"HostPool: num_workers must be > 0, got {num_workers}")
+        self.num_envs = int(num_envs)
+        self.num_workers = min(num_workers, self.num_envs)
+        self.action_shape = tuple(action_shape if action_shape is not None else getattr(factory, "action_shape"))
+        self.action_dtype = np.dtype(action_dtype or getattr(factory, "action_dtype", np.float32))
+        spec = result_spec if result_spec is not None else getattr(factory, "result_spec")
+        self.result_spec = {k: (tuple(s), np.dtype(d)) for k, (s, d) in spec.items()}
+        self.step_timeout = float(step_timeout)
+        self.start_timeout = float(start_timeout)
+        self.max_restarts = int(max_restarts)
+        self.slices = split_slices(self.num_envs, self.num_workers)
+        self.num_calls = 0  # completed step() calls (one per host callback)
+        self.num_restarts = 0
+        self._factory_bytes = pickle.dumps(factory)
+        self._worker_env = {**os.environ, **(worker_env or {})}
+        self._lock = threading.Lock()
+        self._seq = 0
+        self._inflight: dict[int, bytes] = {}  # worker index -> tag of its unanswered call
+
+        self._layout, size = _layout(self.num_envs, self.action_shape, self.action_dtype, self.result_spec)
+        block = _SharedBlock(size)
+        self._res = _Resources(block)
+        self._res.views = _views(block.mm, self._layout)
+        self._finalizer = weakref.finalize(self, _Resources.close, self._res)
+        try:
+            self._res.workers = [_Worker(k, lo, hi) for k, (lo, hi) in enumerate(self.slices)]
+            for w in self._res.workers:  # start all, then wait: they build in parallel
+                self._launch(w, initial_reset=False)
+            for w in self._res.workers:
+                self._await_ready(w)
+        except BaseException:
+            self.close()
+            raise
+
+    # -- lifecycle
+
+    def _launch(self, w: _Worker, initial_reset: bool) -> None:
+        parent_end, child_end = Pipe(duplex=True)
+        pkg, pkg_dir = _package_of_this_module()
+        fd_c, fd_m = child_end.fileno(), self._res.block.fd
+        cmd = [sys.executable, "-c", _BOOT, os.path.abspath(__file__), pkg, pkg_dir, str(fd_c), str(fd_m), str(os.getpid())]
+        try:
+            w.proc = subprocess.Popen(cmd, pass_fds=(fd_c, fd_m), env=self._worker_env, close_fds=True)
+        finally:
+            child_end.close()
+        w.conn = parent_end
+        payload = {
+            "sys_path": [p for p in sys.path if p],
+            "size": self._res.block.size,
+            "layout": self._layout,
+            "slice": (w.lo, w.hi),
+            "factory": self._factory_bytes,
+            "initial_reset": initial_reset,
+        }
+        w.conn.send_bytes(pickle.dumps(payload))
+
+    def _await_ready(self, w: _Worker) -> None:
+        if not w.conn.poll(self.start_timeout):
+            self._res.kill_worker(w)
+            raise RuntimeError(f"HostPool: worker {w.index} did not start within {self.start_timeout:.0f} s")
+        try:
+            msg = w.conn.recv_bytes()
+        except (EOFError, OSError):
+            code = w.proc.wait() if w.proc is not None else None
+            self._res.kill_worker(w)
+            raise RuntimeError(f"HostPool: worker {w.index} died while starting (exit code {code})") from None
+        if msg[:1] != b"R":
+            self._res.kill_worker(w)
+            raise HostSimError(f"HostPool: worker {w.index} failed to build its simulators:\n{msg[9:].decode()}")
+
+    def _restart(self, w: _Worker) -> None:
+        """Kill (if needed) and relaunch worker `w`; its envs are reset with the current seeds."""
+        for attempt in range(self.max_restarts):
+            self._res.kill_worker(w)
+            try:
+                self._launch(w, initial_reset=True)
+                self._await_ready(w)
+                self.num_restarts += 1
+                return
+            except RuntimeError:
+                if attempt == self.max_restarts - 1:
+                    raise
+
+    def close(self) -> None:
+        """Stop all workers and release the shared memory (idempotent)."""
+        self._finalizer()
+
+    @property
+    def closed(self) -> bool:
+        return self._res.closed
+
+    def worker_pids(self) -> list[int]:
+        return [w.proc.pid for w in self._res.workers if w.proc is not None]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- stepping
+
+    def step(self, actions=None, reset_mask=None, seeds=None, step_mask=None) -> dict[str, np.ndarray]:
+        """One batched call: reset where `reset_mask`, then step where `step_mask`.
+
+        Defaults: no resets, step everywhere, seeds 0. Returns fresh copies of
+        the result arrays plus `restarted` (bool [B]): envs whose worker was
+        restarted during this call (their rows are fresh resets).
+        """
+        B = self.num_envs
+        with self._lock:
+            if self._res.closed:
+                raise RuntimeError("HostPool: step() after close()")
+            stale = self._drain()  # before touching the inputs
+            v = self._res.views
+            if actions is None:
+                v["actions"][...] = 0
+            else:
+                np.copyto(v["actions"], np.asarray(actions).reshape(v["actions"].shape), casting="unsafe")
+            v["reset_mask"][...] = False if reset_mask is None else np.asarray(reset_mask, bool).reshape(B)
+            v["step_mask"][...] = True if step_mask is None else np.asarray(step_mask, bool).reshape(B)
+            if seeds is None:
+                v["seeds"][...] = 0
+            else:
+                np.copyto(v["seeds"], np.asarray(seeds).reshape(B), casting="unsafe")
+            restarted = np.zeros(B, bool)
+            for w in self._call_workers(stale):
+                self._restart(w)
+                restarted[w.lo : w.hi] = True
+            self.num_calls += 1
+            out = {name: v["r:" + name].copy() for name in self.result_spec}
+            out["restarted"] = restarted
+            return out
+
+    def _call_workers(self, failed: list[_Worker]) -> list[_Worker]:
+        """Signal every worker (but the `failed`), wait for all; return those that died or hung."""
+        self._seq += 1
+        tag = self._seq.to_bytes(8, "little")
+        for w in self._res.workers:
+            if w in failed:
+                continue
+            try:
+                w.conn.send_bytes(b"S" + tag)
+                self._inflight[w.index] = tag
+            except (OSError, ValueError):
+                failed.append(w)
+        return failed + self._collect()
+
+    def _collect(self) -> list[_Worker]:
+        """Wait for the answers to the calls in flight (at most `step_timeout`).
+
+        Answers carry the call's tag, so an answer to an earlier call that was
+        interrupted (Ctrl-C while waiting) is recognised and dropped.
+        """
+        workers = self._res.workers
+        failed, errors = [], []
+        deadline = time.monotonic() + self.step_timeout
+        while self._inflight:
+            conns = {workers[k].conn: workers[k] for k in self._inflight}
+            ready = wait(list(conns), timeout=max(0.0, deadline - time.monotonic()))
+            if not ready:
+                break  # the rest are hung
+            for conn in ready:
+                w = conns[conn]
+                try:
+                    msg = conn.recv_bytes()
+                except (EOFError, OSError):
+                    del self._inflight[w.index]
+                    failed.append(w)
+                    continue
+                if msg[1:9] != self._inflight[w.index]:
+                    continue  # stale answer
+                del self._inflight[w.index]
+                if msg[:1] == b"E":
+                    errors.append(f"worker {w.index} (envs {w.lo}..{w.hi - 1}):\n{msg[9:].decode()}")
+        for k in list(self._inflight):
+            failed.append(workers[k])
+            del self._inflight[k]
+        if errors:
+            raise HostSimError("host simulator raised:\n" + "\n".join(errors))
+        return failed
+
+    def _drain(self) -> list[_Worker]:
+        """Finish calls left in flight by an interrupted step before touching the inputs."""
+        return self._collect() if self._inflight else []
+
+    def reset(self, seeds=None, mask=None) -> dict[str, np.ndarray]:
+        """Reset (all, or where `mask`) without stepping."""
+        mask = np.ones(self.num_envs, bool) if mask is None else mask
+        return self.step(None, reset_mask=mask, seeds=seeds, step_mask=np.zeros(self.num_envs, bool))
+
+    # -- JAX
+    #
+    # The cost of a host callback grows with its number of arguments and
+    # results (each is a separate transfer and conversion), so inputs travel
+    # packed into one uint32 [B, A + 3] array and results come back packed into
+    # one uint32 [B, K] array: 32-bit fields are bitcast, bools stored as 0/1.
+
+    def result_shape_dtypes(self):
+        import jax
+
+        B = self.num_envs
+        out = {k: jax.ShapeDtypeStruct((B, *s), d) for k, (s, d) in self.result_spec.items()}
+        out["restarted"] = jax.ShapeDtypeStruct((B,), np.bool_)
+        return out
+
+    def _packing(self):
+        """[(name, column slice, shape, dtype)] of the packed results, or None if a field is not packable."""
+        fields = [*self.result_spec.items(), ("restarted", ((), np.dtype(np.bool_)))]
+        cols, c = [], 0
+        for name, (shape, dtype) in fields:
+            if dtype.itemsize != 4 and dtype != np.bool_:
+                return None
+            n = int(np.prod(shape, dtype=np.int64))
+            cols.append((name, slice(c, c + n), shape, dtype))
+            c += n
+        return cols
+
+    def jax_step(self, actions, reset_mask, seeds, step_mask=None) -> dict:
+        """`step` as ONE ordered host callback; usable inside jit / lax.scan.
+
+        Returns the result dict (plus `restarted`) as JAX arrays. Not vmappable:
+        the simulators are one shared, stateful batch.
+        """
+        import jax
+        import jax.numpy as jnp
+        from jax.experimental import io_callback
+
+        B = self.num_envs
+        if step_mask is None:
+            step_mask = jnp.ones((B,), bool)
+        actions = jnp.asarray(actions, self.action_dtype).reshape((B, *self.action_shape))
+        reset_mask = jnp.asarray(reset_mask, bool).reshape(B)
+        seeds = jnp.asarray(seeds).astype(jnp.uint32).reshape(B)
+        step_mask = jnp.asarray(step_mask, bool).reshape(B)
+        packing = self._packing()
+        if packing is None or self.action_dtype.itemsize != 4:
+            return io_callback(
+                self._host_callback, self.result_shape_dtypes(), actions, reset_mask, seeds, step_mask, ordered=True
+            )
+        u32 = jnp.uint32
+        packed_in = jnp.concatenate(
+            [
+                jax.lax.bitcast_convert_type(actions, u32).reshape(B, -1),
+                reset_mask.astype(u32)[:, None],
+                step_mask.astype(u32)[:, None],
+                seeds[:, None],
+            ],
+            axis=1,
+        )
+        width = packing[-1][1].stop
+        packed = io_callback(self._packed_callback, jax.ShapeDtypeStruct((B, width), u32), packed_in, ordered=True)
+        out = {}
+        for name, cols, shape, dtype in packing:
+            block = packed[:, cols]
+            if dtype == np.bool_:
+                value = block != 0
+            else:
+                value = jax.lax.bitcast_convert_type(block, dtype)
+            out[name] = value.reshape((B, *shape))
+        return out
+
+    def _packed_callback(self, packed_in):
+        packed_in = np.asarray(packed_in)
+        B, n_act = self.num_envs, packed_in.shape[1] - 3
+        actions = np.ascontiguousarray(packed_in[:, :n_act]).view(self.action_dtype).reshape((B, *self.action_shape))
+        out = self.step(actions, packed_in[:, n_act] != 0, packed_in[:, n_act + 2], packed_in[:, n_act + 1] != 0)
+        packing = self._packing()
+        packed = np.empty((B, packing[-1][1].stop), np.uint32)
+        for name, cols, shape, dtype in packing:
+            value = np.asarray(out[name]).reshape(B, -1)
+            packed[:, cols] = value.astype(np.uint32) if dtype == np.bool_ else value.astype(dtype).view(np.uint32)
+        return packed
+
+    def _host_callback(self, actions, reset_mask, seeds, step_mask):
+        out = self.step(np.asarray(actions), np.asarray(reset_mask), np.asarray(seeds), np.asarray(step_mask))
+        return {k: np.asarray(a, dtype=self.result_spec[k][1] if k in self.result_spec else np.bool_) for k, a in out.items()}
+
+
+# ----------------------------------------------------------------------------- toy simulator
+
+
+class _ToySim:
+    def __init__(self, index: int, dim: int, work_s: float):
+        self.index, self.dim, self.work_s = index, dim, work_s
+        self.x = np.zeros(dim, np.float32)
+        self.t = 0
+
+    def reset(self, seed: int):
+        rng = np.random.default_rng(seed)
+        self.x = rng.uniform(-1.0, 1.0, self.dim).astype(np.float32)
+        self.t = 0
+        return {"x": self.x, "t": self.t, "index": self.index}
+
+    def step(self, action):
+        if self.work_s > 0:  # emulate an expensive simulator
+            end = time.perf_counter() + self.work_s
+            while time.perf_counter() < end:
+                pass
+        self.x = (0.9 * self.x + np.asarray(action, np.float32)).astype(np.float32)
+        self.t += 1
+        return {"x": self.x, "t": self.t, "index": self.index}
+
+
+class ToySimFactory:
+    """A deterministic linear toy simulator (x ← 0.9 x + a; reset x ~ U[-1,1] from the seed).
+
+    For tests and for measuring the pool's own overhead; `work_s` busy-waits
+    that long per step to emulate simulator cost.
+    """
+
+    def __init__(self, dim: int = 2, work_s: float = 0.0):
+        self.dim, self.work_s = dim, work_s
+        self.action_shape = (dim,)
+        self.action_dtype = np.float32
+        self.result_spec = {"x": ((dim,), np.float32), "t": ((), np.int32), "index": ((), np.int32)}
+
+    def __call__(self, index: int) -> _ToySim:
+        return _ToySim(index, self.dim, self.work_s)

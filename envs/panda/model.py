@@ -1,0 +1,351 @@
+"""Our own MJCF of the Franka Panda scene of panda-gym v3 (SPEC §3.1), for MJX.
+
+Everything here is derived from the facts in SPEC §3.1 and from panda-gym's
+robot description (pybullet_data ``franka_panda/panda.urdf``):
+
+* Kinematics: the modified-DH chain (a, d, α) of SPEC §3.1. Body *i* is placed
+  in body *i−1* at ``(a, −sin α · d, cos α · d)`` with orientation ``Rx(α)``
+  and carries joint *i* about its own z axis; because ``Tz(d)`` commutes with
+  ``Rz(q)`` and ``Tx(a)`` with ``Rx(α)``, this is exactly Craig's
+  ``Rx(α) Tx(a) Rz(q) Tz(d)``, and the body frames coincide with the URDF link
+  frames. Flange = link 7 + 0.107 m along z; hand = flange rotated −π/4 about
+  z; grasp point (site ``ee``) = hand + 0.105 m along the hand's z. At the
+  neutral pose the site is at (0.0384, 0.0, 0.1974) (checked in the tests with
+  C MuJoCo ``mj_kinematics``).
+* Base fixed at (−0.6, 0, 0); table box 1.1 × 0.7 × 0.4 centred at
+  (−0.3, 0, −0.2) (top at z = 0); floor plane at z = −0.4 (panda-gym's plane).
+* Masses and centres of mass per link from the URDF panda-gym loads. PyBullet
+  ignores that file's placeholder inertia tensors (it recomputes them from the
+  collision shape's bounding box unless URDF_USE_INERTIA_FROM_FILE is passed,
+  which panda-gym does not), so we do the same: solid-box inertias of
+  approximate link bounding boxes (``_LINKS`` below; rough, ±30 %).
+* Gripper blocked closed: no finger joints; the two closed fingers are fixed
+  capsules, the hand is one capsule. Primitive geometry only.
+* Collisions: Reach has none (contype = conaffinity = 0 on every geom). Push
+  enables exactly: fingers/hand vs cube, cube vs table, cube vs floor. Friction
+  combines by max in MuJoCo, so fingers 0.5 and cube = table = floor 0.25 give
+  finger–cube 0.5 and cube–table 0.25.
+* Gravity on, compensated for the arm links (``gravcomp=1``) *through the
+  actuators* (``actuatorgravcomp``), so gravity holding counts against the
+  joint force limits, as with PyBullet's motors; the joint-level
+  ``actuatorfrcrange`` clamps servo + gravity compensation to the same limits
+  [87, 87, 87, 87, 12, 120, 120] N·m as the actuators' ``forcerange``. The cube
+  feels gravity in full.
+
+Integrator, time step and servo gains are constants here (see ``envs.panda``
+for the control loop and for how the servo was calibrated).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+
+ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
+TASKS = ("reach", "push")
+
+# --- facts of SPEC §3.1 -------------------------------------------------------
+BASE_POS = (-0.6, 0.0, 0.0)
+# (a_{i-1}, d_i, alpha_{i-1}) for joints 1..7 (modified DH, Craig)
+DH = (
+    (0.0, 0.333, 0.0),
+    (0.0, 0.0, -math.pi / 2),
+    (0.0, 0.316, math.pi / 2),
+    (0.0825, 0.0, math.pi / 2),
+    (-0.0825, 0.384, -math.pi / 2),
+    (0.0, 0.0, math.pi / 2),
+    (0.088, 0.0, math.pi / 2),
+)
+FLANGE_D = 0.107
+HAND_YAW = -math.pi / 4
+GRASP_D = 0.105
+JOINT_RANGE = (
+    (-2.8973, 2.8973),
+    (-1.7628, 1.7628),
+    (-2.8973, 2.8973),
+    (-3.0718, -0.0698),
+    (-2.8973, 2.8973),
+    (-0.0175, 3.7525),
+    (-2.8973, 2.8973),
+)
+FORCE_LIMIT = (87.0, 87.0, 87.0, 87.0, 12.0, 120.0, 120.0)
+NEUTRAL_Q = (0.0, 0.41, 0.0, -1.85, 0.0, 2.26, 0.79)
+EE_NEUTRAL = (0.0384, 0.0, 0.1974)
+TABLE_POS = (-0.3, 0.0, -0.2)
+TABLE_HALF = (0.55, 0.35, 0.2)
+FLOOR_Z = -0.4
+CUBE_HALF = 0.02
+CUBE_MASS = 1.0
+CUBE_START = (0.0, 0.0, 0.02)
+FRICTION_FINGER = 0.5
+FRICTION_CUBE_TABLE = 0.25
+
+# --- simulation choices (documented in envs/panda/__init__.py) ---------------
+TIMESTEP = 0.008  # s
+SUBSTEPS = 5  # × TIMESTEP = 0.04 s = one 25 Hz control step
+INTEGRATOR = "implicitfast"
+SOLREF_LIMIT = (2 * TIMESTEP, 1.0)  # joint-limit constraint: stiff (MuJoCo's minimum, 2 timesteps)
+SOLVER_ITERATIONS = 4
+SOLVER_LS_ITERATIONS = 8
+# Armature (reflected rotor inertia) per joint, kg·m²: evens out the joint-space
+# inertia over configurations so one set of servo gains is stable everywhere.
+ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1)
+# Servo: kp_i = W² I_i, kv_i = 2 ζ W I_i with I_i = M_ii(neutral) + armature_i,
+# (constant natural frequency W and damping ratio ζ for every joint; see
+# envs/panda/__init__.py for the calibration). The gains are baked into the
+# MJCF by `servo_gains()`.
+SERVO_OMEGA = 80.0  # rad/s
+SERVO_ZETA = 1.0
+
+# Link inertials: mass (kg) and centre of mass (link frame) from panda.urdf;
+# approximate bounding-box size (m, link frame) for the box inertia.
+_LINKS = (
+    # name, mass, com, box
+    ("link1", 2.70, (0.0, -0.04, -0.05), (0.11, 0.17, 0.25)),
+    ("link2", 2.73, (0.0, -0.04, 0.06), (0.11, 0.22, 0.17)),
+    ("link3", 2.04, (0.01, 0.01, -0.05), (0.17, 0.11, 0.22)),
+    ("link4", 2.08, (-0.03, 0.03, 0.02), (0.17, 0.17, 0.11)),
+    ("link5", 3.00, (0.0, 0.04, -0.12), (0.11, 0.20, 0.30)),
+    ("link6", 1.30, (0.04, 0.0, 0.0), (0.17, 0.11, 0.10)),
+    ("link7", 0.20, (0.0, 0.0, 0.08), (0.10, 0.10, 0.10)),
+)
+# hand (0.81 kg, com z 0.04) + two closed fingers (0.1 kg each, com z 0.0784), hand frame
+_HAND_MASS = 1.01
+_HAND_COM = (0.0, 0.0, (0.81 * 0.04 + 0.2 * 0.0784) / 1.01)
+_HAND_BOX = (0.06, 0.21, 0.11)
+
+# Visual capsules (parent-frame segments) of the links; no collisions.
+_LINK_VIS = (
+    ((0.0, 0.0, -0.19), (0.0, 0.0, 0.0), 0.06),  # link1
+    ((0.0, 0.0, 0.0), (0.0, -0.316, 0.0), 0.06),  # link2
+    ((0.0, 0.0, -0.12), (0.0825, 0.0, 0.0), 0.06),  # link3
+    ((0.0, 0.0, 0.0), (-0.0825, 0.12, 0.0), 0.06),  # link4
+    ((0.0, 0.0, -0.26), (0.0, 0.0, 0.0), 0.05),  # link5
+    ((0.0, 0.0, 0.0), (0.088, 0.0, 0.0), 0.05),  # link6
+    ((0.0, 0.0, 0.0), (0.0, 0.0, FLANGE_D), 0.04),  # link7
+)
+
+
+def _f(x) -> str:
+    return " ".join(f"{round(float(v), 12) + 0.0:.10g}" for v in np.atleast_1d(x))
+
+
+def _box_inertia(mass, box):
+    lx, ly, lz = box
+    return (mass / 12 * (ly**2 + lz**2), mass / 12 * (lx**2 + lz**2), mass / 12 * (lx**2 + ly**2))
+
+
+def _body_frame(a, d, alpha):
+    pos = (a, -math.sin(alpha) * d, math.cos(alpha) * d)
+    quat = (math.cos(alpha / 2), math.sin(alpha / 2), 0.0, 0.0)
+    return pos, quat
+
+
+def _mjcf(task: str, kp, kv) -> str:
+    if task not in TASKS:
+        raise ValueError(f"panda: task must be one of {TASKS}, got {task!r}")
+    push = task == "push"
+    # collision bits: robot hand/fingers and table/floor have contype 2; the cube
+    # has conaffinity 2 only, so each of them collides with the cube and nothing
+    # else collides with anything.
+    hand_col = 'contype="2" conaffinity="0"' if push else 'contype="0" conaffinity="0"'
+    env_col = hand_col
+    L = []
+    a = L.append
+    a(f'<mujoco model="panda_{task}">')
+    a('  <compiler angle="radian" autolimits="true" fusestatic="true"/>')
+    a(
+        f'  <option timestep="{TIMESTEP}" integrator="{INTEGRATOR}" gravity="0 0 -9.81" '
+        f'iterations="{SOLVER_ITERATIONS}" ls_iterations="{SOLVER_LS_ITERATIONS}"/>'
+    )
+    a("  <default>")
+    a('    <geom contype="0" conaffinity="0" rgba="0.95 0.95 0.95 1"/>')
+    a("  </default>")
+    a("  <worldbody>")
+    a(f'    <geom name="floor" type="plane" pos="0 0 {FLOOR_Z}" size="3 3 0.1" {env_col} '
+      f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
+    a(f'    <geom name="table" type="box" pos="{_f(TABLE_POS)}" size="{_f(TABLE_HALF)}" {env_col} '
+      f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.6 0.5 0.4 1"/>')
+    a(f'    <body name="link0" pos="{_f(BASE_POS)}">')
+    a('      <geom name="link0_vis" type="cylinder" size="0.06 0.07" pos="0 0 0.07"/>')
+    indent = "      "
+    for i, ((dh_a, dh_d, alpha), (lo, hi), (name, mass, com, box), vis) in enumerate(
+        zip(DH, JOINT_RANGE, _LINKS, _LINK_VIS)
+    ):
+        pos, quat = _body_frame(dh_a, dh_d, alpha)
+        j = i + 1
+        a(f'{indent}<body name="{name}" pos="{_f(pos)}" quat="{_f(quat)}" gravcomp="1">')
+        indent += "  "
+        a(f'{indent}<inertial pos="{_f(com)}" mass="{mass}" diaginertia="{_f(_box_inertia(mass, box))}"/>')
+        a(
+            f'{indent}<joint name="joint{j}" type="hinge" axis="0 0 1" range="{lo} {hi}" '
+            f'armature="{ARMATURE[i]}" solreflimit="{_f(SOLREF_LIMIT)}" actuatorgravcomp="true" '
+            f'actuatorfrcrange="{-FORCE_LIMIT[i]} {FORCE_LIMIT[i]}"/>'
+        )
+        p0, p1, r = vis
+        a(f'{indent}<geom name="{name}_vis" type="capsule" fromto="{_f(p0)} {_f(p1)}" size="{r}"/>')
+    # hand: flange (+0.107 z) rotated -pi/4 about z
+    hq = (math.cos(HAND_YAW / 2), 0.0, 0.0, math.sin(HAND_YAW / 2))
+    a(f'{indent}<body name="hand" pos="0 0 {FLANGE_D}" quat="{_f(hq)}" gravcomp="1">')
+    h = indent + "  "
+    a(f'{h}<inertial pos="{_f(_HAND_COM)}" mass="{_HAND_MASS}" diaginertia="{_f(_box_inertia(_HAND_MASS, _HAND_BOX))}"/>')
+    fr = f'friction="{FRICTION_FINGER} 0.005 0.0001"'
+    a(f'{h}<geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033" {hand_col} {fr}/>')
+    # closed fingers: pads meet at y = 0; tips at hand z = 0.112 (grasp point 0.105)
+    a(f'{h}<geom name="left_finger" type="capsule" fromto="0 0.01 0.0684 0 0.01 0.102" size="0.01" {hand_col} {fr}/>')
+    a(f'{h}<geom name="right_finger" type="capsule" fromto="0 -0.01 0.0684 0 -0.01 0.102" size="0.01" {hand_col} {fr}/>')
+    a(f'{h}<site name="ee" pos="0 0 {GRASP_D}" size="0.005" rgba="1 0 0 1"/>')
+    a(f"{indent}</body>")
+    for _ in range(7):
+        indent = indent[:-2]
+        a(f"{indent}</body>")
+    a("    </body>")
+    if push:
+        a(f'    <body name="object" pos="{_f(CUBE_START)}">')
+        a('      <freejoint name="object"/>')
+        a(
+            f'      <geom name="object" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="{CUBE_MASS}" '
+            f'contype="0" conaffinity="2" friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.1 0.9 0.1 1"/>'
+        )
+        a("    </body>")
+    a("  </worldbody>")
+    a("  <actuator>")
+    for i in range(7):
+        lo, hi = JOINT_RANGE[i]
+        f = FORCE_LIMIT[i]
+        a(
+            f'    <position name="actuator{i + 1}" joint="joint{i + 1}" kp="{kp[i]:.6g}" kv="{kv[i]:.6g}" '
+            f'ctrlrange="{lo} {hi}" forcelimited="true" forcerange="{-f} {f}"/>'
+        )
+    a("  </actuator>")
+    a("</mujoco>")
+    return "\n".join(L) + "\n"
+
+
+def neutral_inertia() -> np.ndarray:
+    """Diagonal of the joint-space inertia (armature included) at the neutral pose."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_string(_mjcf("reach", [1.0] * 7, [0.0] * 7))
+    d = mujoco.MjData(m)
+    d.qpos[:7] = NEUTRAL_Q
+    mujoco.mj_forward(m, d)
+    M = np.zeros((m.nv, m.nv))
+    mujoco.mj_fullM(m, d, M)
+    return np.diag(M)[:7].copy()
+
+
+def servo_gains(omega: float = SERVO_OMEGA, zeta: float = SERVO_ZETA):
+    """(kp, kv) per joint: a servo of natural frequency `omega` and damping
+    ratio `zeta` on each joint's neutral-pose inertia."""
+    inertia = neutral_inertia()
+    return tuple(float(x) for x in omega**2 * inertia), tuple(float(x) for x in 2 * zeta * omega * inertia)
+
+
+def mjcf(task: str, omega: float = SERVO_OMEGA, zeta: float = SERVO_ZETA) -> str:
+    """The MJCF text of the "reach" or "push" scene."""
+    kp, kv = servo_gains(omega, zeta)
+    return _mjcf(task, kp, kv)
+
+
+def write_assets() -> None:
+    """Regenerates envs/panda/assets/{reach,push}.xml (run after changing this file:
+    ``python -m envs.panda.model``)."""
+    os.makedirs(ASSETS, exist_ok=True)
+    for task in TASKS:
+        with open(os.path.join(ASSETS, f"{task}.xml"), "w") as fh:
+            fh.write(mjcf(task))
+
+
+def xml_path(task: str) -> str:
+    """Path to the MJCF of "reach" or "push"."""
+    if task not in TASKS:
+        raise ValueError(f"panda: task must be one of {TASKS}, got {task!r}")
+    return os.path.join(ASSETS, f"{task}.xml")
+
+
+# --- MJX simulation shared by the tasks -----------------------------------------
+
+
+class PandaSim:
+    """The MJX model of one scene and the control step both tasks use.
+
+    The per-env simulation state kept in `State.sim` is small: ``qpos``,
+    ``qvel`` and the constraint solver's warm start ``qacc_warmstart``; an
+    `mjx.Data` is rebuilt from them on a template each step (everything else in
+    it is recomputed by `mjx.step`).
+    """
+
+    def __init__(self, task: str, xml: str | None = None, substeps: int | None = None):
+        import jax.numpy as jnp
+        import mujoco
+        from mujoco import mjx
+
+        self.task = task
+        self.mj_model = (
+            mujoco.MjModel.from_xml_string(xml) if xml is not None else mujoco.MjModel.from_xml_path(xml_path(task))
+        )
+        self.substeps = int(substeps if substeps is not None else round(0.04 / self.mj_model.opt.timestep))
+        self.mx = mjx.put_model(self.mj_model)
+        self.template = mjx.make_data(self.mx)
+        self.ee_site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, "ee")
+        self.arm_jnt = np.array(
+            [mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_JOINT, f"joint{i + 1}") for i in range(7)]
+        )
+        self.arm_qpos = self.mj_model.jnt_qposadr[self.arm_jnt]
+        self.arm_dof = self.mj_model.jnt_dofadr[self.arm_jnt]
+        assert (self.arm_qpos == np.arange(7)).all() and (self.arm_dof == np.arange(7)).all()
+        self.q_low = jnp.asarray([r[0] for r in JOINT_RANGE], jnp.float32)
+        self.q_high = jnp.asarray([r[1] for r in JOINT_RANGE], jnp.float32)
+        # neutral pose and its end-effector position (C MuJoCo, once)
+        d = mujoco.MjData(self.mj_model)
+        d.qpos[:7] = NEUTRAL_Q
+        mujoco.mj_kinematics(self.mj_model, d)
+        self.qpos0 = jnp.asarray(d.qpos, jnp.float32)
+        self.ee_pos0 = jnp.asarray(d.site_xpos[self.ee_site], jnp.float32)
+        self.nq, self.nv = self.mj_model.nq, self.mj_model.nv
+
+    def initial_sim(self, qpos):
+        import jax.numpy as jnp
+
+        return {
+            "qpos": jnp.asarray(qpos, jnp.float32),
+            "qvel": jnp.zeros((self.nv,), jnp.float32),
+            "qacc_warmstart": jnp.zeros((self.nv,), jnp.float32),
+        }
+
+    def control_step(self, sim, action):
+        """One 25 Hz control step: returns (new sim, mjx.Data with fresh kinematics)."""
+        import jax
+        import jax.numpy as jnp
+        from mujoco import mjx
+
+        a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
+        q = sim["qpos"][:7]
+        target = jnp.clip(q + 0.05 * a, self.q_low, self.q_high)
+        d = self.template.replace(
+            qpos=sim["qpos"], qvel=sim["qvel"], qacc_warmstart=sim["qacc_warmstart"], ctrl=target
+        )
+        d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: mjx.step(self.mx, dd), d)
+        d = mjx.kinematics(self.mx, d)
+        new = {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart}
+        return new, d
+
+    def ee_pos(self, d):
+        return d.site_xpos[self.ee_site]
+
+    def ee_linvel(self, d):
+        """World-frame linear velocity of the grasp point (needs fresh kinematics)."""
+        import jax.numpy as jnp
+
+        p = d.site_xpos[self.ee_site]
+        axis = d.xaxis[self.arm_jnt]
+        anchor = d.xanchor[self.arm_jnt]
+        return jnp.sum(d.qvel[:7, None] * jnp.cross(axis, p - anchor), axis=0)
+
+
+if __name__ == "__main__":
+    write_assets()
+    print("wrote", ", ".join(xml_path(t) for t in TASKS))

@@ -1,0 +1,216 @@
+"""`VVCEnv`: the batched VVC goal env (GoalEnv interface) on a pool of JSBSim F-16s.
+
+Every `reset`, `step` and `step_autoreset` is exactly ONE ordered host callback
+(`HostPool.jax_step`), so the env runs inside jit / lax.scan like any JAX env.
+The host only flies the aircraft; goals, reward, success and the termination
+rules are JAX (`envs.vvc.task`), and goals are sampled from the jax keys, so a
+run is a deterministic function of its keys whatever the worker count.
+
+Auto-reset without a second callback: every reset of the F-16 returns the same
+trimmed state, so when an episode ends `step_autoreset` starts the new one
+right away in JAX from that known initial state (computed once in this
+process) and marks the env `needs_reset`; the host resets that aircraft at the
+start of the next callback, just before stepping it.
+
+A worker that dies or hangs is restarted by the pool; its envs come back at the
+initial state. Their episode is cut: the transition is reported as truncated
+(`sim.restarted` True, reward = the dense reward of the pre-step state,
+final_obs = the pre-step observation) and a new episode starts (with a fresh
+goal in `step_autoreset`, the same goal in `step`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.core import GoalSpec, State
+from envs.vvc import task
+from envs.vvc.jsbsim_sim import F16Config, F16SimFactory, initial_result
+
+__all__ = ["VVCConfig", "VVCEnv"]
+
+
+@dataclasses.dataclass(frozen=True)
+class VVCConfig:
+    num_envs: int = 16
+    num_workers: int | None = None  # worker processes; None = os.cpu_count() (at most num_envs)
+    step_timeout: float = 60.0  # s before a silent worker counts as hung and is restarted
+    # flight (SPEC §3.2)
+    altitude_m: float = 5000.0
+    speed_mps: float = 200.0
+    heading_deg: float = 0.0
+    sim_hz: int = 120
+    agent_hz: int = 10
+    # task rules
+    max_episode_steps: int = 400
+    gamma: float = 0.995
+    termination_reward: str = "add"  # "add" to the dense reward (FlyCraft) or "replace" it
+
+    def __post_init__(self):
+        if self.num_envs <= 0:
+            raise ValueError(f"vvc: num_envs must be > 0, got {self.num_envs}")
+        if self.num_workers is not None and self.num_workers <= 0:
+            raise ValueError(f"vvc: num_workers must be > 0, got {self.num_workers}")
+        if self.max_episode_steps <= 0:
+            raise ValueError(f"vvc: max_episode_steps must be > 0, got {self.max_episode_steps}")
+        self.rules  # validates gamma and termination_reward
+        self.sim  # validates the rates
+
+    @property
+    def sim(self) -> F16Config:
+        return F16Config(
+            altitude_m=self.altitude_m,
+            speed_mps=self.speed_mps,
+            heading_deg=self.heading_deg,
+            sim_hz=self.sim_hz,
+            agent_hz=self.agent_hz,
+        )
+
+    @property
+    def rules(self) -> task.VVCRules:
+        return task.VVCRules(
+            max_episode_steps=self.max_episode_steps, gamma=self.gamma, termination_reward=self.termination_reward
+        )
+
+
+def _where(mask, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y), a, b)
+
+
+class VVCEnv:
+    """Batched VVC env of `config.num_envs` aircraft; see the module doc."""
+
+    obs_dim = 8
+    goal_dim = 3
+    action_dim = 3
+    terminate_on_success = True
+
+    def __init__(self, config: VVCConfig = VVCConfig()):
+        self.config = config
+        self.num_envs = config.num_envs
+        self.max_episode_steps = config.max_episode_steps
+        self.rules = config.rules
+        self.spec = GoalSpec(
+            goal_low=task.GOAL_LOW,
+            goal_high=task.GOAL_HIGH,
+            distance_threshold=task.DELTA,
+            msr_epsilon=task.MSR_EPSILON,
+            grid_dims=(1, 2),
+        )
+        self._pool = None
+        self._initial = None
+
+    # -- resources
+
+    @property
+    def pool(self):
+        """The HostPool, started on first use (at trace time of the first reset/step)."""
+        if self._pool is None or self._pool.closed:
+            from envs.hostpool import HostPool
+
+            self._pool = HostPool(
+                F16SimFactory(self.config.sim),
+                self.num_envs,
+                num_workers=self.config.num_workers,
+                step_timeout=self.config.step_timeout,
+                worker_env={"JSBSIM_DEBUG": "0"},
+            )
+        return self._pool
+
+    @property
+    def initial(self) -> dict:
+        """Host result of a reset (the trimmed start), computed once in this process."""
+        if self._initial is None:
+            self._initial = initial_result(self.config.sim)
+        return self._initial
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- goal functions (pure; HER relabels with them)
+
+    def compute_reward(self, achieved_goal, desired_goal):
+        return task.compute_reward(achieved_goal, desired_goal)
+
+    def is_success(self, achieved_goal, desired_goal):
+        return task.is_success(achieved_goal, desired_goal, self.rules.v_threshold, self.rules.angle_threshold)
+
+    # -- episodes
+
+    def _check_batch(self, n: int) -> None:
+        if n != self.num_envs:
+            raise ValueError(f"vvc: this env has num_envs={self.num_envs} aircraft, got a batch of {n}")
+
+    def _goals_and_seeds(self, keys):
+        self._check_batch(keys.shape[0])
+        pairs = jax.vmap(lambda k: jax.random.split(k, 2))(keys)
+        goals = jax.vmap(task.sample_goal)(pairs[:, 0])
+        seeds = jax.vmap(lambda k: jax.random.bits(k, (), jnp.uint32))(pairs[:, 1])
+        return goals, seeds
+
+    def reset(self, keys: jax.Array) -> State:
+        goals, seeds = self._goals_and_seeds(keys)
+        B = self.num_envs
+        host = self.pool.jax_step(
+            jnp.zeros((B, 3), jnp.float32), jnp.ones((B,), bool), seeds, jnp.zeros((B,), bool)
+        )
+        return task.initial_state(self.rules, host["raw"], host["nz"], goals, seeds)
+
+    def _host_step(self, state: State, action):
+        self._check_batch(action.shape[0])
+        host = self.pool.jax_step(action, state.sim.needs_reset, state.sim.reset_seed)
+        nxt = task.transition(self.rules, state, host["raw"], host["nz"], host["crashed"], host["ok"])
+        return host, nxt
+
+    def _cut(self, state: State, out: State, nxt: State, restarted) -> State:
+        """Report the transition of restarted envs as a truncation of the pre-step state."""
+        stay = self.compute_reward(state.achieved_goal, state.desired_goal)
+        return out.replace(
+            reward=jnp.where(restarted, stay, nxt.reward),
+            terminated=nxt.terminated & ~restarted,
+            truncated=nxt.truncated | restarted,
+            success=nxt.success & ~restarted,
+            final_obs=jnp.where(restarted[:, None], state.obs, nxt.obs),
+            final_achieved_goal=jnp.where(restarted[:, None], state.achieved_goal, nxt.achieved_goal),
+            sim=out.sim.replace(termination=jnp.where(restarted, task.NONE, nxt.sim.termination), restarted=restarted),
+        )
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One agent step (never resets; ended episodes keep flying)."""
+        host, nxt = self._host_step(state, action)
+        restarted = host["restarted"]
+        fresh = task.initial_state(self.rules, host["raw"], host["nz"], state.desired_goal, state.sim.reset_seed)
+        return self._cut(state, _where(restarted, fresh, nxt), nxt, restarted)
+
+    def step_autoreset(self, state: State, action: jax.Array, reset_keys: jax.Array) -> State:
+        """Step, and start a new episode (new goal from `reset_keys`) where one ended.
+
+        Same contract as `envs.core.AutoResetGoalEnv.step`: `obs` is the new
+        episode's, `final_obs` the one the old episode ended in; `reward`,
+        `terminated`, `truncated`, `success` and `sim.termination` describe the
+        transition that just happened.
+        """
+        host, nxt = self._host_step(state, action)
+        restarted = host["restarted"]
+        goals, seeds = self._goals_and_seeds(reset_keys)
+        B = self.num_envs
+        init_raw = jnp.broadcast_to(jnp.asarray(self.initial["raw"], jnp.float32), (B, 8))
+        init_nz = jnp.full((B,), float(self.initial["nz"]), jnp.float32)
+        # restarted envs were reset by the pool already; the others are reset at the next call
+        raw = jnp.where(restarted[:, None], host["raw"], init_raw)
+        nz = jnp.where(restarted, host["nz"], init_nz)
+        fresh = task.initial_state(self.rules, raw, nz, goals, seeds, needs_reset=~restarted)
+        done = nxt.done | restarted
+        out = _where(done, fresh, nxt)
+        return self._cut(state, out, nxt, restarted)

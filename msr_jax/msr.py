@@ -1,0 +1,367 @@
+"""Margin-Based Policy Self-Regularization (MSR) for goal-conditioned policies.
+
+Pure JAX; no environment, flax or distribution-library imports. The loss for a batch
+(s_i, g_i), i = 1..M, with N goal perturbations per sample is (Algorithm 1 of the paper)::
+
+    eps_ij ~ U(-eps', +eps')                      independently per goal dimension
+    KL_ij  = KL[ pi(.|s_i, g_i) || pi(.|s_i, g_i + eps_ij) ]
+    L_MSR  = strength * mean_ij max(KL_ij - beta, 0)          margin="sample" (default)
+    L_MSR  = strength * max(mean_ij KL_ij - beta, 0)          margin="batch"  (Eq. 6)
+
+The per-sample hinge (``margin="sample"``) is what Algorithm 1 and the authors' code compute;
+the batch hinge (``margin="batch"``) is Eq. 6 as printed. For tanh-squashed (SAC) policies pass
+the pre-tanh Gaussian: tanh is a bijection shared by both branches, so the pre-tanh KL equals
+the KL of the squashed distributions.
+
+Public API: :func:`gaussian_kl`, :func:`sample_goal_perturbations`, :func:`msr_loss`,
+:class:`MSRConfig`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import numbers
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "MSRConfig",
+    "MARGINS",
+    "gaussian_kl",
+    "sample_goal_perturbations",
+    "msr_loss",
+]
+
+MARGINS = ("sample", "batch")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _is_tracer(x: Any) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def _check_nonneg(name: str, value: Any) -> None:
+    """Raise ValueError if ``value`` is concrete and has an entry < 0 (or NaN).
+
+    Traced values (under jit / vmap / grad) are not checked.
+    """
+    if value is None or _is_tracer(value):
+        return
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number >= 0 (or an array of them), got {value!r}") from exc
+    if not np.all(arr >= 0):  # also catches NaN
+        raise ValueError(f"{name} must be >= 0 (every entry), got {value!r}")
+
+
+def _check_num_perturbations(n: Any) -> int:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"num_perturbations must be a positive Python int (>= 1), got {n!r}")
+    return int(n)
+
+
+def _as_goal_vector(name: str, value: Any, goal_dim: int) -> jax.Array:
+    """Scalar or [G] -> array broadcastable against [..., G]; ValueError on wrong length."""
+    arr = jnp.asarray(value)
+    if arr.ndim == 0:
+        return arr
+    if arr.ndim == 1 and arr.shape[0] in (1, goal_dim):
+        return arr
+    raise ValueError(
+        f"{name} must be a scalar or have shape [G] = [{goal_dim}], got shape {tuple(arr.shape)}"
+    )
+
+
+def _to_mean_log_std(out: Any) -> tuple[jax.Array, jax.Array]:
+    """Normalise a policy output to (mean, log_std).
+
+    Accepts a ``(mean, log_std)`` pair, or a distribution object with ``.loc`` and
+    ``.scale_diag`` / ``.scale`` (distrax / tfp-like Normal or MultivariateNormalDiag). A
+    transformed distribution exposing ``.distribution`` (e.g. a tanh-squashed Normal) is
+    unwrapped to its base distribution.
+    """
+    if hasattr(out, "loc"):
+        mean = jnp.asarray(out.loc)
+        scale = getattr(out, "scale_diag", None)
+        if scale is None:
+            scale = getattr(out, "scale", None)
+        if scale is None:
+            raise ValueError("distribution object has .loc but neither .scale_diag nor .scale")
+        if not isinstance(scale, (jax.Array, np.ndarray, numbers.Number)):
+            # e.g. a tfp LinearOperator: try its diagonal.
+            diag = getattr(scale, "diag_part", None)
+            if diag is None:
+                raise ValueError(
+                    f"cannot read a diagonal scale from {type(scale).__name__}; "
+                    "return (mean, log_std) instead"
+                )
+            scale = diag()
+        log_std = jnp.log(jnp.asarray(scale))
+    elif hasattr(out, "distribution") and not isinstance(out, (tuple, list)):
+        return _to_mean_log_std(out.distribution)
+    elif isinstance(out, (tuple, list)) and len(out) == 2:
+        mean, log_std = jnp.asarray(out[0]), jnp.asarray(out[1])
+    else:
+        raise ValueError(
+            "policy_fn must return (mean, log_std) or a distribution object with .loc and "
+            f".scale_diag/.scale, got {type(out).__name__}"
+        )
+    # State-independent log_std (e.g. shape [A]) is broadcast to the batch.
+    log_std = jnp.broadcast_to(log_std, jnp.broadcast_shapes(log_std.shape, mean.shape))
+    mean = jnp.broadcast_to(mean, log_std.shape)
+    return mean, log_std
+
+
+# ----------------------------------------------------------------------------- public API
+
+
+def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q) -> jax.Array:
+    """KL(p || q) of diagonal Gaussians, closed form, summed over the last (action) axis.
+
+    Per dimension: log(s_q/s_p) + (s_p^2 + (m_p - m_q)^2) / (2 s_q^2) - 1/2, computed as
+    0.5*(expm1(2d) - 2d) + 0.5*((m_p - m_q)/s_q)^2 with d = log s_p - log s_q, which is
+    accurate near p == q and never negative. Inputs broadcast against each other.
+    """
+    mean_p, log_std_p = jnp.asarray(mean_p), jnp.asarray(log_std_p)
+    mean_q, log_std_q = jnp.asarray(mean_q), jnp.asarray(log_std_q)
+    d = log_std_p - log_std_q
+    var_term = 0.5 * jnp.maximum(jnp.expm1(2.0 * d) - 2.0 * d, 0.0)
+    mean_term = 0.5 * jnp.square((mean_p - mean_q) * jnp.exp(-log_std_q))
+    return jnp.sum(var_term + mean_term, axis=-1)
+
+
+def sample_goal_perturbations(key, num_perturbations, goal_shape_or_batch_shape, epsilon) -> jax.Array:
+    """Sample eps ~ U(-epsilon, +epsilon) independently per goal dimension.
+
+    Args:
+      key: PRNG key.
+      num_perturbations: N, a positive Python int.
+      goal_shape_or_batch_shape: ``(M, G)`` (batch of goals) or ``(G,)`` / ``G``.
+      epsilon: scalar or [G] half-width, in goal units (may be traced).
+
+    Returns:
+      Array of shape ``(N, *goal_shape_or_batch_shape)``, e.g. ``[N, M, G]``.
+    """
+    n = _check_num_perturbations(num_perturbations)
+    if isinstance(goal_shape_or_batch_shape, (int, np.integer)):
+        shape = (int(goal_shape_or_batch_shape),)
+    else:
+        shape = tuple(int(s) for s in goal_shape_or_batch_shape)
+    if len(shape) == 0:
+        raise ValueError("goal_shape_or_batch_shape must have at least one (goal) dimension")
+    _check_nonneg("epsilon", epsilon)
+    eps = _as_goal_vector("epsilon", epsilon, shape[-1])
+    dtype = jnp.result_type(float)
+    u = jax.random.uniform(key, (n,) + shape, dtype=dtype, minval=-1.0, maxval=1.0)
+    return u * eps.astype(dtype)
+
+
+def msr_loss(
+    policy_fn: Callable[..., Any],
+    params: Any,
+    obs: Any,
+    goal: jax.Array,
+    key: jax.Array | None,
+    *,
+    epsilon: Any = None,
+    beta: Any = 0.1,
+    num_perturbations: int = 16,
+    strength: Any = 1.0,
+    goal_low: Any = None,
+    goal_high: Any = None,
+    margin: str = "sample",
+    perturbations: jax.Array | None = None,
+    stop_gradient_clean: bool = False,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """MSR loss: hinge on KL(pi(.|s, g) || pi(.|s, g + eps)) over N goal perturbations.
+
+    The hinge is applied **per sample** by default (``margin="sample"``:
+    ``strength * mean_ij max(KL_ij - beta, 0)``, as in Algorithm 1 and the authors' code);
+    ``margin="batch"`` gives Eq. 6 as printed, ``strength * max(mean_ij KL_ij - beta, 0)``.
+
+    ``policy_fn`` is called exactly once, on (N+1)*M rows (the M clean rows first, then the
+    N*M perturbed rows, perturbation-major); there is no Python loop over N. Jit-, grad- and vmap-safe
+    (``key``, ``params``, ``beta``, ``strength`` and ``epsilon`` may be traced / vmapped).
+
+    Args:
+      policy_fn: ``(params, obs, goal) -> (mean, log_std)`` of a diagonal Gaussian (pre-tanh for
+        squashed SAC policies), or a distribution object with ``.loc`` and ``.scale_diag`` /
+        ``.scale``.
+      params: policy parameters (any pytree).
+      obs: ``[M, ...]`` array or pytree of arrays with leading dimension M.
+      goal: ``[M, G]``.
+      key: PRNG key for the perturbations (unused when ``perturbations`` is given).
+      epsilon: scalar or ``[G]`` half-width eps' in goal units. Required unless
+        ``perturbations`` is given.
+      beta: margin; KL below it is not penalised.
+      num_perturbations: N, a positive Python int (ignored when ``perturbations`` is given).
+      strength: lambda, the loss weight.
+      goal_low, goal_high: optional goal box (scalar or ``[G]``, either may be None); the
+        perturbed goal is clipped to it. Note: clipping a goal that already lies outside the
+        box (e.g. a relabelled achieved goal) can move it by more than eps'.
+      margin: ``"sample"`` (default) or ``"batch"``.
+      perturbations: optional ``[N, M, G]`` (broadcastable) perturbations used instead of
+        sampling.
+      stop_gradient_clean: if True, no gradient flows through the clean branch pi(.|s, g).
+        Default False: gradients flow through both branches, as in the reference code.
+
+    Returns:
+      ``(loss, info)`` with ``info = {"kl_mean", "kl_max", "active_fraction"}``;
+      ``active_fraction`` is the share of (i, j) terms with KL > beta for ``margin="sample"``,
+      and 1.0 / 0.0 (mean KL > beta or not) for ``margin="batch"``.
+    """
+    if margin not in MARGINS:
+        raise ValueError(f"margin must be one of {MARGINS}, got {margin!r}")
+    n = _check_num_perturbations(num_perturbations)
+    _check_nonneg("beta", beta)
+    _check_nonneg("strength", strength)
+    _check_nonneg("epsilon", epsilon)
+
+    goal = jnp.asarray(goal)
+    if goal.ndim != 2:
+        raise ValueError(f"goal must have shape [M, G], got shape {tuple(goal.shape)}")
+    m, g_dim = goal.shape
+    for leaf in jax.tree.leaves(obs):
+        if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != m:
+            raise ValueError(
+                f"every obs leaf must have leading dimension M = {m}, got shape {jnp.shape(leaf)}"
+            )
+
+    # --- perturbations [N, M, G]
+    if perturbations is not None:
+        perturbations = jnp.asarray(perturbations)
+        if perturbations.ndim != 3:
+            raise ValueError(
+                f"perturbations must have shape [N, M, G], got shape {tuple(perturbations.shape)}"
+            )
+        n = perturbations.shape[0]
+        try:
+            eps = jnp.broadcast_to(perturbations, (n, m, g_dim))
+        except ValueError as exc:
+            raise ValueError(
+                f"perturbations of shape {tuple(perturbations.shape)} do not broadcast to "
+                f"[N, M, G] = [{n}, {m}, {g_dim}]"
+            ) from exc
+        if epsilon is not None:
+            _as_goal_vector("epsilon", epsilon, g_dim)
+    else:
+        if epsilon is None:
+            raise ValueError("epsilon is required when perturbations is not given")
+        _as_goal_vector("epsilon", epsilon, g_dim)
+        if key is None:
+            raise ValueError("key is required when perturbations is not given")
+        eps = sample_goal_perturbations(key, n, (m, g_dim), epsilon)
+
+    if not jnp.issubdtype(goal.dtype, jnp.floating):
+        goal = goal.astype(jnp.result_type(float))
+    perturbed_goal = goal[None] + eps.astype(goal.dtype)
+    if goal_low is not None:
+        perturbed_goal = jnp.maximum(perturbed_goal, _as_goal_vector("goal_low", goal_low, g_dim))
+    if goal_high is not None:
+        perturbed_goal = jnp.minimum(perturbed_goal, _as_goal_vector("goal_high", goal_high, g_dim))
+
+    # --- one policy call over (N+1)*M rows: block 0 is the clean goal, blocks 1..N perturbed.
+    def tile(x):
+        x = jnp.asarray(x)
+        return jnp.broadcast_to(x[None], (n + 1,) + x.shape).reshape(((n + 1) * m,) + x.shape[1:])
+
+    obs_t = jax.tree.map(tile, obs)
+    goal_t = jnp.concatenate([goal[None], perturbed_goal], axis=0).reshape((n + 1) * m, g_dim)
+    mean_all, log_std_all = _to_mean_log_std(policy_fn(params, obs_t, goal_t))
+    if mean_all.ndim < 1 or mean_all.shape[0] != (n + 1) * m:
+        raise ValueError(
+            f"policy_fn must return a leading batch dimension of {(n + 1) * m} rows, got shape "
+            f"{tuple(mean_all.shape)}"
+        )
+    mean_all = mean_all.reshape((n + 1, m) + mean_all.shape[1:])
+    log_std_all = log_std_all.reshape((n + 1, m) + log_std_all.shape[1:])
+    mean_c, log_std_c = mean_all[0], log_std_all[0]
+    mean_p, log_std_p = mean_all[1:], log_std_all[1:]
+    if stop_gradient_clean:
+        mean_c = jax.lax.stop_gradient(mean_c)
+        log_std_c = jax.lax.stop_gradient(log_std_c)
+
+    kl = gaussian_kl(mean_c[None], log_std_c[None], mean_p, log_std_p)  # [N, M]
+    kl_mean = jnp.mean(kl)
+
+    if margin == "sample":
+        loss = strength * jnp.mean(jnp.maximum(kl - beta, 0.0))
+        active = jnp.mean((kl > beta).astype(jnp.float32))
+    else:
+        loss = strength * jnp.maximum(kl_mean - beta, 0.0)
+        active = (kl_mean > beta).astype(jnp.float32)
+
+    info = {
+        "kl_mean": jax.lax.stop_gradient(kl_mean),
+        "kl_max": jax.lax.stop_gradient(jnp.max(kl)),
+        "active_fraction": jax.lax.stop_gradient(active),
+    }
+    return loss, info
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@dataclasses.dataclass(frozen=True)
+class MSRConfig:
+    """MSR hyper-parameters. Paper defaults: strength (lambda) = 1e-3, beta = 0.1, N = 16.
+
+    ``epsilon=None`` means "use the task's default eps'" (the agents resolve it).
+    ``margin="sample"`` is the per-sample hinge of Algorithm 1 / the authors' code;
+    ``"batch"`` is Eq. 6. ``clip_to_goal_box`` clips perturbed goals to the task's goal box
+    (a relabelled goal outside the box can then move by more than eps').
+    """
+
+    enabled: bool = False
+    epsilon: tuple[float, ...] | float | None = None
+    beta: float = 0.1
+    num_perturbations: int = 16
+    strength: float = 1e-3
+    margin: str = "sample"
+    stop_gradient_clean: bool = False
+    clip_to_goal_box: bool = True
+
+    def __post_init__(self):
+        def real(x):
+            return isinstance(x, (numbers.Real, np.floating, np.integer)) and not isinstance(x, bool)
+
+        if not isinstance(self.enabled, (bool, np.bool_)):
+            raise ValueError(f"MSRConfig.enabled must be True or False, got {self.enabled!r}")
+        eps = self.epsilon
+        if eps is not None:
+            if isinstance(eps, (list, tuple, np.ndarray)):
+                entries = tuple(np.asarray(eps, dtype=object).reshape(-1).tolist())
+                if len(entries) == 0 or not all(real(e) and e >= 0 for e in entries):
+                    raise ValueError(
+                        "MSRConfig.epsilon must be None, a number >= 0 or a non-empty tuple of "
+                        f"numbers >= 0, got {eps!r}"
+                    )
+                object.__setattr__(self, "epsilon", tuple(float(e) for e in entries))
+            elif not (real(eps) and eps >= 0):
+                raise ValueError(
+                    "MSRConfig.epsilon must be None, a number >= 0 or a non-empty tuple of "
+                    f"numbers >= 0, got {eps!r}"
+                )
+        if not (real(self.beta) and self.beta >= 0):
+            raise ValueError(f"MSRConfig.beta must be a number >= 0, got {self.beta!r}")
+        if not (real(self.strength) and self.strength >= 0):
+            raise ValueError(f"MSRConfig.strength must be a number >= 0, got {self.strength!r}")
+        n = self.num_perturbations
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"MSRConfig.num_perturbations must be an int >= 1, got {n!r}")
+        if self.margin not in MARGINS:
+            raise ValueError(f"MSRConfig.margin must be one of {MARGINS}, got {self.margin!r}")
+        if not isinstance(self.stop_gradient_clean, (bool, np.bool_)):
+            raise ValueError(
+                f"MSRConfig.stop_gradient_clean must be True or False, got {self.stop_gradient_clean!r}"
+            )
+        if not isinstance(self.clip_to_goal_box, (bool, np.bool_)):
+            raise ValueError(
+                f"MSRConfig.clip_to_goal_box must be True or False, got {self.clip_to_goal_box!r}"
+            )

@@ -1,0 +1,135 @@
+"""Train a goal-conditioned agent, with or without MSR, and evaluate it.
+
+    python train.py                                   # HER on `point`, a minute on a CPU
+    python train.py --algo ppo --task point --msr --num-seeds 4
+    python train.py --algo sac --preset paper --set batch_size=512 lr=1e-3
+
+Everything goes to --run-dir: config.json, metrics.csv (one row per chunk),
+summary.json (success rate, J, speed) and params.msgpack (the final actor).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import tyro
+
+import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
+
+
+@dataclass
+class Args:
+    algo: Literal["sac", "her", "ppo"] = "her"
+    """GC-SAC, HER (SAC + hindsight relabelling) or GC-PPO."""
+    task: str = "point"
+    """Task name (see envs.TASKS)."""
+    msr: bool = False
+    """Add the MSR regulariser (the paper's MSR-* rows)."""
+    preset: Literal["fast", "paper"] = "fast"
+    """Hyper-parameters: many parallel envs (fast) or the paper's tables (paper)."""
+    seed: int = 0
+    num_seeds: int = 1
+    """Seeds trained together in one vmapped run."""
+    total_steps: Optional[int] = None
+    """Env steps per seed (default: the preset's)."""
+    num_envs: Optional[int] = None
+    """Parallel envs per seed (default: the preset's)."""
+    run_dir: Optional[str] = None
+    """Where results go (default: runs/<algo>-<task>[-msr]-<time>)."""
+    overwrite: bool = False
+    """Replace a run already in --run-dir."""
+    eval_episodes: int = 1000
+    msr_epsilon: Optional[tuple[float, ...]] = None
+    """ε' per goal dimension, in goal units (default: the task's, the paper's ε' = δ)."""
+    msr_beta: float = 0.1
+    msr_strength: float = 1e-3
+    """λ."""
+    msr_num_perturbations: int = 16
+    msr_margin: Literal["sample", "batch"] = "sample"
+    """Hinge per sample (Algorithm 1) or on the batch mean KL (Eq. 6)."""
+    set: tuple[str, ...] = ()
+    """Overrides of the algorithm config, as field=value (e.g. batch_size=512 hidden=64,64)."""
+    progress: bool = True
+
+
+def _parse_override(cfg, item: str):
+    name, sep, raw = item.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    if not sep or name not in fields or name == "msr":
+        allowed = ", ".join(n for n in fields if n != "msr")
+        raise ValueError(f"--set {item!r}: expected field=value with field one of {allowed}")
+    current = getattr(cfg, name)
+    try:
+        if isinstance(current, bool):
+            if raw.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            value = raw.lower() in ("true", "1")
+        elif isinstance(current, tuple):
+            value = tuple(int(x) for x in raw.split(",") if x)
+        elif current is None or isinstance(current, float):
+            value = None if raw.lower() == "none" else float(raw)
+        else:
+            value = type(current)(raw)
+    except ValueError:
+        raise ValueError(f"--set {item!r}: {name} needs a value like {current!r}") from None
+    return name, value
+
+
+def build(args: Args):
+    """Validate everything and build (config, env); raises ValueError with one line."""
+    from envs import make_env
+    from msr_jax.msr import MSRConfig
+    from msr_jax.presets import preset
+
+    if args.num_seeds < 1:
+        raise ValueError(f"num_seeds: must be >= 1, got {args.num_seeds}")
+    if args.eval_episodes < 1:
+        raise ValueError(f"eval_episodes: must be >= 1, got {args.eval_episodes}")
+    env = make_env(args.task)
+    msr = MSRConfig(
+        enabled=args.msr,
+        epsilon=args.msr_epsilon,
+        beta=args.msr_beta,
+        num_perturbations=args.msr_num_perturbations,
+        strength=args.msr_strength,
+        margin=args.msr_margin,
+    )
+    cfg = preset(args.algo, args.task, args.preset, msr)
+    changes = dict(_parse_override(cfg, item) for item in args.set)
+    if args.total_steps is not None:
+        changes["total_steps"] = args.total_steps
+    if args.num_envs is not None:
+        changes["num_envs"] = args.num_envs
+    cfg = dataclasses.replace(cfg, **changes)  # re-runs the config's validation
+    return cfg, env
+
+
+def main(argv=None) -> dict:
+    args = tyro.cli(Args, args=argv)
+    try:
+        cfg, env = build(args)
+        from msr_jax.agents import make_train
+        from msr_jax.run import RunDirError, prepare_run_dir, run
+
+        agent = make_train(cfg, env)
+        name = f"{args.algo}-{args.task}{'-msr' if args.msr else ''}"
+        run_dir = args.run_dir or f"runs/{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+        prepare_run_dir(run_dir, args.overwrite)  # fail before compiling
+    except (ValueError, TypeError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2)
+    print(f"{name}: {cfg.total_steps:,} env steps × {args.num_seeds} seed(s), preset {args.preset}")
+    return run(
+        agent, env,
+        config={"args": args, "algo_config": cfg},
+        run_dir=run_dir, seed=args.seed, num_seeds=args.num_seeds,
+        eval_episodes=args.eval_episodes, overwrite=args.overwrite, progress=args.progress,
+    )
+
+
+if __name__ == "__main__":
+    main()
