@@ -66,7 +66,7 @@ def machine_info() -> dict:
         "python": platform.python_version(),
         "jax": jax.__version__,
         "backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()],
+        "devices": [f"{d} ({d.device_kind})" for d in jax.devices()],
     }
 
 
