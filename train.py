@@ -11,9 +11,11 @@ summary.json (success rate, J, speed) and params.msgpack (the final actor).
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal, Optional
 
 import tyro
@@ -51,6 +53,11 @@ class Args:
     msr_num_perturbations: int = 16
     msr_margin: Literal["sample", "batch"] = "sample"
     """Hinge per sample (Algorithm 1) or on the batch mean KL (Eq. 6)."""
+    checkpoint_every: int = 10
+    """Save the whole train state every this many chunks (and at the end)."""
+    keep_checkpoints: int = 3
+    resume: Optional[str] = None
+    """Continue the run in this dir from its latest checkpoint (its own config is used)."""
     set: tuple[str, ...] = ()
     """Overrides of the algorithm config, as field=value (e.g. batch_size=512 hidden=64,64)."""
     progress: bool = True
@@ -87,9 +94,16 @@ def build(args: Args):
 
     if args.num_seeds < 1:
         raise ValueError(f"num_seeds: must be >= 1, got {args.num_seeds}")
+    if args.checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every: must be >= 1, got {args.checkpoint_every}")
+    if args.keep_checkpoints < 1:
+        raise ValueError(f"keep_checkpoints: must be >= 1, got {args.keep_checkpoints}")
     if args.eval_episodes < 1:
         raise ValueError(f"eval_episodes: must be >= 1, got {args.eval_episodes}")
-    env = make_env(args.task)
+    from envs import TASKS
+
+    if args.task not in TASKS:
+        raise ValueError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
     msr = MSRConfig(
         enabled=args.msr,
         epsilon=args.msr_epsilon,
@@ -105,12 +119,33 @@ def build(args: Args):
     if args.num_envs is not None:
         changes["num_envs"] = args.num_envs
     cfg = dataclasses.replace(cfg, **changes)  # re-runs the config's validation
+    host_task = args.task == "vvc"
+    if host_task and args.num_seeds > 1:
+        raise ValueError("num_seeds: the vvc task runs in a host simulator pool and trains one seed per run")
+    env = make_env(args.task, num_envs=cfg.num_envs) if host_task else make_env(args.task)
     return cfg, env
+
+
+def _resumed_args(run_dir: str) -> Args:
+    """The Args a run was started with, read back from its config.json."""
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise ValueError(f"--resume {run_dir}: no run there (missing {path})")
+    try:
+        saved = json.loads(path.read_text())["args"]
+        fields = {f.name for f in dataclasses.fields(Args)}
+        saved = {k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in fields}
+        return dataclasses.replace(Args(**saved), resume=run_dir, run_dir=run_dir, overwrite=False)
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"--resume {run_dir}: unreadable config.json ({err})") from None
 
 
 def main(argv=None) -> dict:
     args = tyro.cli(Args, args=argv)
     try:
+        if args.resume is not None:
+            progress = args.progress
+            args = dataclasses.replace(_resumed_args(args.resume), progress=progress)
         cfg, env = build(args)
         from msr_jax.agents import make_train
         from msr_jax.run import RunDirError, prepare_run_dir, run
@@ -118,17 +153,29 @@ def main(argv=None) -> dict:
         agent = make_train(cfg, env)
         name = f"{args.algo}-{args.task}{'-msr' if args.msr else ''}"
         run_dir = args.run_dir or f"runs/{name}-{time.strftime('%Y%m%d-%H%M%S')}"
-        prepare_run_dir(run_dir, args.overwrite)  # fail before compiling
+        if args.resume is None:
+            prepare_run_dir(run_dir, args.overwrite)  # fail before compiling
+        elif not (Path(run_dir) / "checkpoints").is_dir():
+            raise ValueError(f"--resume {run_dir}: the run has no checkpoints to continue from")
     except (ValueError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2)
     print(f"{name}: {cfg.total_steps:,} env steps × {args.num_seeds} seed(s), preset {args.preset}")
-    return run(
-        agent, env,
-        config={"args": args, "algo_config": cfg},
-        run_dir=run_dir, seed=args.seed, num_seeds=args.num_seeds,
-        eval_episodes=args.eval_episodes, overwrite=args.overwrite, progress=args.progress,
-    )
+    from msr_jax.checkpoint import CheckpointError
+    from msr_jax.run import TrainingDiverged
+
+    try:
+        return run(
+            agent, env,
+            config={"args": args, "algo_config": cfg},
+            run_dir=run_dir, seed=args.seed, num_seeds=args.num_seeds,
+            eval_episodes=args.eval_episodes, overwrite=args.overwrite, progress=args.progress,
+            checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,
+            resume=args.resume is not None,
+        )
+    except (TrainingDiverged, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ xla_cpu.apply()  # before any jax backend starts
 
 from envs.core import AutoResetGoalEnv, GoalEnv, GoalSpec, JaxGoalTask, State, VmapGoalEnv  # noqa: E402
 
-TASKS = ("point", "point_sparse")
+TASKS = ("point", "point_sparse", "reach", "push", "vvc")
 
 
 def make_env(name: str, **options) -> GoalEnv:
@@ -20,6 +20,10 @@ def make_env(name: str, **options) -> GoalEnv:
         if name == "point_sparse":
             options = {"reward_type": "sparse", **options}
         return VmapGoalEnv(PointTask(PointConfig(**options)))
+    if name == "vvc":
+        from envs.vvc.pool import VVCConfig, VVCEnv
+
+        return VVCEnv(VVCConfig(**options))
     raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
 
 

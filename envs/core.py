@@ -85,6 +85,9 @@ class GoalEnv(Protocol):
 
     # Whether reaching the goal ends the episode; HER recomputes terminations with it.
     terminate_on_success: bool
+    # False for host-simulated envs: their one ordered callback per step cannot be
+    # vmapped over seeds, and their state partly lives outside JAX.
+    vmappable: bool
 
 
 class JaxGoalTask:
@@ -101,6 +104,7 @@ class JaxGoalTask:
     max_episode_steps: int
     spec: GoalSpec
     terminate_on_success: bool = True
+    vmappable: bool = True
 
     def reset_one(self, key: jax.Array) -> State:
         raise NotImplementedError
@@ -148,6 +152,7 @@ class VmapGoalEnv:
         self.task = task
         for name in ("obs_dim", "goal_dim", "action_dim", "max_episode_steps", "spec", "terminate_on_success"):
             setattr(self, name, getattr(task, name))
+        self.vmappable = True
         self._reset = jax.vmap(task.reset_one)
         self._step = jax.vmap(lambda s, a: task.with_time_limit(task.step_one(s, a)))
 
@@ -179,6 +184,7 @@ class AutoResetGoalEnv:
         self.env = env
         for name in ("obs_dim", "goal_dim", "action_dim", "max_episode_steps", "spec", "terminate_on_success"):
             setattr(self, name, getattr(env, name))
+        self.vmappable = getattr(env, "vmappable", True)
 
     def compute_reward(self, achieved_goal, desired_goal):
         return self.env.compute_reward(achieved_goal, desired_goal)

@@ -18,8 +18,9 @@ Host simulator protocol (what `factory(env_index)` returns, in the worker):
 Per call, env i is first reset (if `reset_mask[i]`, with `seeds[i]`), then
 stepped (if `step_mask[i]`); its result row is what the last of the two
 returned. Rows of envs neither reset nor stepped keep their previous values.
-The factory must be picklable; it may carry `action_shape` and `result_spec`
-attributes instead of passing them to `HostPool`.
+The factory must be picklable by reference to an importable module (not a
+class defined in a script's `__main__`); it may carry `action_shape` and
+`result_spec` attributes instead of passing them to `HostPool`.
 
 Determinism: workers hold no rng; every reset gets its seed from the caller,
 per env, so results do not depend on the worker count.
@@ -386,7 +387,8 @@ class HostPool:
         parent_end, child_end = Pipe(duplex=True)
         pkg, pkg_dir = _package_of_this_module()
         fd_c, fd_m = child_end.fileno(), self._res.block.fd
-        cmd = [sys.executable, "-c", _BOOT, os.path.abspath(__file__), pkg, pkg_dir, str(fd_c), str(fd_m), str(os.getpid())]
+        here = os.path.abspath(__file__)
+        cmd = [sys.executable, "-c", _BOOT, here, pkg, pkg_dir, str(fd_c), str(fd_m), str(os.getpid())]
         try:
             w.proc = subprocess.Popen(cmd, pass_fds=(fd_c, fd_m), env=self._worker_env, close_fds=True)
         finally:
@@ -400,7 +402,10 @@ class HostPool:
             "factory": self._factory_bytes,
             "initial_reset": initial_reset,
         }
-        w.conn.send_bytes(pickle.dumps(payload))
+        try:
+            w.conn.send_bytes(pickle.dumps(payload))
+        except OSError:
+            pass  # it died at once: _await_ready reports it
 
     def _await_ready(self, w: _Worker) -> None:
         if not w.conn.poll(self.start_timeout):
@@ -622,7 +627,8 @@ class HostPool:
 
     def _host_callback(self, actions, reset_mask, seeds, step_mask):
         out = self.step(np.asarray(actions), np.asarray(reset_mask), np.asarray(seeds), np.asarray(step_mask))
-        return {k: np.asarray(a, dtype=self.result_spec[k][1] if k in self.result_spec else np.bool_) for k, a in out.items()}
+        dtypes = {k: d for k, (_, d) in self.result_spec.items()}
+        return {k: np.asarray(a, dtype=dtypes.get(k, np.bool_)) for k, a in out.items()}
 
 
 # ----------------------------------------------------------------------------- toy simulator

@@ -1,43 +1,437 @@
-"""Evaluation of a deterministic goal-conditioned policy.
+"""Evaluation of a deterministic goal-conditioned policy (SPEC §4).
 
-`rollout_episodes` runs one episode in each of B envs in lockstep (one
-`lax.scan` over the time limit, a mask for episodes that already ended), so it
-works unchanged for pure-JAX envs and for host-pool envs.
+Everything here is a pure function of (params, key) built from `lax.scan`,
+`lax.map` and `lax.while_loop`, so it can be jitted and vmapped over seeds.
+Episodes always run as ONE batched env of B episodes in lockstep (a mask for
+episodes that already ended), so the same code serves pure-JAX envs and
+host-pool envs: an env that declares a fixed `num_envs` (the VVC pool) gets its
+B episodes in `lax.map`-ed chunks of exactly `num_envs`.
+
+- `rollout_episodes` / `evaluate_policy`: episodes on reset-sampled goals;
+  success rate and J(π) (mean return).
+- `rollout_with_goals`: episodes on given desired goals (reset, then overwrite
+  `desired_goal`), optionally from given reset keys (so a goal and its
+  perturbations start from the same state) and returning the trajectory.
+- `achievable_goals`: sampled goals on which the deterministic policy succeeds.
+- `adjacent_grid`: the size × size grid of goals g + ε over two goal dims.
+- `continuity_metrics`: per grid cell, D_KL(π_{g+ε}, π_g) over the states of
+  the successful trajectory for g, the return gap J(π_{g+ε}) − J(π_g) and the
+  success on g + ε, averaged over achievable goals; and their overall means.
+- `evaluate_full`: all of the above as one flat dict of scalars.
+
+Overwriting `desired_goal` is enough for every task whose observation does not
+contain the goal (point, Panda Reach/Push, VVC: obs and goals are kept apart
+by the env interface); `step` computes reward, success and termination from
+`state.desired_goal`.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+import math
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+
+from msr_jax.msr import gaussian_kl
+
+KL_DIRECTIONS = ("perturbed||clean", "clean||perturbed")
+
+
+# --------------------------------------------------------------------------- episodes
+
+
+def _scan_episodes(env, act: Callable, params, state, trajectory: bool = False):
+    """One episode in each env of the batched `state`, `env.max_episode_steps` steps.
+
+    Success counts the steps taken (as `rollout_episodes` always did), not a goal
+    that already holds at reset.
+    """
+    B = state.reward.shape[0]
+
+    def step(carry, _):
+        state, alive, ret, success, length = carry
+        nxt = env.step(state, act(params, state.obs, state.desired_goal))
+        out = (state.obs, alive) if trajectory else None
+        ret = ret + jnp.where(alive, nxt.reward, 0.0)
+        success = success | (alive & nxt.success)
+        length = length + alive.astype(jnp.int32)
+        alive = alive & ~nxt.done
+        return (nxt, alive, ret, success, length), out
+
+    zeros = jnp.zeros(B)
+    init = (state, jnp.ones(B, bool), zeros, zeros.astype(bool), zeros.astype(jnp.int32))
+    (_, _, ret, success, length), traj = jax.lax.scan(step, init, None, length=env.max_episode_steps)
+    out = {"return": ret, "success": success, "length": length}
+    if trajectory:
+        out["obs"], out["alive"] = traj  # [T, B, obs_dim], [T, B]
+    return out
 
 
 def rollout_episodes(env, act: Callable, params, key: jax.Array, num_episodes: int) -> dict:
     """Per-episode `return`, `success` (reached the goal before the episode
     ended) and `length`, each `[num_episodes]`; `act(params, obs, goal)`."""
     state = env.reset(jax.random.split(key, num_episodes))
-
-    def step(carry, _):
-        state, alive, ret, success, length = carry
-        nxt = env.step(state, act(params, state.obs, state.desired_goal))
-        ret = ret + jnp.where(alive, nxt.reward, 0.0)
-        success = success | (alive & nxt.success)
-        length = length + alive.astype(jnp.int32)
-        alive = alive & ~nxt.done
-        return (nxt, alive, ret, success, length), None
-
-    zeros = jnp.zeros(num_episodes)
-    init = (state, jnp.ones(num_episodes, bool), zeros, zeros.astype(bool), zeros.astype(jnp.int32))
-    (_, _, ret, success, length), _ = jax.lax.scan(step, init, None, length=env.max_episode_steps)
-    return {"return": ret, "success": success, "length": length}
+    return _scan_episodes(env, act, params, state)
 
 
 def evaluate_policy(env, act: Callable, params, key: jax.Array, num_episodes: int = 1000) -> dict:
-    """Success rate and J(π) (mean return) over `num_episodes` sampled goals."""
-    ep = rollout_episodes(env, act, params, key, num_episodes)
+    """Success rate and J(π) (mean return) over `num_episodes` sampled goals
+    (in chunks of the env's own batch where it has a fixed one)."""
+    ep = rollout_with_goals(env, act, params, key, None, num_episodes=num_episodes, trajectory=False)
+    return _episode_summary(ep)
+
+
+def _episode_summary(ep: dict) -> dict:
     return {
         "success_rate": ep["success"].astype(jnp.float32).mean(),
         "return_mean": ep["return"].mean(),
         "episode_length": ep["length"].astype(jnp.float32).mean(),
     }
+
+
+def _take(x, idx):
+    return jax.tree.map(lambda a: a[idx], x)
+
+
+def rollout_with_goals(
+    env,
+    act: Callable,
+    params,
+    key: jax.Array | None,
+    goals: jax.Array | None,
+    *,
+    reset_keys: jax.Array | None = None,
+    num_episodes: int | None = None,
+    trajectory: bool = True,
+    env_batch: int | None = None,
+) -> dict:
+    """Run one episode per desired goal, B episodes as one batched env.
+
+    Args:
+      key: split into B reset keys when `reset_keys` is None.
+      goals: `[B, G]` desired goals that replace the reset-sampled ones
+        (`success` at reset is recomputed with `env.is_success`); None keeps
+        the env's own goals (then B comes from `reset_keys` or `num_episodes`).
+      reset_keys: `[B]` keys for `env.reset`; equal keys give equal start
+        states, so pass the same key for a goal and its perturbed versions.
+      trajectory: also return the states the policy acted in.
+      env_batch: the batch the env accepts (default `env.num_envs` if the env
+        has one, else any); B is then padded and run in `lax.map` chunks.
+
+    Returns:
+      `return`, `success`, `length` `[B]`; `goal` `[B, G]` (the goals used);
+      with `trajectory`: `obs` `[T, B, obs_dim]` (the observation before step t)
+      and `alive` `[T, B]` (the episode had not ended before step t, i.e. the
+      policy acted in `obs[t]`), T = `env.max_episode_steps`.
+    """
+    if reset_keys is None:
+        if goals is not None:
+            B = goals.shape[0]
+        elif num_episodes is not None:
+            B = num_episodes
+        else:
+            raise ValueError("rollout_with_goals: give goals, reset_keys or num_episodes")
+        reset_keys = jax.random.split(key, B)
+    B = reset_keys.shape[0]
+    if goals is not None and goals.shape[0] != B:
+        raise ValueError(f"rollout_with_goals: {goals.shape[0]} goals but {B} reset keys")
+
+    def run(keys, goals):
+        state = env.reset(keys)
+        if goals is not None:
+            goals = jnp.asarray(goals, state.desired_goal.dtype)
+            state = state.replace(desired_goal=goals, success=env.is_success(state.achieved_goal, goals))
+        ep = _scan_episodes(env, act, params, state, trajectory)
+        ep["goal"] = state.desired_goal
+        return ep
+
+    n = env_batch if env_batch is not None else getattr(env, "num_envs", None)
+    if n is None or n == B:
+        return run(reset_keys, goals)
+    chunks = -(-B // n)
+    idx = jnp.minimum(jnp.arange(chunks * n), B - 1).reshape(chunks, n)  # pad with the last episode
+    xs = (_take(reset_keys, idx), None if goals is None else goals[idx])
+    out = jax.lax.map(lambda x: run(*x), xs)  # leaves [chunks, n, ...] or [chunks, T, n, ...]
+
+    def unchunk(name, a):
+        if name in ("obs", "alive"):
+            a = jnp.moveaxis(a, 0, 1)  # [T, chunks, n, ...]
+            return a.reshape(a.shape[0], chunks * n, *a.shape[3:])[:, :B]
+        return a.reshape(chunks * n, *a.shape[2:])[:B]
+
+    return {k: unchunk(k, v) for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------- achievable goals
+
+
+def achievable_goals(
+    env,
+    act: Callable,
+    params,
+    key: jax.Array,
+    num_goals: int = 100,
+    max_tries: int | None = None,
+    batch_size: int | None = None,
+) -> dict:
+    """Reset-sampled goals on which the deterministic policy `act` succeeds.
+
+    Rounds of `batch_size` (default `num_goals`) episodes on fresh reset keys run
+    in a `lax.while_loop` until `num_goals` successes are found or `max_tries`
+    episodes (default 10·num_goals, rounded up to whole rounds) have run.
+
+    Returns (static shapes):
+      `goals` `[num_goals, G]` (padded with zeros past `count`),
+      `reset_keys` `[num_goals]` (the reset key of each goal's episode: pass it
+      to `continuity_metrics` to start from the same state), `mask`
+      `[num_goals]` bool, `count` int32 (how many were found), `tries` int32
+      (how many candidate episodes ran).
+    """
+    batch = int(batch_size or num_goals)
+    max_tries = 10 * num_goals if max_tries is None else int(max_tries)
+    rounds = max(1, math.ceil(max_tries / batch))
+    k_buf, key = jax.random.split(key)
+    goal_buf = jnp.zeros((num_goals, env.goal_dim), jnp.float32)
+    key_buf = jax.random.split(k_buf, num_goals)  # placeholders of the right key type
+
+    def cond(c):
+        r, count = c[0], c[1]
+        return (r < rounds) & (count < num_goals)
+
+    def body(c):
+        r, count, goal_buf, key_buf, key = c
+        key, sub = jax.random.split(key)
+        keys = jax.random.split(sub, batch)
+        ep = rollout_with_goals(env, act, params, None, None, reset_keys=keys, trajectory=False)
+        succ = ep["success"]
+        pos = count + jnp.cumsum(succ.astype(jnp.int32)) - 1
+        pos = jnp.where(succ & (pos < num_goals), pos, num_goals)  # out of range: dropped
+        goal_buf = goal_buf.at[pos].set(ep["goal"].astype(goal_buf.dtype), mode="drop")
+        key_buf = key_buf.at[pos].set(keys, mode="drop")
+        count = jnp.minimum(count + succ.sum(dtype=jnp.int32), num_goals)
+        return r + 1, count, goal_buf, key_buf, key
+
+    init = (jnp.int32(0), jnp.int32(0), goal_buf, key_buf, key)
+    r, count, goal_buf, key_buf, _ = jax.lax.while_loop(cond, body, init)
+    return {
+        "goals": goal_buf,
+        "reset_keys": key_buf,
+        "mask": jnp.arange(num_goals) < count,
+        "count": count,
+        "tries": r * batch,
+    }
+
+
+# --------------------------------------------------------------------------- adjacent goals
+
+
+def grid_axes(spec, multiplier=1.0, size: int = 11, dims: Sequence[int] | None = None) -> jax.Array:
+    """`[2, size]`: the offsets along each of the two grid dims, linspace(−ε, +ε, size)
+    with ε = multiplier·δ of that dim (spacing ε/5 for size 11)."""
+    dims = tuple(spec.grid_dims if dims is None else dims)
+    delta = jnp.asarray(spec.distance_threshold, jnp.float32)[jnp.asarray(dims)]
+    eps = jnp.asarray(multiplier, jnp.float32) * delta
+    return eps[:, None] * jnp.linspace(-1.0, 1.0, size, dtype=jnp.float32)[None, :]
+
+
+def adjacent_grid(goal: jax.Array, spec, multiplier=1.0, size: int = 11, dims: Sequence[int] | None = None):
+    """The size × size adjacent goals of `goal` `[G]` over two goal dims.
+
+    Offsets are linspace(−ε, +ε, size) per grid dim (ε = multiplier·δ of that
+    dim, spacing ε/5 for the paper's size 11); the other dims are unchanged; the
+    perturbed goals are clipped to the goal box.
+
+    Returns:
+      goals `[size*size, G]`, cell (i, j) at row i*size + j, offset axes[0][i]
+      on `dims[0]` and axes[1][j] on `dims[1]`; offsets `[size*size, 2]`, the
+      unclipped offsets of each cell on the two dims.
+    """
+    dims = tuple(spec.grid_dims if dims is None else dims)
+    if len(dims) != 2:
+        raise ValueError(f"adjacent_grid: need two grid dims, got {dims}")
+    ax = grid_axes(spec, multiplier, size, dims)
+    o0, o1 = jnp.meshgrid(ax[0], ax[1], indexing="ij")
+    offsets = jnp.stack([o0.reshape(-1), o1.reshape(-1)], axis=-1)
+    goal = jnp.asarray(goal, jnp.float32)
+    goals = jnp.broadcast_to(goal, (size * size, goal.shape[-1]))
+    goals = goals.at[:, dims[0]].add(offsets[:, 0]).at[:, dims[1]].add(offsets[:, 1])
+    low = jnp.asarray(spec.goal_low, jnp.float32)
+    high = jnp.asarray(spec.goal_high, jnp.float32)
+    return jnp.clip(goals, low, high), offsets
+
+
+# --------------------------------------------------------------------------- continuity
+
+
+def continuity_metrics(
+    env,
+    act: Callable,
+    policy_dist: Callable,
+    params,
+    key: jax.Array,
+    goals: jax.Array,
+    mask: jax.Array,
+    multiplier=1.0,
+    size: int = 11,
+    *,
+    reset_keys: jax.Array | None = None,
+    goal_batch: int = 10,
+    dims: Sequence[int] | None = None,
+    kl_direction: str = "perturbed||clean",
+) -> dict:
+    """Continuity of the policy around achievable goals (SPEC §4, paper Fig. 1).
+
+    For each goal g (`goals` `[n, G]` where `mask`) an episode is run on g from
+    the start state of `reset_keys[i]` (default: keys split from `key`), and one
+    episode on every cell g+ε of `adjacent_grid(g, ...)` from the SAME start
+    state. Per cell:
+
+    - `kl`: D_KL(π_{g+ε}, π_g), read as KL(π(·|s, g+ε) ‖ π(·|s, g)) (the first
+      argument is the perturbed policy, as SPEC §4 writes it), of the Gaussians
+      `policy_dist(params, obs, goal) -> (mean, log_std)` (pre-tanh for SAC,
+      which is exact for the squashed policy too), summed over action dims and
+      averaged over the states s of g's trajectory (those the policy acted in).
+      `kl_direction="clean||perturbed"` gives KL(π_g ‖ π_{g+ε}), the direction
+      of the MSR loss.
+    - `return_gap`: J(π_{g+ε}) − J(π_g), the return of the episode on g+ε
+      (rewarded on g+ε) minus that on g.
+    - `success`: the episode on g+ε reached g+ε.
+
+    Only goals with `mask` AND a successful episode on g count (with the keys of
+    `achievable_goals` that is every masked goal); `num_achievable` says how
+    many. Goals run in `lax.map` chunks of `goal_batch` goals (B = goal_batch·
+    size² episodes per batched rollout), so memory stays bounded.
+
+    Returns:
+      `grids`: {`kl`, `return_gap`, `success`}, `[size, size]` each (index
+      [i, j] = offset axes[0][i] on dims[0] and axes[1][j] on dims[1]),
+      averaged over the counted goals; `axes` `[2, size]` (see `grid_axes`);
+      scalars `kl_adjacent`, `return_gap`, `adjacent_success_rate` (means over
+      all cells, centre included, of all counted goals) and `num_achievable`;
+      `valid` `[n]`, the goals counted. With no counted goal the means are NaN.
+    """
+    if kl_direction not in KL_DIRECTIONS:
+        raise ValueError(f"kl_direction must be one of {KL_DIRECTIONS}, got {kl_direction!r}")
+    spec = env.spec
+    n = goals.shape[0]
+    if reset_keys is None:
+        reset_keys = jax.random.split(key, n)
+    gb = max(1, min(int(goal_batch), n))
+    chunks = -(-n // gb)
+    C = size * size
+    idx = jnp.minimum(jnp.arange(chunks * gb), n - 1).reshape(chunks, gb)
+    pad_ok = (jnp.arange(chunks * gb) < n).reshape(chunks, gb)
+    mask = jnp.asarray(mask, bool)
+
+    def flat_dist(obs, goal):
+        lead = obs.shape[:-1]
+        m, ls = policy_dist(params, obs.reshape(-1, obs.shape[-1]), goal.reshape(-1, goal.shape[-1]))
+        return m.reshape(*lead, m.shape[-1]), ls.reshape(*lead, ls.shape[-1])
+
+    def chunk(x):
+        g, keys, ok = x  # [gb, G], [gb], [gb]
+        base = rollout_with_goals(env, act, params, None, g, reset_keys=keys, trajectory=True)
+        grid = jax.vmap(lambda gi: adjacent_grid(gi, spec, multiplier, size, dims)[0])(g)  # [gb, C, G]
+        rep = jnp.repeat(jnp.arange(gb), C)
+        pert = rollout_with_goals(
+            env, act, params, None, grid.reshape(gb * C, -1), reset_keys=_take(keys, rep), trajectory=False
+        )
+        obs, alive = base["obs"], base["alive"]  # [T, gb, D], [T, gb]
+        T = obs.shape[0]
+        m0, s0 = flat_dist(obs, jnp.broadcast_to(g, (T,) + g.shape))  # [T, gb, A]
+        obs_c = jnp.broadcast_to(obs[:, :, None, :], (T, gb, C, obs.shape[-1]))
+        m1, s1 = flat_dist(obs_c, jnp.broadcast_to(grid, (T,) + grid.shape))  # [T, gb, C, A]
+        m0, s0 = m0[:, :, None], s0[:, :, None]
+        kl = gaussian_kl(m1, s1, m0, s0) if kl_direction == "perturbed||clean" else gaussian_kl(m0, s0, m1, s1)
+        w = alive.astype(jnp.float32)[:, :, None]
+        kl = (kl * w).sum(0) / jnp.maximum(w.sum(0), 1.0)  # [gb, C]
+        gap = pert["return"].reshape(gb, C) - base["return"][:, None]
+        succ = pert["success"].reshape(gb, C).astype(jnp.float32)
+        return kl, gap, succ, ok & base["success"]
+
+    xs = (goals[idx], _take(reset_keys, idx), mask[idx] & pad_ok)
+    kl, gap, succ, valid = jax.lax.map(chunk, xs)
+    kl, gap, succ = (a.reshape(chunks * gb, C)[:n] for a in (kl, gap, succ))
+    valid = valid.reshape(-1)[:n]
+
+    w = valid.astype(jnp.float32)
+    count = w.sum()
+    denom = jnp.where(count > 0, count, jnp.nan)
+
+    def grid_mean(a):
+        return ((w[:, None] * a).sum(0) / denom).reshape(size, size)
+
+    grids = {"kl": grid_mean(kl), "return_gap": grid_mean(gap), "success": grid_mean(succ)}
+    return {
+        "grids": grids,
+        "axes": grid_axes(spec, multiplier, size, dims),
+        "kl_adjacent": grids["kl"].mean(),
+        "return_gap": grids["return_gap"].mean(),
+        "adjacent_success_rate": grids["success"].mean(),
+        "num_achievable": count,
+        "valid": valid,
+    }
+
+
+# --------------------------------------------------------------------------- everything
+
+
+def evaluate_full(
+    env,
+    act: Callable,
+    policy_dist: Callable,
+    params,
+    key: jax.Array,
+    *,
+    num_episodes: int = 1000,
+    num_goals: int = 100,
+    max_tries: int | None = None,
+    multiplier: float | Sequence[float] = 1.0,
+    size: int = 11,
+    goal_batch: int = 10,
+    dims: Sequence[int] | None = None,
+    kl_direction: str = "perturbed||clean",
+    with_grids: bool = False,
+):
+    """The paper's evaluation of one policy as a flat dict of float32 scalars.
+
+    Keys: `success_rate`, `return_mean` (J(π)), `episode_length` over
+    `num_episodes` sampled goals (the same numbers as `evaluate_policy` for the
+    same key); `num_achievable`, `achievable_tries`; `kl_adjacent`,
+    `return_gap`, `adjacent_success_rate` (`continuity_metrics`). With a
+    sequence of multipliers the last three (and `num_achievable`) are given per
+    multiplier as `<name>_x<m>` (e.g. `kl_adjacent_x0.1`).
+
+    Pure and jittable (close over the static arguments:
+    `jax.jit(lambda p, k: evaluate_full(env, act, dist, p, k))`); `to_floats`
+    turns the result into Python floats. `with_grids=True` returns
+    `(flat, grids)` with `grids[m]` the `continuity_metrics` dict of multiplier m.
+    """
+    k_eval, k_goal = jax.random.split(key)
+    ep = rollout_with_goals(env, act, params, k_eval, None, num_episodes=num_episodes, trajectory=False)
+    out = dict(_episode_summary(ep))
+    ach = achievable_goals(env, act, params, k_goal, num_goals, max_tries)
+    out["achievable_tries"] = ach["tries"].astype(jnp.float32)
+    scalar = not isinstance(multiplier, (list, tuple))
+    mults = [multiplier] if scalar else list(multiplier)
+    grids = {}
+    for m in mults:
+        cm = continuity_metrics(
+            env, act, policy_dist, params, None, ach["goals"], ach["mask"], m, size,
+            reset_keys=ach["reset_keys"], goal_batch=goal_batch, dims=dims, kl_direction=kl_direction,
+        )
+        grids[m] = cm
+        sfx = "" if scalar else f"_x{m:g}"
+        out["num_achievable" + sfx] = cm["num_achievable"]
+        out["kl_adjacent" + sfx] = cm["kl_adjacent"]
+        out["return_gap" + sfx] = cm["return_gap"]
+        out["adjacent_success_rate" + sfx] = cm["adjacent_success_rate"]
+    out = {k: jnp.asarray(v, jnp.float32) for k, v in out.items()}
+    return (out, grids) if with_grids else out
+
+
+def to_floats(metrics: dict) -> dict:
+    """Scalars of a metrics dict as Python floats (arrays with more than one element are left out)."""
+    host = jax.device_get(metrics)
+    return {k: float(v) for k, v in host.items() if jnp.ndim(v) == 0}

@@ -18,6 +18,16 @@ def _activation(name: str):
     return ACTIVATIONS[name]
 
 
+def goal_inputs(obs, goal, goal_box=None):
+    """Network input: obs next to the goal, the goal mapped from its box to
+    [-1, 1] so that goals in m/s or degrees are as easy to learn as metres.
+    MSR perturbs the raw goal in its own units before this scaling."""
+    if goal_box is not None:
+        low, high = (jnp.asarray(b, jnp.float32) for b in goal_box)
+        goal = 2.0 * (goal - low) / jnp.maximum(high - low, 1e-8) - 1.0
+    return jnp.concatenate([obs, goal], axis=-1)
+
+
 class MLP(nn.Module):
     hidden: Sequence[int]
     out_dim: int
@@ -40,11 +50,12 @@ class SquashedGaussianActor(nn.Module):
     activation: str = "relu"
     log_std_min: float = -5.0
     log_std_max: float = 2.0
+    goal_box: tuple | None = None  # (low, high) of the goal, for input scaling
 
     @nn.compact
     def __call__(self, obs, goal):
         out = MLP(self.hidden, 2 * self.action_dim, self.activation, out_scale=0.01)(
-            jnp.concatenate([obs, goal], axis=-1)
+            goal_inputs(obs, goal, self.goal_box)
         )
         mean, log_std = jnp.split(out, 2, axis=-1)
         # Smooth squash into [min, max] keeps gradients alive at the bounds.
@@ -59,11 +70,12 @@ class GaussianActor(nn.Module):
     hidden: Sequence[int] = (256, 256)
     activation: str = "tanh"
     log_std_init: float = 0.0
+    goal_box: tuple | None = None
 
     @nn.compact
     def __call__(self, obs, goal):
         mean = MLP(self.hidden, self.action_dim, self.activation, out_scale=0.01)(
-            jnp.concatenate([obs, goal], axis=-1)
+            goal_inputs(obs, goal, self.goal_box)
         )
         log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.action_dim,))
         return mean, jnp.broadcast_to(log_std, mean.shape)
@@ -72,10 +84,11 @@ class GaussianActor(nn.Module):
 class ValueNetwork(nn.Module):
     hidden: Sequence[int] = (256, 256)
     activation: str = "tanh"
+    goal_box: tuple | None = None
 
     @nn.compact
     def __call__(self, obs, goal):
-        return MLP(self.hidden, 1, self.activation)(jnp.concatenate([obs, goal], axis=-1))[..., 0]
+        return MLP(self.hidden, 1, self.activation)(goal_inputs(obs, goal, self.goal_box))[..., 0]
 
 
 class TwinQNetwork(nn.Module):
@@ -83,10 +96,11 @@ class TwinQNetwork(nn.Module):
 
     hidden: Sequence[int] = (256, 256)
     activation: str = "relu"
+    goal_box: tuple | None = None
 
     @nn.compact
     def __call__(self, obs, goal, action):
-        x = jnp.concatenate([obs, goal, action], axis=-1)
+        x = jnp.concatenate([goal_inputs(obs, goal, self.goal_box), action], axis=-1)
         q1 = MLP(self.hidden, 1, self.activation)(x)[..., 0]
         q2 = MLP(self.hidden, 1, self.activation)(x)[..., 0]
         return jnp.stack([q1, q2])

@@ -1,9 +1,13 @@
 """The Python loop around jitted training chunks: it only does I/O.
 
 Seeds are vmapped: `num_seeds` runs share every compiled function. After each
-chunk the loop writes one row of `metrics.csv` (mean and std over seeds) and
-advances a progress bar; at the end it evaluates the deterministic policy of
-every seed and writes `summary.json` and the final actor parameters.
+chunk the loop checks that losses and parameters are finite, writes one row of
+`metrics.csv` (mean and std over seeds; a deterministic function of config and
+seed) and one of `timing.csv` (wall clock), advances a progress bar, and every
+`checkpoint_every` chunks saves the whole train state. SIGINT/SIGTERM finish
+the chunk in flight, save a checkpoint and exit; `resume=True` continues from
+the latest checkpoint. At the end the deterministic policy of every seed is
+evaluated, and `summary.json` and the final actor parameters are written.
 """
 
 from __future__ import annotations
@@ -14,7 +18,9 @@ import json
 import math
 import os
 import platform
+import signal
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import jax
@@ -24,22 +30,32 @@ from flax import serialization
 
 from msr_jax.evaluate import evaluate_policy
 
-# Chunk metrics shown in the progress bar and kept with seed spread in the CSV.
+# Chunk metrics shown in the progress bar and kept with seed spread in the CSV;
+# they are NaN (not an error) in a chunk where no episode finished.
 HEADLINE = ("return_mean", "success_rate")
+RUN_FILES = ("config.json", "metrics.csv", "timing.csv", "summary.json", "params.msgpack")
 
 
 class RunDirError(ValueError):
     pass
 
 
+class TrainingDiverged(RuntimeError):
+    pass
+
+
 def prepare_run_dir(run_dir: str | os.PathLike, overwrite: bool = False) -> Path:
     """Create `run_dir`; refuse one that already holds a run unless `overwrite`."""
     path = Path(run_dir)
-    if path.exists() and any((path / f).exists() for f in ("config.json", "metrics.csv", "summary.json")):
-        if not overwrite:
-            raise RunDirError(f"run dir {path} already holds a run; pass --overwrite or pick another --run-dir")
-        for f in ("config.json", "metrics.csv", "summary.json", "params.msgpack"):
+    held = path.exists() and any((path / f).exists() for f in (*RUN_FILES, "checkpoints"))
+    if held and not overwrite:
+        raise RunDirError(f"run dir {path} already holds a run; pass --overwrite, --resume it or pick another --run-dir")
+    if held:
+        import shutil
+
+        for f in RUN_FILES:
             (path / f).unlink(missing_ok=True)
+        shutil.rmtree(path / "checkpoints", ignore_errors=True)
     path.mkdir(parents=True, exist_ok=True)
     return path
 
@@ -86,10 +102,53 @@ def _seed_stats(metrics: dict) -> dict:
     row = {}
     for k, v in metrics.items():
         v = np.asarray(v, np.float64)
-        row[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+        finite = np.isfinite(v).any()
+        row[k] = float(np.nanmean(v)) if finite else float("nan")
         if k in HEADLINE:
-            row[k + "_std"] = float(np.nanstd(v)) if np.isfinite(v).any() else float("nan")
+            row[k + "_std"] = float(np.nanstd(v)) if finite else float("nan")
     return row
+
+
+def seed_map(fn, vmappable: bool = True):
+    """`fn` over a leading seed axis: vmapped, or (for host-simulated envs,
+    which train one seed per run) applied to the single seed."""
+    if vmappable:
+        return jax.vmap(fn)
+
+    def one(*args):
+        out = fn(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return one
+
+
+@jax.jit
+def _nonfinite(state, metrics):
+    """Which losses and which parts of the train state hold a NaN/Inf."""
+
+    def bad(tree):
+        leaves = [x for x in jax.tree.leaves(tree) if jnp.issubdtype(x.dtype, jnp.inexact)]
+        return jnp.any(jnp.stack([~jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.bool_(False)
+
+    out = {k: bad(v) for k, v in metrics.items() if k not in HEADLINE}
+    out.update({f.name: bad(getattr(state, f.name)) for f in dataclasses.fields(state) if f.name != "stats"})
+    return out
+
+
+@contextmanager
+def _stop_on_signals():
+    """SIGINT/SIGTERM set a flag that the loop checks between chunks."""
+    flag = {"signal": None}
+
+    def handler(signum, _frame):
+        flag["signal"] = signal.Signals(signum).name
+
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _progress(enabled: bool):
@@ -106,6 +165,33 @@ def _progress(enabled: bool):
     )
 
 
+class _CsvLog:
+    """Appends rows; on resume keeps only the rows of chunks already checkpointed."""
+
+    def __init__(self, path: Path, keep_chunks: int):
+        self.path = path
+        rows = []
+        if keep_chunks and path.exists():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < keep_chunks]
+        self.fieldnames = list(rows[0]) if rows else None
+        self.file = open(path, "w", newline="")
+        self.writer = None
+        for r in rows:
+            self.write(r)
+
+    def write(self, row: dict) -> None:
+        if self.writer is None:
+            self.fieldnames = self.fieldnames or list(row)
+            self.writer = csv.DictWriter(self.file, fieldnames=self.fieldnames)
+            self.writer.writeheader()
+        self.writer.writerow(row)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
 def run(
     agent,
     env,
@@ -117,50 +203,85 @@ def run(
     eval_episodes: int = 1000,
     overwrite: bool = False,
     progress: bool = True,
+    checkpoint_every: int = 10,
+    keep_checkpoints: int = 3,
+    resume: bool = False,
     log=print,
 ) -> dict:
     """Train `num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`."""
-    path = prepare_run_dir(run_dir, overwrite)
-    (path / "config.json").write_text(json.dumps(to_jsonable(config), indent=2))
+    if checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every: must be >= 1, got {checkpoint_every}")
+    if resume:
+        path = Path(run_dir)
+    else:
+        path = prepare_run_dir(run_dir, overwrite)
+        (path / "config.json").write_text(json.dumps(to_jsonable(config), indent=2))
 
+    from msr_jax.checkpoint import Checkpointer  # orbax is heavy: load it only to train
+
+    vmappable = getattr(env, "vmappable", True)
+    if not vmappable and num_seeds != 1:
+        raise ValueError("num_seeds: a host-simulated env trains one seed per run")
     keys = jax.random.split(jax.random.PRNGKey(seed), num_seeds)
-    chunk_fn = TraceCounter(jax.vmap(agent.train_chunk))
+    chunk_fn = TraceCounter(seed_map(agent.train_chunk, vmappable))
     chunk = jax.jit(chunk_fn, donate_argnums=0)
-
     t_start = time.perf_counter()
-    state = jax.jit(jax.vmap(agent.init))(keys)
-    total = agent.num_chunks * agent.steps_per_chunk
-    rows, fieldnames = [], None
-    compile_time = 0.0
-    with open(path / "metrics.csv", "w", newline="") as f, _progress(progress) as bar:
-        task = bar.add_task("training", total=total, rate="-", ret="-", succ="-")
-        writer = None
-        t_train = time.perf_counter()
-        for i in range(agent.num_chunks):
-            t0 = time.perf_counter()
-            state, metrics = chunk(state)
-            metrics = jax.device_get(metrics)
-            dt = time.perf_counter() - t0
-            if i == 0:
-                compile_time = dt  # the first call compiles; a fair rate needs a second chunk
-            row = {"chunk": i, "wall_time_s": time.perf_counter() - t_train, **_seed_stats(metrics)}
-            row["steps_per_second"] = agent.steps_per_chunk * num_seeds / dt
-            if writer is None:
-                fieldnames = list(row)
-                writer = csv.DictWriter(f, fieldnames=fieldnames)
-                writer.writeheader()
-            writer.writerow(row)
-            f.flush()
-            rows.append(row)
-            bar.update(task, completed=(i + 1) * agent.steps_per_chunk,
-                       rate=f"{row['steps_per_second']:,.0f}",
-                       ret=f"{row['return_mean']:.2f}", succ=f"{row['success_rate']:.2f}")
-    train_time = time.perf_counter() - t_train
+    state = jax.jit(seed_map(agent.init, vmappable))(keys)
+    ckpt = Checkpointer(path, keep_checkpoints)
+    start = 0
+    if resume:
+        state, start = ckpt.restore(state)
+        log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
+            + ("" if vmappable else "; episodes restart (host simulator state is not checkpointed)"))
 
-    ev = jax.jit(jax.vmap(lambda p, k: evaluate_policy(env, agent.act, p, k, eval_episodes)))
+    metrics_log = _CsvLog(path / "metrics.csv", start)
+    timing_log = _CsvLog(path / "timing.csv", start)
+    total = agent.num_chunks * agent.steps_per_chunk
+    rates, compile_time = [], 0.0
+    try:
+        with _progress(progress) as bar, _stop_on_signals() as stop:
+            task = bar.add_task("training", total=total, completed=start * agent.steps_per_chunk,
+                                rate="-", ret="-", succ="-")
+            t_train = time.perf_counter()
+            for i in range(start, agent.num_chunks):
+                t0 = time.perf_counter()
+                state, metrics = chunk(state)
+                bad = [k for k, v in jax.device_get(_nonfinite(state, metrics)).items() if v]
+                metrics = jax.device_get(metrics)
+                dt = time.perf_counter() - t0
+                if bad:
+                    last = ckpt.latest()
+                    raise TrainingDiverged(
+                        f"chunk {i}: non-finite {', '.join(bad)}; stopped. Last good checkpoint: "
+                        + (f"chunk {last} in {ckpt.directory}" if last is not None else "none yet")
+                    )
+                if i == start:
+                    compile_time = dt  # the first call compiles; rates use later chunks
+                else:
+                    rates.append(agent.steps_per_chunk * num_seeds / dt)
+                row = {"chunk": i, **_seed_stats(metrics)}
+                metrics_log.write(row)
+                rate = agent.steps_per_chunk * num_seeds / dt
+                timing_log.write({"chunk": i, "wall_time_s": time.perf_counter() - t_train, "chunk_s": dt,
+                                  "steps_per_second": rate})
+                bar.update(task, completed=(i + 1) * agent.steps_per_chunk, rate=f"{rate:,.0f}",
+                           ret=f"{row['return_mean']:.2f}", succ=f"{row['success_rate']:.2f}")
+                done = i + 1
+                if done % checkpoint_every == 0 or done == agent.num_chunks or stop["signal"]:
+                    ckpt.save(done, state)
+                if stop["signal"]:
+                    log(f"{stop['signal']}: checkpoint saved at chunk {done}/{agent.num_chunks}; "
+                        f"continue with: python train.py --resume {path}")
+                    raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
+        train_time = time.perf_counter() - t_train
+    finally:
+        metrics_log.close()
+        timing_log.close()
+        ckpt.close()
+
+    ev = jax.jit(seed_map(lambda p, k: evaluate_policy(env, agent.act, p, k, eval_episodes), vmappable))
     eval_keys = jax.random.split(jax.random.PRNGKey(seed + 10_000), num_seeds)
     results = jax.device_get(ev(agent.params_of(state), eval_keys))
-    steady = [r["steps_per_second"] for r in rows[1:]] or [rows[-1]["steps_per_second"]]
     summary = {
         "success_rate": float(np.mean(results["success_rate"])),
         "success_rate_std": float(np.std(results["success_rate"])),
@@ -170,10 +291,11 @@ def run(
         "eval_episodes": eval_episodes,
         "num_seeds": num_seeds,
         "steps": int(total),
+        "resumed_at_chunk": start,
         "wall_time_s": time.perf_counter() - t_start,
         "train_time_s": train_time,
         "compile_time_s": compile_time,
-        "steps_per_second": float(np.median(steady)),
+        "steps_per_second": float(np.median(rates)) if rates else total * num_seeds / max(compile_time, 1e-9),
         "chunk_traces": chunk_fn.traces,
         "machine": machine_info(),
     }
@@ -185,4 +307,4 @@ def run(
         f"({summary['steps']:,} steps × {num_seeds} seeds in {summary['wall_time_s']:.0f}s, "
         f"{summary['steps_per_second']:,.0f} steps/s)\nresults in {path}/"
     )
-    return {"summary": summary, "rows": rows, "state": state}
+    return {"summary": summary, "state": state}

@@ -148,7 +148,8 @@ START = np.asarray(initial_result(F16Config())["raw"], np.float32)
 
 def _state(goal=(230.0, 20.0, 40.0), step_count=0, **sim):
     s = task.initial_state(RULES, START[None], jnp.ones(1), jnp.asarray([goal], jnp.float32), jnp.zeros(1, jnp.uint32))
-    return s.replace(step_count=jnp.full((1,), step_count, jnp.int32), sim=s.sim.replace(**{k: jnp.asarray([v]) for k, v in sim.items()}))
+    sim = s.sim.replace(**{k: jnp.asarray([v]) for k, v in sim.items()})
+    return s.replace(step_count=jnp.full((1,), step_count, jnp.int32), sim=sim)
 
 
 def _next(state, *, phi=0.0, v=200.0, mu=0.0, chi=0.0, p=0.0, h=5000.0, nz=1.0, crashed=False, ok=True):
@@ -189,7 +190,8 @@ def test_each_termination_fires_in_a_constructed_case():
     _check(_next(s, h=-1.0, v=500.0), task.CRASH, 11)
     _check(_next(_state(step_count=399), v=500.0), task.EXTREME, 400)
     _check(_next(_state(step_count=399, **grow), mu=-0.5, chi=-0.5), task.TIMEOUT, 400)
-    _check(_next(_state(step_count=50, **grow, roll_dir=1, roll_sum=700.0), phi=25.0, mu=-0.5, chi=-0.5), task.MOVE_AWAY, 51)
+    both = _state(step_count=50, **grow, roll_dir=1, roll_sum=700.0)
+    _check(_next(both, phi=25.0, mu=-0.5, chi=-0.5), task.MOVE_AWAY, 51)
 
 
 def test_history_rules_count_from_an_episode_start():
@@ -265,7 +267,8 @@ def test_env_interface(env2):
     assert ((g >= lo) & (g <= hi)).all() and len(np.unique(g[:, 0])) == 4
     # the known initial state used for auto-resets is exactly what the workers' resets return
     np.testing.assert_array_equal(np.asarray(s.sim.raw), np.broadcast_to(env2.initial["raw"], (4, 8)))
-    np.testing.assert_allclose(np.asarray(s.obs[0]), (START - np.array(task.OBS_LOW)) / (np.array(task.OBS_HIGH) - np.array(task.OBS_LOW)), rtol=1e-6)
+    low, high = np.array(task.OBS_LOW), np.array(task.OBS_HIGH)
+    np.testing.assert_allclose(np.asarray(s.obs[0]), (START - low) / (high - low), rtol=1e-6)
     # plain step with neutral commands
     nxt = env2.step(s, jnp.zeros((4, 3)))
     assert (np.asarray(nxt.step_count) == 1).all() and abs(float(nxt.achieved_goal[0, 0]) - 200.0) < 0.1
@@ -328,18 +331,28 @@ def test_pool_memory_does_not_grow_over_10k_resets():
     assert after < 1.05 * before, (before, after)
 
 
-def test_no_worker_left_after_close():
+def _wait_gone(pids, timeout):
     import psutil
 
+    def gone(p):
+        try:
+            return psutil.Process(p).status() == psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return True
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not all(gone(p) for p in pids):
+        time.sleep(0.05)
+    return [p for p in pids if not gone(p)]
+
+
+def test_no_worker_left_after_close():
     env = VVCEnv(VVCConfig(num_envs=2, num_workers=2))
     env.reset(jax.random.split(jax.random.key(0), 2))
     pids = env.pool.worker_pids()
     assert len(pids) == 2
     env.close()
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE for p in pids):
-        time.sleep(0.05)
-    assert not any(psutil.pid_exists(p) and psutil.Process(p).status() != psutil.STATUS_ZOMBIE for p in pids)
+    assert _wait_gone(pids, timeout=10.0) == []
 
 
 def test_batch_size_must_match():

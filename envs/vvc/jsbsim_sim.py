@@ -80,12 +80,15 @@ class F16Config:
         return self.sim_hz // self.agent_hz
 
 
+def _unit(x: float) -> float:
+    return 0.0 if x != x else (-1.0 if x < -1.0 else (1.0 if x > 1.0 else x))  # NaN → 0, clip to [−1, 1]
+
+
 def fcs_commands(action, throttle_trim: float) -> tuple[float, float, float]:
     """(aileron-cmd-norm, elevator-cmd-norm, throttle-cmd-norm) for an action in [-1, 1]^3."""
-    a = np.nan_to_num(np.clip(np.asarray(action, np.float64), -1.0, 1.0))
-    roll, load, thr = float(a[0]), float(a[1]), float(a[2])
+    roll, load, thr = (_unit(float(a)) for a in action[:3])  # plain floats: this runs every step
     aileron = roll
-    elevator = -load if load >= 0.0 else -(4.0 / 9.0) * load
+    elevator = 0.0 - load if load >= 0.0 else (4.0 / 9.0) * (0.0 - load)  # (0.0 − x: no −0.0)
     throttle = throttle_trim + thr * (1.0 - throttle_trim) if thr >= 0.0 else throttle_trim * (1.0 + thr)
     return aileron, elevator, throttle
 

@@ -91,6 +91,7 @@ class VVCEnv:
 
     def __init__(self, config: VVCConfig = VVCConfig()):
         self.config = config
+        self.vmappable = False  # one ordered host callback per step
         self.num_envs = config.num_envs
         self.max_episode_steps = config.max_episode_steps
         self.rules = config.rules

@@ -47,7 +47,9 @@ MSR_EPSILON = (1.0, 0.3, 0.3)  # ε' = 0.1·δ
 
 # Termination codes (State.sim.termination), in the order the rules are checked.
 NONE, SUCCESS, CRASH, EXTREME, TIMEOUT, MOVE_AWAY, ROLL, NEG_G = range(8)
-TERMINATION_NAMES = ("none", "success", "crash", "extreme_state", "timeout", "moving_away", "continuous_roll", "negative_g_bank")
+TERMINATION_NAMES = (
+    "none", "success", "crash", "extreme_state", "timeout", "moving_away", "continuous_roll", "negative_g_bank",
+)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +73,9 @@ class VVCRules:
 
     def __post_init__(self):
         if self.termination_reward not in ("add", "replace"):
-            raise ValueError(f"VVCRules: termination_reward must be 'add' or 'replace', got {self.termination_reward!r}")
+            raise ValueError(
+                f"VVCRules: termination_reward must be 'add' or 'replace', got {self.termination_reward!r}"
+            )
         if not 0.0 < self.gamma < 1.0:
             raise ValueError(f"VVCRules: gamma must be in (0, 1), got {self.gamma}")
 
@@ -118,7 +122,7 @@ def compute_reward(achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Arr
     return -0.5 * jnp.sqrt(angle / 180.0) - 0.5 * jnp.sqrt(jnp.minimum(dv / 100.0, 1.0))
 
 
-def is_success(achieved_goal: jax.Array, desired_goal: jax.Array, v_threshold: float = 10.0, angle_threshold: float = 3.0) -> jax.Array:
+def is_success(achieved_goal, desired_goal, v_threshold: float = 10.0, angle_threshold: float = 3.0) -> jax.Array:
     dv = jnp.abs(achieved_goal[..., 0] - desired_goal[..., 0])
     return jnp.logical_and(dv < v_threshold, velocity_angle(achieved_goal, desired_goal) < angle_threshold)
 
@@ -227,7 +231,8 @@ def transition(rules: VVCRules, state: State, raw, nz, crashed, ok) -> State:
     rolling = roll_sum > rules.roll_limit_deg
 
     # negative-g bank
-    neg_g_count = jnp.where((jnp.abs(phi) > rules.neg_g_phi_deg) & (nz < 0.0), prev.neg_g_count + 1, 0).astype(jnp.int32)
+    banked_neg_g = (jnp.abs(phi) > rules.neg_g_phi_deg) & (nz < 0.0)
+    neg_g_count = jnp.where(banked_neg_g, prev.neg_g_count + 1, 0).astype(jnp.int32)
     neg_g = neg_g_count >= rules.neg_g_steps
 
     success = is_success(achieved, goal, rules.v_threshold, rules.angle_threshold)

@@ -110,8 +110,9 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     num_minibatches = rollout_steps // cfg.minibatch_size
     total_updates = num_chunks * rollouts_per_chunk * cfg.epochs * num_minibatches
 
-    actor = GaussianActor(env.action_dim, cfg.hidden, cfg.activation, cfg.log_std_init)
-    critic = ValueNetwork(cfg.hidden, cfg.activation)
+    box = (env.spec.goal_low, env.spec.goal_high)
+    actor = GaussianActor(env.action_dim, cfg.hidden, cfg.activation, cfg.log_std_init, goal_box=box)
+    critic = ValueNetwork(cfg.hidden, cfg.activation, goal_box=box)
     lr = optax.linear_schedule(cfg.lr, 0.0, total_updates) if cfg.anneal_lr else cfg.lr
     tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=1e-5))
 

@@ -110,8 +110,9 @@ def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
     capacity = max(1, cfg.buffer_size // E)
     target_entropy = -float(env.action_dim) if cfg.target_entropy is None else cfg.target_entropy
 
-    actor = SquashedGaussianActor(env.action_dim, cfg.hidden, cfg.activation)
-    critic = TwinQNetwork(cfg.hidden, cfg.activation)
+    box = (env.spec.goal_low, env.spec.goal_high)
+    actor = SquashedGaussianActor(env.action_dim, cfg.hidden, cfg.activation, goal_box=box)
+    critic = TwinQNetwork(cfg.hidden, cfg.activation, goal_box=box)
     actor_tx, q_tx, alpha_tx = (optax.adam(cfg.lr) for _ in range(3))
 
     def policy_dist(params, obs, goal):

@@ -1,0 +1,124 @@
+"""Nothing lost: exact resume after SIGKILL, determinism, divergence guard,
+signals, and clear errors for missing or corrupt checkpoints."""
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import train
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = {
+    "sac": ["--algo", "sac", "--total-steps", "8000", "--set", "chunk_steps=2000", "learning_starts=500"],
+    "her": ["--algo", "her", "--task", "point_sparse", "--total-steps", "8000", "--set", "chunk_steps=2000",
+            "learning_starts=500"],
+    "ppo": ["--algo", "ppo", "--total-steps", "32768", "--set", "chunk_steps=8192"],
+}
+COMMON = ["--no-progress", "--eval-episodes", "50", "--checkpoint-every", "1"]
+
+
+def _main(run_dir, *argv):
+    return train.main([*COMMON, *argv, "--run-dir", str(run_dir)])
+
+
+def _spawn(run_dir, *argv):
+    return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *COMMON, *argv, "--run-dir", str(run_dir)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_checkpoint(run_dir, chunk, proc, timeout=240):
+    target = Path(run_dir) / "checkpoints" / str(chunk)
+    t0 = time.time()
+    while not target.is_dir():
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() - t0 < timeout, "no checkpoint appeared"
+        time.sleep(0.05)
+
+
+@pytest.mark.parametrize("algo", ["sac", "her", "ppo"])
+def test_sigkilled_run_resumes_to_bit_identical_params(tmp_path, algo):
+    _main(tmp_path / "full", *SMALL[algo])
+    kill_after = random.Random(algo).randint(1, 2)  # 4 chunks: die after chunk 1 or 2
+    proc = _spawn(tmp_path / "cut", *SMALL[algo])
+    _wait_for_checkpoint(tmp_path / "cut", kill_after, proc)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (tmp_path / "cut" / "summary.json").exists()
+
+    out = train.main(["--resume", str(tmp_path / "cut"), "--no-progress"])
+    assert out["summary"]["resumed_at_chunk"] >= kill_after
+    full, cut = (tmp_path / d / "params.msgpack" for d in ("full", "cut"))
+    assert full.read_bytes() == cut.read_bytes()
+    assert (tmp_path / "full" / "metrics.csv").read_text() == (tmp_path / "cut" / "metrics.csv").read_text()
+
+
+def test_same_config_and_seed_give_identical_metrics(tmp_path):
+    _main(tmp_path / "a", *SMALL["ppo"], "--seed", "3")
+    _main(tmp_path / "b", *SMALL["ppo"], "--seed", "3")
+    a, b = ((tmp_path / d / "metrics.csv").read_text() for d in "ab")
+    assert a == b and len(a.splitlines()) == 5
+    _main(tmp_path / "c", *SMALL["ppo"], "--seed", "4")
+    assert (tmp_path / "c" / "metrics.csv").read_text() != a
+
+
+def test_divergence_stops_with_the_chunk_and_quantity_and_keeps_good_checkpoint(tmp_path, capsys):
+    # Chunk 0 is all random warm-up (learning_starts = chunk size); chunk 1 learns at lr 1e30.
+    argv = ["--algo", "sac", "--total-steps", "8000", "--set", "chunk_steps=2000", "learning_starts=2008",
+            "lr=1e30"]
+    with pytest.raises(SystemExit) as exit_info:
+        _main(tmp_path / "r", *argv)
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err
+    assert "chunk 1: non-finite" in err and "Last good checkpoint: chunk 1" in err
+    assert any(q in err for q in ("q_loss", "actor_loss", "q_params", "actor_params"))
+    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["1"]
+
+
+def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path):
+    proc = _spawn(tmp_path / "r", *SMALL["ppo"], "--checkpoint-every", "100")
+    # --checkpoint-every 100: only the signal (or the end) makes a checkpoint.
+    metrics = tmp_path / "r" / "metrics.csv"
+    t0 = time.time()
+    while not (metrics.exists() and len(metrics.read_text().splitlines()) >= 2):
+        assert proc.poll() is None and time.time() - t0 < 240
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 143, err
+    saved = [int(p.name) for p in (tmp_path / "r" / "checkpoints").iterdir()]
+    assert len(saved) == 1 and 1 <= saved[0] < 4
+    out = train.main(["--resume", str(tmp_path / "r"), "--no-progress"])
+    assert out["summary"]["resumed_at_chunk"] == saved[0]
+
+
+def test_resume_without_a_run_or_checkpoint_fails_clearly(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        train.main(["--resume", str(tmp_path / "nothing")])
+    assert e.value.code == 2 and "no run there" in capsys.readouterr().err
+    run = tmp_path / "r"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"args": {"algo": "ppo"}}))
+    with pytest.raises(SystemExit) as e:
+        train.main(["--resume", str(run)])
+    assert e.value.code == 2 and "no checkpoints" in capsys.readouterr().err
+
+
+def test_corrupt_checkpoint_fails_with_a_message_not_a_traceback(tmp_path):
+    _main(tmp_path / "r", *SMALL["ppo"])
+    ckpt = tmp_path / "r" / "checkpoints"
+    latest = max(ckpt.iterdir(), key=lambda p: int(p.name))
+    for f in latest.rglob("*"):
+        if f.is_file():
+            f.write_bytes(b"garbage")
+    p = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(tmp_path / "r"), "--no-progress"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert p.returncode == 1, p.stderr
+    assert "could not be read" in p.stderr and "Traceback" not in p.stderr
+    assert os.path.exists(latest)  # nothing was deleted
