@@ -45,6 +45,11 @@ class Args:
     overwrite: bool = False
     """Replace a run already in --run-dir."""
     eval_episodes: int = 1000
+    """Episodes (sampled goals) per seed for the final success rate and J(π)."""
+    continuity_goals: int = 100
+    """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success (0: skip)."""
+    eval_every: int = 0
+    """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
     msr_epsilon: Optional[tuple[float, ...]] = None
     """ε' per goal dimension, in goal units (default: the task's, the paper's ε' = δ)."""
     msr_beta: float = 0.1
@@ -98,6 +103,10 @@ def build(args: Args):
         raise ValueError(f"checkpoint_every: must be >= 1, got {args.checkpoint_every}")
     if args.keep_checkpoints < 1:
         raise ValueError(f"keep_checkpoints: must be >= 1, got {args.keep_checkpoints}")
+    if args.continuity_goals < 0:
+        raise ValueError(f"continuity_goals: must be >= 0, got {args.continuity_goals}")
+    if args.eval_every < 0:
+        raise ValueError(f"eval_every: must be >= 0, got {args.eval_every}")
     if args.eval_episodes < 1:
         raise ValueError(f"eval_episodes: must be >= 1, got {args.eval_episodes}")
     from envs import TASKS
@@ -172,6 +181,7 @@ def main(argv=None) -> dict:
             eval_episodes=args.eval_episodes, overwrite=args.overwrite, progress=args.progress,
             checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,
             resume=args.resume is not None,
+            continuity_goals=args.continuity_goals, eval_every=args.eval_every,
         )
     except (TrainingDiverged, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -20,6 +20,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import re
 import statistics
 import sys
 import time
@@ -132,7 +134,8 @@ def main(argv=None):
     for algo in args.algos:
         size = args.sac_steps if algo == "sac" else args.ppo_rollouts
         result["results"][algo] = measure(algo, args.n, args.repeats, size)
-    tag = args.tag or jax.default_backend()
+    kind = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else f"{os.cpu_count()}core"
+    tag = args.tag or re.sub(r"[^A-Za-z0-9]+", "-", f"{jax.default_backend()}-{kind}").strip("-").lower()
     out = Path(args.out) / f"msr_overhead-{tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

@@ -20,6 +20,10 @@ def make_env(name: str, **options) -> GoalEnv:
         if name == "point_sparse":
             options = {"reward_type": "sparse", **options}
         return VmapGoalEnv(PointTask(PointConfig(**options)))
+    if name in ("reach", "push"):
+        from envs.panda import make as make_panda
+
+        return VmapGoalEnv(make_panda(name, **options))
     if name == "vvc":
         from envs.vvc.pool import VVCConfig, VVCEnv
 

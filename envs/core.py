@@ -60,6 +60,8 @@ class GoalSpec:
     msr_epsilon: tuple[float, ...]  # the paper's default ε' for this task
     # Two goal dimensions spanned by the adjacent-goal grid of the evaluation.
     grid_dims: tuple[int, int] = (0, 1)
+    # ε = multiplier·δ for the adjacent grid (the paper: 1 for Reach/Push; 0.01, 0.1, 1 for VVC).
+    grid_multipliers: tuple[float, ...] = (1.0,)
 
     @property
     def goal_dim(self) -> int:

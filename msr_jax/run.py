@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from msr_jax.evaluate import evaluate_policy
+from msr_jax.evaluate import evaluate_full, evaluate_policy
 
 # Chunk metrics shown in the progress bar and kept with seed spread in the CSV;
 # they are NaN (not an error) in a chunk where no episode finished.
@@ -135,6 +135,29 @@ def _nonfinite(state, metrics):
     return out
 
 
+def _mean_std(v) -> tuple[float, float]:
+    v = np.asarray(v, np.float64)
+    if not np.isfinite(v).any():
+        return float("nan"), float("nan")
+    return float(np.nanmean(v)), float(np.nanstd(v))
+
+
+def _plots(path: Path, grids, summary: dict) -> None:
+    """Heatmaps of the first seed's adjacent grids and the training curves."""
+    from msr_jax import plots
+
+    if grids is not None:
+        for m, g in grids.items():
+            first = jax.tree.map(lambda x: np.asarray(x)[0], g)
+            if int(first["num_achievable"]) > 0:
+                name = "heatmap.png" if len(grids) == 1 else f"heatmap_x{m:g}.png"
+                plots.heatmaps(first, first["axes"], path / name, title=f"adjacent goals, ε = {m:g}·δ (seed 0)")
+    try:
+        plots.training_curves(path / "metrics.csv", path / "curves.png")
+    except ValueError:
+        pass  # no plottable column yet
+
+
 @contextmanager
 def _stop_on_signals():
     """SIGINT/SIGTERM set a flag that the loop checks between chunks."""
@@ -206,11 +229,15 @@ def run(
     checkpoint_every: int = 10,
     keep_checkpoints: int = 3,
     resume: bool = False,
+    continuity_goals: int = 100,
+    eval_every: int = 0,
     log=print,
 ) -> dict:
     """Train `num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`."""
     if checkpoint_every < 1:
         raise ValueError(f"checkpoint_every: must be >= 1, got {checkpoint_every}")
+    if continuity_goals < 0 or eval_every < 0:
+        raise ValueError("continuity_goals and eval_every: must be >= 0")
     if resume:
         path = Path(run_dir)
     else:
@@ -233,6 +260,21 @@ def run(
         state, start = ckpt.restore(state)
         log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
             + ("" if vmappable else "; episodes restart (host simulator state is not checkpointed)"))
+
+    mults = env.spec.grid_multipliers
+    multiplier = mults[0] if len(mults) == 1 else tuple(mults)
+
+    def evaluator(episodes: int, goals: int, grids: bool = False):
+        def one(params, key):
+            if goals == 0:  # success rate and J only
+                return evaluate_policy(env, agent.act, params, key, episodes)
+            return evaluate_full(env, agent.act, agent.policy_dist, params, key, num_episodes=episodes,
+                                 num_goals=goals, multiplier=multiplier, with_grids=grids)
+
+        return jax.jit(seed_map(one, vmappable))
+
+    # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
+    periodic = evaluator(min(eval_episodes, 100), min(continuity_goals, 20)) if eval_every else None
 
     metrics_log = _CsvLog(path / "metrics.csv", start)
     timing_log = _CsvLog(path / "timing.csv", start)
@@ -260,6 +302,14 @@ def run(
                 else:
                     rates.append(agent.steps_per_chunk * num_seeds / dt)
                 row = {"chunk": i, **_seed_stats(metrics)}
+                if periodic is not None:
+                    due = (i + 1) % eval_every == 0 or i + 1 == agent.num_chunks
+                    keys_i = jax.random.split(jax.random.PRNGKey(seed + 20_000 + i), num_seeds)
+                    ev = jax.device_get(periodic(agent.params_of(state), keys_i)) if due else None
+                    names = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate")
+                    for name in names:
+                        val = _seed_stats({name: ev[name]})[name] if ev is not None and name in ev else float("nan")
+                        row["eval_" + name] = val
                 metrics_log.write(row)
                 rate = agent.steps_per_chunk * num_seeds / dt
                 timing_log.write({"chunk": i, "wall_time_s": time.perf_counter() - t_train, "chunk_s": dt,
@@ -279,15 +329,23 @@ def run(
         timing_log.close()
         ckpt.close()
 
-    ev = jax.jit(seed_map(lambda p, k: evaluate_policy(env, agent.act, p, k, eval_episodes), vmappable))
+    t_eval = time.perf_counter()
     eval_keys = jax.random.split(jax.random.PRNGKey(seed + 10_000), num_seeds)
-    results = jax.device_get(ev(agent.params_of(state), eval_keys))
+    final = evaluator(eval_episodes, continuity_goals, grids=continuity_goals > 0)
+    results = jax.device_get(final(agent.params_of(state), eval_keys))
+    results, grids = results if continuity_goals > 0 else (results, None)
     summary = {
         "success_rate": float(np.mean(results["success_rate"])),
         "success_rate_std": float(np.std(results["success_rate"])),
         "return_mean": float(np.mean(results["return_mean"])),
         "return_std": float(np.std(results["return_mean"])),
+    }
+    for k, v in results.items():  # continuity metrics: mean and std over seeds (NaN-aware)
+        if k not in summary and k not in ("success_rate", "return_mean"):
+            summary.update({f"{k}_std" if j else k: x for j, x in enumerate(_mean_std(v))})
+    summary.update({
         "per_seed": {k: np.asarray(v).tolist() for k, v in results.items()},
+        "eval_time_s": time.perf_counter() - t_eval,
         "eval_episodes": eval_episodes,
         "num_seeds": num_seeds,
         "steps": int(total),
@@ -298,9 +356,10 @@ def run(
         "steps_per_second": float(np.median(rates)) if rates else total * num_seeds / max(compile_time, 1e-9),
         "chunk_traces": chunk_fn.traces,
         "machine": machine_info(),
-    }
+    })
     (path / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2))
     (path / "params.msgpack").write_bytes(serialization.to_bytes(jax.device_get(agent.params_of(state))))
+    _plots(path, grids, summary)
     log(
         f"success {summary['success_rate']:.3f} ± {summary['success_rate_std']:.3f}  "
         f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}  "

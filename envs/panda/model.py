@@ -19,12 +19,18 @@ robot description (pybullet_data ``franka_panda/panda.urdf``):
   collision shape's bounding box unless URDF_USE_INERTIA_FROM_FILE is passed,
   which panda-gym does not), so we do the same: solid-box inertias of
   approximate link bounding boxes (``_LINKS`` below; rough, ±30 %).
-* Gripper blocked closed: no finger joints; the two closed fingers are fixed
-  capsules, the hand is one capsule. Primitive geometry only.
+* Gripper blocked closed: no finger joints; the closed finger pair is one
+  fixed capsule (radius 1.5 cm, from hand z 0.0584 to the tips at 0.112), the
+  hand a visual capsule. Primitive geometry only.
 * Collisions: Reach has none (contype = conaffinity = 0 on every geom). Push
-  enables exactly: fingers/hand vs cube, cube vs table, cube vs floor. Friction
-  combines by max in MuJoCo, so fingers 0.5 and cube = table = floor 0.25 give
-  finger–cube 0.5 and cube–table 0.25.
+  enables exactly three pairs: fingers vs cube, cube vs table, cube vs floor.
+  The hand does not collide: with the fingers closed it sits ≥ 4.6 cm above
+  the finger tips, so it can only reach the 4 cm cube when the tips are below
+  the table top. The robot does not collide with the table (the fingers can
+  dip into it). Friction combines by max in MuJoCo, so fingers 0.5 and
+  cube = table = floor 0.25 give finger–cube 0.5 and cube–table 0.25.
+  Two side-by-side finger capsules (4 contact points on one cube face) made
+  the constraint solver converge much more slowly than one.
 * Gravity on, compensated for the arm links (``gravcomp=1``) *through the
   actuators* (``actuatorgravcomp``), so gravity holding counts against the
   joint force limits, as with PyBullet's motors; the joint-level
@@ -32,8 +38,11 @@ robot description (pybullet_data ``franka_panda/panda.urdf``):
   [87, 87, 87, 87, 12, 120, 120] N·m as the actuators' ``forcerange``. The cube
   feels gravity in full.
 
-Integrator, time step and servo gains are constants here (see ``envs.panda``
-for the control loop and for how the servo was calibrated).
+Integrator, time step, solver and servo gains are constants below; `PandaSim`
+is the MJX side (one control step = 5 physics steps). See ``envs.panda`` for
+the control loop, the integrator choice and how the servo was calibrated.
+Regenerate the assets after editing this file:
+``python -c "from envs.panda.model import write_assets; write_assets()"``.
 """
 
 from __future__ import annotations
@@ -41,6 +50,8 @@ from __future__ import annotations
 import math
 import os
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
@@ -87,8 +98,11 @@ TIMESTEP = 0.008  # s
 SUBSTEPS = 5  # × TIMESTEP = 0.04 s = one 25 Hz control step
 INTEGRATOR = "implicitfast"
 SOLREF_LIMIT = (2 * TIMESTEP, 1.0)  # joint-limit constraint: stiff (MuJoCo's minimum, 2 timesteps)
-SOLVER_ITERATIONS = 4
-SOLVER_LS_ITERATIONS = 8
+# Newton solver (iterations, line-search iterations, tolerance) per task. Reach
+# has only the 7 joint-limit constraints: one Newton step solves them. Push: a
+# stiff servo-driven finger against a 1 kg cube needs ~10 iterations to converge
+# (with 4 the cube could be launched; 10 matched 30 in scripted pushes).
+SOLVER = {"reach": (1, 4, 1e-6), "push": (10, 8, 1e-6)}
 # Armature (reflected rotor inertia) per joint, kg·m²: evens out the joint-space
 # inertia over configurations so one set of servo gains is stable everywhere.
 ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1)
@@ -96,7 +110,7 @@ ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1)
 # (constant natural frequency W and damping ratio ζ for every joint; see
 # envs/panda/__init__.py for the calibration). The gains are baked into the
 # MJCF by `servo_gains()`.
-SERVO_OMEGA = 80.0  # rad/s
+SERVO_OMEGA = 70.0  # rad/s
 SERVO_ZETA = 1.0
 
 # Link inertials: mass (kg) and centre of mass (link frame) from panda.urdf;
@@ -156,9 +170,10 @@ def _mjcf(task: str, kp, kv) -> str:
     a = L.append
     a(f'<mujoco model="panda_{task}">')
     a('  <compiler angle="radian" autolimits="true" fusestatic="true"/>')
+    it, ls_it, tol = SOLVER[task]
     a(
         f'  <option timestep="{TIMESTEP}" integrator="{INTEGRATOR}" gravity="0 0 -9.81" '
-        f'iterations="{SOLVER_ITERATIONS}" ls_iterations="{SOLVER_LS_ITERATIONS}"/>'
+        f'iterations="{it}" ls_iterations="{ls_it}" tolerance="{tol}"/>'
     )
     a("  <default>")
     a('    <geom contype="0" conaffinity="0" rgba="0.95 0.95 0.95 1"/>')
@@ -192,10 +207,12 @@ def _mjcf(task: str, kp, kv) -> str:
     h = indent + "  "
     a(f'{h}<inertial pos="{_f(_HAND_COM)}" mass="{_HAND_MASS}" diaginertia="{_f(_box_inertia(_HAND_MASS, _HAND_BOX))}"/>')
     fr = f'friction="{FRICTION_FINGER} 0.005 0.0001"'
-    a(f'{h}<geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033" {hand_col} {fr}/>')
-    # closed fingers: pads meet at y = 0; tips at hand z = 0.112 (grasp point 0.105)
-    a(f'{h}<geom name="left_finger" type="capsule" fromto="0 0.01 0.0684 0 0.01 0.102" size="0.01" {hand_col} {fr}/>')
-    a(f'{h}<geom name="right_finger" type="capsule" fromto="0 -0.01 0.0684 0 -0.01 0.102" size="0.01" {hand_col} {fr}/>')
+    # hand: visual only (with the fingers closed and above the table top, the hand
+    # cannot reach the 4 cm cube); the two closed fingers (pads meeting at y = 0,
+    # 0.0584-0.112 m along the hand z) are one capsule (±1.5 cm), tip at the grasp
+    # point + 7 mm.
+    a(f'{h}<geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033"/>')
+    a(f'{h}<geom name="fingers" type="capsule" fromto="0 0 0.0734 0 0 0.097" size="0.015" {hand_col} {fr}/>')
     a(f'{h}<site name="ee" pos="0 0 {GRASP_D}" size="0.005" rgba="1 0 0 1"/>')
     a(f"{indent}</body>")
     for _ in range(7):
@@ -251,8 +268,7 @@ def mjcf(task: str, omega: float = SERVO_OMEGA, zeta: float = SERVO_ZETA) -> str
 
 
 def write_assets() -> None:
-    """Regenerates envs/panda/assets/{reach,push}.xml (run after changing this file:
-    ``python -m envs.panda.model``)."""
+    """Regenerates envs/panda/assets/{reach,push}.xml (run after changing this file)."""
     os.makedirs(ASSETS, exist_ok=True)
     for task in TASKS:
         with open(os.path.join(ASSETS, f"{task}.xml"), "w") as fh:
@@ -275,11 +291,10 @@ class PandaSim:
     The per-env simulation state kept in `State.sim` is small: ``qpos``,
     ``qvel`` and the constraint solver's warm start ``qacc_warmstart``; an
     `mjx.Data` is rebuilt from them on a template each step (everything else in
-    it is recomputed by `mjx.step`).
+    it is recomputed by `mjx.forward`).
     """
 
     def __init__(self, task: str, xml: str | None = None, substeps: int | None = None):
-        import jax.numpy as jnp
         import mujoco
         from mujoco import mjx
 
@@ -306,20 +321,43 @@ class PandaSim:
         self.qpos0 = jnp.asarray(d.qpos, jnp.float32)
         self.ee_pos0 = jnp.asarray(d.site_xpos[self.ee_site], jnp.float32)
         self.nq, self.nv = self.mj_model.nq, self.mj_model.nv
+        mm = self.mj_model
+        assert mm.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST and not mm.dof_damping.any()
+        assert (mm.actuator_trnid[:, 0] == self.arm_jnt).all() and (mm.actuator_gear[:, 0] == 1).all()
+        self._kv = jnp.asarray(-mm.actuator_biasprm[:, 2], jnp.float32)  # position actuator: biasprm = (0, -kp, -kv)
+        self._force_hi = jnp.asarray(mm.actuator_forcerange[:, 1] * (1 - 1e-6), jnp.float32)
+        self._joint_force_hi = jnp.asarray(mm.jnt_actfrcrange[self.arm_jnt, 1] * (1 - 1e-6), jnp.float32)
 
     def initial_sim(self, qpos):
-        import jax.numpy as jnp
-
         return {
             "qpos": jnp.asarray(qpos, jnp.float32),
             "qvel": jnp.zeros((self.nv,), jnp.float32),
             "qacc_warmstart": jnp.zeros((self.nv,), jnp.float32),
         }
 
+    def substep(self, d):
+        """One physics step: MuJoCo's implicitfast, with the servo damping taken
+        implicitly only where the actuator force is not clamped.
+
+        (`mjx.step` with implicitfast also differentiates clamped actuators, which
+        divides the acceleration of a saturated joint by 1 + dt·kv/I, i.e. makes
+        force-limited joints up to ~2x slower than the force allows.) Done as
+        `mjx.forward` + `mjx.euler` on a per-env copy of the model whose arm
+        ``dof_damping`` is kv on unclamped joints and 0 on clamped ones: the Euler
+        integrator integrates ``dof_damping`` implicitly, through M + dt·diag(b),
+        and the damping is not otherwise used after `forward`. This matches C
+        MuJoCo's implicitfast ``mj_step`` (tests/test_panda.py compares them)."""
+        from mujoco import mjx
+
+        d = mjx.forward(self.mx, d)
+        force = d.actuator_force
+        total = d.qfrc_actuator[:7]
+        free = (jnp.abs(force) < self._force_hi) & (jnp.abs(total) < self._joint_force_hi)
+        damping = self.mx.dof_damping.at[:7].set(jnp.where(free, self._kv, 0.0))
+        return mjx.euler(self.mx.replace(dof_damping=damping), d)
+
     def control_step(self, sim, action):
         """One 25 Hz control step: returns (new sim, mjx.Data with fresh kinematics)."""
-        import jax
-        import jax.numpy as jnp
         from mujoco import mjx
 
         a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
@@ -328,7 +366,7 @@ class PandaSim:
         d = self.template.replace(
             qpos=sim["qpos"], qvel=sim["qvel"], qacc_warmstart=sim["qacc_warmstart"], ctrl=target
         )
-        d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: mjx.step(self.mx, dd), d)
+        d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: self.substep(dd), d)
         d = mjx.kinematics(self.mx, d)
         new = {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart}
         return new, d
@@ -338,8 +376,6 @@ class PandaSim:
 
     def ee_linvel(self, d):
         """World-frame linear velocity of the grasp point (needs fresh kinematics)."""
-        import jax.numpy as jnp
-
         p = d.site_xpos[self.ee_site]
         axis = d.xaxis[self.arm_jnt]
         anchor = d.xanchor[self.arm_jnt]

@@ -101,6 +101,7 @@ class VVCEnv:
             distance_threshold=task.DELTA,
             msr_epsilon=task.MSR_EPSILON,
             grid_dims=(1, 2),
+            grid_multipliers=(0.01, 0.1, 1.0),
         )
         self._pool = None
         self._initial = None

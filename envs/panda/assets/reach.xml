@@ -1,6 +1,6 @@
 <mujoco model="panda_reach">
   <compiler angle="radian" autolimits="true" fusestatic="true"/>
-  <option timestep="0.008" integrator="implicitfast" gravity="0 0 -9.81" iterations="4" ls_iterations="8"/>
+  <option timestep="0.008" integrator="implicitfast" gravity="0 0 -9.81" iterations="1" ls_iterations="4" tolerance="1e-06"/>
   <default>
     <geom contype="0" conaffinity="0" rgba="0.95 0.95 0.95 1"/>
   </default>
@@ -39,9 +39,8 @@
                     <geom name="link7_vis" type="capsule" fromto="0 0 0 0 0 0.107" size="0.04"/>
                     <body name="hand" pos="0 0 0.107" quat="0.9238795325 0 0 -0.3826834324" gravcomp="1">
                       <inertial pos="0 0 0.0476039604" mass="1.01" diaginertia="0.004730166667 0.001321416667 0.00401475"/>
-                      <geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033" contype="0" conaffinity="0" friction="0.5 0.005 0.0001"/>
-                      <geom name="left_finger" type="capsule" fromto="0 0.01 0.0684 0 0.01 0.102" size="0.01" contype="0" conaffinity="0" friction="0.5 0.005 0.0001"/>
-                      <geom name="right_finger" type="capsule" fromto="0 -0.01 0.0684 0 -0.01 0.102" size="0.01" contype="0" conaffinity="0" friction="0.5 0.005 0.0001"/>
+                      <geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033"/>
+                      <geom name="fingers" type="capsule" fromto="0 0 0.0734 0 0 0.097" size="0.015" contype="0" conaffinity="0" friction="0.5 0.005 0.0001"/>
                       <site name="ee" pos="0 0 0.105" size="0.005" rgba="1 0 0 1"/>
                     </body>
                   </body>
@@ -54,12 +53,12 @@
     </body>
   </worldbody>
   <actuator>
-    <position name="actuator1" joint="joint1" kp="13531.7" kv="338.292" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-87.0 87.0"/>
-    <position name="actuator2" joint="joint2" kp="15627.5" kv="390.687" ctrlrange="-1.7628 1.7628" forcelimited="true" forcerange="-87.0 87.0"/>
-    <position name="actuator3" joint="joint3" kp="10038.4" kv="250.96" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-87.0 87.0"/>
-    <position name="actuator4" joint="joint4" kp="7498.73" kv="187.468" ctrlrange="-3.0718 -0.0698" forcelimited="true" forcerange="-87.0 87.0"/>
-    <position name="actuator5" joint="joint5" kp="836.039" kv="20.901" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-12.0 12.0"/>
-    <position name="actuator6" joint="joint6" kp="914.996" kv="22.8749" ctrlrange="-0.0175 3.7525" forcelimited="true" forcerange="-120.0 120.0"/>
-    <position name="actuator7" joint="joint7" kp="667.828" kv="16.6957" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-120.0 120.0"/>
+    <position name="actuator1" joint="joint1" kp="10360.2" kv="296.005" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-87.0 87.0"/>
+    <position name="actuator2" joint="joint2" kp="11964.8" kv="341.851" ctrlrange="-1.7628 1.7628" forcelimited="true" forcerange="-87.0 87.0"/>
+    <position name="actuator3" joint="joint3" kp="7685.65" kv="219.59" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-87.0 87.0"/>
+    <position name="actuator4" joint="joint4" kp="5741.21" kv="164.035" ctrlrange="-3.0718 -0.0698" forcelimited="true" forcerange="-87.0 87.0"/>
+    <position name="actuator5" joint="joint5" kp="640.092" kv="18.2884" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-12.0 12.0"/>
+    <position name="actuator6" joint="joint6" kp="700.544" kv="20.0155" ctrlrange="-0.0175 3.7525" forcelimited="true" forcerange="-120.0 120.0"/>
+    <position name="actuator7" joint="joint7" kp="511.306" kv="14.6087" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-120.0 120.0"/>
   </actuator>
 </mujoco>
