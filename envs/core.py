@@ -130,6 +130,32 @@ class JaxGoalTask:
         return state.replace(truncated=truncated)
 
 
+class DistanceGoalTask(JaxGoalTask):
+    """Goals reached by distance, as in panda-gym: success ‖a − d‖ < δ; reward
+    −‖a − d‖ (`reward_type="dense"`) or −1[‖a − d‖ > δ] (`"sparse"`). Needs
+    `self.config.reward_type` and `self.config.distance_threshold`."""
+
+    def compute_reward(self, achieved_goal, desired_goal):
+        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
+        if self.config.reward_type == "dense":
+            return -d
+        return -(d > self.config.distance_threshold).astype(jnp.float32)
+
+    def is_success(self, achieved_goal, desired_goal):
+        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
+        return d < self.config.distance_threshold
+
+
+def check_distance_task_config(task: str, cfg) -> None:
+    """The checks every DistanceGoalTask config shares; one-line errors."""
+    if cfg.reward_type not in ("dense", "sparse"):
+        raise ValueError(f"{task}: reward_type must be 'dense' or 'sparse', got {cfg.reward_type!r}")
+    if cfg.distance_threshold <= 0:
+        raise ValueError(f"{task}: distance_threshold must be > 0, got {cfg.distance_threshold}")
+    if cfg.max_episode_steps <= 0:
+        raise ValueError(f"{task}: max_episode_steps must be > 0, got {cfg.max_episode_steps}")
+
+
 def make_state(obs, achieved_goal, desired_goal, reward, terminated, success, step_count, sim) -> State:
     """A State with the auto-reset fields filled by their no-reset values."""
     return State(

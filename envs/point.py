@@ -14,7 +14,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, JaxGoalTask, State, make_state
+from envs.core import GoalSpec, DistanceGoalTask, check_distance_task_config, State, make_state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,17 +28,12 @@ class PointConfig:
     def __post_init__(self):
         if self.dim not in (2, 3):
             raise ValueError(f"point: dim must be 2 or 3, got {self.dim}")
-        if self.reward_type not in ("dense", "sparse"):
-            raise ValueError(f"point: reward_type must be 'dense' or 'sparse', got {self.reward_type!r}")
-        if self.distance_threshold <= 0:
-            raise ValueError(f"point: distance_threshold must be > 0, got {self.distance_threshold}")
+        check_distance_task_config("point", self)
         if self.max_speed <= 0:
             raise ValueError(f"point: max_speed must be > 0, got {self.max_speed}")
-        if self.max_episode_steps <= 0:
-            raise ValueError(f"point: max_episode_steps must be > 0, got {self.max_episode_steps}")
 
 
-class PointTask(JaxGoalTask):
+class PointTask(DistanceGoalTask):
     def __init__(self, config: PointConfig = PointConfig()):
         self.config = config
         d = config.dim
@@ -55,16 +50,6 @@ class PointTask(JaxGoalTask):
             msr_epsilon=(delta,) * d,  # ε' = δ, as the paper's Reach/Push
             grid_dims=(0, 1),
         )
-
-    def compute_reward(self, achieved_goal, desired_goal):
-        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-        if self.config.reward_type == "dense":
-            return -d
-        return -(d > self.config.distance_threshold).astype(jnp.float32)
-
-    def is_success(self, achieved_goal, desired_goal):
-        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-        return d < self.config.distance_threshold
 
     def reset_one(self, key: jax.Array) -> State:
         k_pos, k_goal = jax.random.split(key)

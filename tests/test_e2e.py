@@ -11,7 +11,7 @@ ROWS = [("sac", False), ("sac", True), ("her", False), ("her", True), ("ppo", Fa
 
 def _train(tmp_path, *argv):
     run_dir = tmp_path / "run"
-    train.main([*argv, "--run-dir", str(run_dir), "--no-progress", "--eval-episodes", "500"])
+    train.main([*argv, "--run-dir", str(run_dir), "--no-progress", "--eval-episodes", "500", "--continuity-goals", "60"])
     return run_dir, json.loads((run_dir / "summary.json").read_text())
 
 
@@ -26,12 +26,17 @@ def test_every_row_reaches_90_percent_success_on_point(tmp_path, algo, msr):
     rows = (run_dir / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) - 1 >= 3  # several chunks ran on that one compilation
     header = rows[0].split(",")
-    for col in ("env_steps", "return_mean", "success_rate", "steps_per_second", "msr_kl"):
+    for col in ("env_steps", "return_mean", "success_rate", "msr_kl"):
         assert col in header
+    timing = (run_dir / "timing.csv").read_text().splitlines()
+    assert "steps_per_second" in timing[0] and len(timing) == len(rows)
+    # The paper's continuity metrics are reported for the trained policy.
+    assert summary["num_achievable"] > 50
+    assert 0.0 <= summary["adjacent_success_rate"] <= 1.0 and summary["kl_adjacent"] >= 0.0
     if msr:  # the regulariser was live: KL between clean and perturbed goals was measured
         last = dict(zip(header, rows[-1].split(",")))
         assert float(last["msr_kl"]) > 0.0
-    for f in ("config.json", "params.msgpack"):
+    for f in ("config.json", "params.msgpack", "heatmap.png", "curves.png"):
         assert (run_dir / f).exists()
 
 

@@ -21,7 +21,7 @@ SMALL = {
             "learning_starts=500"],
     "ppo": ["--algo", "ppo", "--total-steps", "32768", "--set", "chunk_steps=8192"],
 }
-COMMON = ["--no-progress", "--eval-episodes", "50", "--checkpoint-every", "1"]
+COMMON = ["--no-progress", "--eval-episodes", "50", "--continuity-goals", "0", "--checkpoint-every", "1"]
 
 
 def _main(run_dir, *argv):

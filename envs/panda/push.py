@@ -17,7 +17,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, JaxGoalTask, State, make_state
+from envs.core import GoalSpec, DistanceGoalTask, check_distance_task_config, State, make_state
 from envs.panda.model import CUBE_HALF, CUBE_START, PandaSim
 
 
@@ -30,16 +30,11 @@ class PushConfig:
     max_episode_steps: int = 50
 
     def __post_init__(self):
-        if self.reward_type not in ("dense", "sparse"):
-            raise ValueError(f"push: reward_type must be 'dense' or 'sparse', got {self.reward_type!r}")
-        if self.distance_threshold <= 0:
-            raise ValueError(f"push: distance_threshold must be > 0, got {self.distance_threshold}")
+        check_distance_task_config("push", self)
         if self.goal_range <= 0:
             raise ValueError(f"push: goal_range must be > 0, got {self.goal_range}")
         if not 0 <= self.obj_xy_range <= 0.5:
             raise ValueError(f"push: obj_xy_range must be in [0, 0.5] (the table), got {self.obj_xy_range}")
-        if self.max_episode_steps <= 0:
-            raise ValueError(f"push: max_episode_steps must be > 0, got {self.max_episode_steps}")
 
     @classmethod
     def panda_gym(cls, **overrides) -> "PushConfig":
@@ -63,7 +58,7 @@ def quat_rotate(q, v):
     return v + w * t + jnp.cross(u, t)
 
 
-class PushTask(JaxGoalTask):
+class PushTask(DistanceGoalTask):
     def __init__(self, config: PushConfig = PushConfig()):
         self.config = config
         self.sim = PandaSim("push")
@@ -82,16 +77,6 @@ class PushTask(JaxGoalTask):
         )
         self._obj_qpos = 7  # freejoint after the 7 arm joints: pos (3), quat (4)
         self._obj_dof = 7  # linear velocity (world, 3), angular velocity (body frame, 3)
-
-    def compute_reward(self, achieved_goal, desired_goal):
-        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-        if self.config.reward_type == "dense":
-            return -d
-        return -(d > self.config.distance_threshold).astype(jnp.float32)
-
-    def is_success(self, achieved_goal, desired_goal):
-        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-        return d < self.config.distance_threshold
 
     def sample_object(self, key: jax.Array) -> jax.Array:
         h = self.config.obj_xy_range / 2

@@ -14,7 +14,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, JaxGoalTask, State, make_state
+from envs.core import GoalSpec, DistanceGoalTask, check_distance_task_config, State, make_state
 from envs.panda.model import PandaSim
 
 
@@ -26,14 +26,9 @@ class ReachConfig:
     max_episode_steps: int = 50
 
     def __post_init__(self):
-        if self.reward_type not in ("dense", "sparse"):
-            raise ValueError(f"reach: reward_type must be 'dense' or 'sparse', got {self.reward_type!r}")
-        if self.distance_threshold <= 0:
-            raise ValueError(f"reach: distance_threshold must be > 0, got {self.distance_threshold}")
+        check_distance_task_config("reach", self)
         if self.goal_range <= 0:
             raise ValueError(f"reach: goal_range must be > 0, got {self.goal_range}")
-        if self.max_episode_steps <= 0:
-            raise ValueError(f"reach: max_episode_steps must be > 0, got {self.max_episode_steps}")
 
     @classmethod
     def panda_gym(cls, **overrides) -> "ReachConfig":
@@ -41,7 +36,7 @@ class ReachConfig:
         return cls(**{"goal_range": 0.3, "distance_threshold": 0.05, "reward_type": "sparse", **overrides})
 
 
-class ReachTask(JaxGoalTask):
+class ReachTask(DistanceGoalTask):
     def __init__(self, config: ReachConfig = ReachConfig()):
         self.config = config
         self.sim = PandaSim("reach")
@@ -58,16 +53,6 @@ class ReachTask(JaxGoalTask):
             msr_epsilon=(delta,) * 3,
             grid_dims=(0, 1),
         )
-
-    def compute_reward(self, achieved_goal, desired_goal):
-        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-        if self.config.reward_type == "dense":
-            return -d
-        return -(d > self.config.distance_threshold).astype(jnp.float32)
-
-    def is_success(self, achieved_goal, desired_goal):
-        d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-        return d < self.config.distance_threshold
 
     def reset_one(self, key: jax.Array) -> State:
         goal = self.sample_goal(key)
