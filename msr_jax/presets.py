@@ -67,7 +67,13 @@ def preset(algo: str, task: str, name: str = "fast", msr: MSRConfig = MSRConfig(
         if family == "point":
             cfg = dataclasses.replace(cfg, hidden=(64, 64), num_envs=8, updates_per_step=1, init_alpha=0.1,
                                       learning_starts=1_000, total_steps=40_000, chunk_steps=4_000)
+        elif family == "panda":
+            # 16 envs, 2 gradient steps per vector step: an update-to-data ratio of 1/8
+            # that keeps a 2-core CPU busy on learning rather than waiting on physics.
+            cfg = dataclasses.replace(cfg, num_envs=16, updates_per_step=2, learning_starts=2_000,
+                                      init_alpha=0.1, total_steps=400_000 if task.startswith("reach") else 2_000_000,
+                                      chunk_steps=16 * 1_000)
         else:
-            cfg = dataclasses.replace(cfg, num_envs=64, updates_per_step=8, learning_starts=10_000,
-                                      chunk_steps=64 * 500)
+            cfg = dataclasses.replace(cfg, num_envs=16, updates_per_step=4, learning_starts=10_240,
+                                      chunk_steps=16 * 1_000)
     return dataclasses.replace(cfg, msr=msr)
