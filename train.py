@@ -157,7 +157,7 @@ def main(argv=None) -> dict:
             args = dataclasses.replace(_resumed_args(args.resume), progress=progress)
         cfg, env = build(args)
         from msr_jax.agents import make_train
-        from msr_jax.run import RunDirError, prepare_run_dir, run
+        from msr_jax.run import prepare_run_dir, run
 
         agent = make_train(cfg, env)
         name = f"{args.algo}-{args.task}{'-msr' if args.msr else ''}"

@@ -29,7 +29,6 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402  (XLA:CPU flags first)
 import jax  # noqa: E402
 
 from envs import make_env  # noqa: E402

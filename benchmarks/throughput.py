@@ -18,9 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402  (XLA:CPU flags first)
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
 from envs import AutoResetGoalEnv, make_env  # noqa: E402
 from msr_jax.run import machine_info  # noqa: E402

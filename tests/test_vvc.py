@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-pytest.importorskip("jsbsim")
+import jsbsim  # noqa: E402,F401  (a dependency: fail loudly if it is missing)
 
 from envs.core import AutoResetGoalEnv  # noqa: E402
 from envs.hostpool import HostPool  # noqa: E402

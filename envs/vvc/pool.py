@@ -25,7 +25,6 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from envs.core import GoalSpec, State
 from envs.vvc import task

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import jax
@@ -104,6 +103,3 @@ def check_positive(cfg, *names: str) -> None:
         if not value > 0:
             raise ValueError(f"{type(cfg).__name__}.{name}: must be > 0, got {value}")
 
-
-def replace(cfg, **changes):
-    return dataclasses.replace(cfg, **changes)
