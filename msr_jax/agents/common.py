@@ -3,12 +3,26 @@
 from __future__ import annotations
 
 import math
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from msr_jax.msr import MSRConfig, msr_loss
+
+
+class Agent(NamedTuple):
+    """What `make_train` returns: pure functions of the run, vmappable over seeds."""
+
+    init: Callable  # (rng, msr_hp=None) -> TrainState
+    train_chunk: Callable  # TrainState -> (TrainState, metrics)
+    train: Callable  # rng -> (TrainState, metrics per chunk): the whole run
+    num_chunks: int
+    steps_per_chunk: int  # env steps
+    policy_dist: Callable  # (params, obs, goal) -> (mean, log_std) (pre-tanh for SAC)
+    act: Callable  # deterministic: (params, obs, goal) -> action
+    params_of: Callable  # TrainState -> the actor's params
 
 
 @struct.dataclass

@@ -9,7 +9,6 @@ is not mistaken for a terminated one.
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -18,6 +17,7 @@ from flax import struct
 
 from envs.core import AutoResetGoalEnv, GoalEnv, State
 from msr_jax.agents.common import (
+    Agent,
     EpisodeStats,
     check_positive,
     chunk_layout,
@@ -77,17 +77,6 @@ class TrainState:
     rng: jax.Array
     step: jax.Array  # vector env steps taken
     updates: jax.Array  # minibatch gradient steps taken
-
-
-class Agent(NamedTuple):
-    init: Callable
-    train_chunk: Callable
-    train: Callable
-    num_chunks: int
-    steps_per_chunk: int
-    policy_dist: Callable
-    act: Callable
-    params_of: Callable
 
 
 @struct.dataclass

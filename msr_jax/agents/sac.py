@@ -11,7 +11,6 @@ in `TrainState.msr_hp`).
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +20,7 @@ from flax import struct
 from envs.core import AutoResetGoalEnv, GoalEnv, State
 from msr_jax import replay
 from msr_jax.agents.common import (
+    Agent,
     EpisodeStats,
     check_positive,
     chunk_layout,
@@ -89,17 +89,6 @@ class TrainState:
     rng: jax.Array
     step: jax.Array  # vector env steps taken
     updates: jax.Array  # gradient steps taken
-
-
-class Agent(NamedTuple):
-    init: Callable
-    train_chunk: Callable
-    train: Callable
-    num_chunks: int
-    steps_per_chunk: int  # env steps
-    policy_dist: Callable  # (params, obs, goal) -> (mean, log_std), pre-tanh
-    act: Callable  # deterministic: (params, obs, goal) -> action
-    params_of: Callable  # TrainState -> the actor's params
 
 
 def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
