@@ -20,8 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import re
 import statistics
 import sys
 import time
@@ -36,7 +34,7 @@ from msr_jax.agents import make_train  # noqa: E402
 from msr_jax.agents.ppo import PPOConfig  # noqa: E402
 from msr_jax.agents.sac import SACConfig  # noqa: E402
 from msr_jax.msr import MSRConfig  # noqa: E402
-from msr_jax.run import machine_info  # noqa: E402
+from msr_jax.run import device_tag, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -133,8 +131,7 @@ def main(argv=None):
     for algo in args.algos:
         size = args.sac_steps if algo == "sac" else args.ppo_rollouts
         result["results"][algo] = measure(algo, args.n, args.repeats, size)
-    kind = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else f"{os.cpu_count()}core"
-    tag = args.tag or re.sub(r"[^A-Za-z0-9]+", "-", f"{jax.default_backend()}-{kind}").strip("-").lower()
+    tag = args.tag or device_tag()
     out = Path(args.out) / f"msr_overhead-{tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))

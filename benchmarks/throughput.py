@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import re
 import sys
 import time
 from pathlib import Path
@@ -21,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 
 from envs import AutoResetGoalEnv, make_env  # noqa: E402
-from msr_jax.run import machine_info  # noqa: E402
+from msr_jax.run import device_tag, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -66,8 +64,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if min(args.batches) < 1 or args.steps < 1 or args.repeats < 1:
         p.error("batches, steps and repeats must be >= 1")
-    kind = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else f"cpu-{os.cpu_count()}core"
-    tag = re.sub(r"[^A-Za-z0-9]+", "-", kind).strip("-").lower()
+    tag = device_tag()
     rows = []
     for b in args.batches:
         row = measure(args.task, b, args.steps, args.repeats)
@@ -90,7 +87,7 @@ def main(argv=None):
         ax.loglog([r["batch"] for r in rows], [r["agent_steps_per_s"] for r in rows], "o-")
         ax.set_xlabel("parallel envs")
         ax.set_ylabel("agent steps / s")
-        ax.set_title(f"{args.task} on {kind}")
+        ax.set_title(f"{args.task} on {tag}")
         ax.grid(True, which="both", alpha=0.3)
         fig.tight_layout()
         fig.savefig(path.with_suffix(".png"), dpi=120)

@@ -83,6 +83,10 @@ def heatmaps(
         mean = np.nanmean(z) if np.isfinite(z).any() else float("nan")
         ax.text(0.02, 0.98, f"mean {mean:.3g}", transform=ax.transAxes, va="top", ha="left", fontsize=9,
                 bbox={"facecolor": "white", "alpha": 0.7, "edgecolor": "none"})
+    return _save(fig, path, title)
+
+
+def _save(fig, path, title=None) -> str:
     if title:
         fig.suptitle(title)
     path = os.fspath(path)
@@ -137,10 +141,4 @@ def training_curves(
         ax.set_xlabel(x)
         ax.set_title(c)
         ax.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    path = os.fspath(path)
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return _save(fig, path, title)

@@ -86,6 +86,14 @@ def machine_info() -> dict:
     }
 
 
+def device_tag() -> str:
+    """A file-name-safe name of this machine's accelerator (or CPU core count)."""
+    import re
+
+    kind = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else f"cpu-{os.cpu_count()}core"
+    return re.sub(r"[^A-Za-z0-9]+", "-", kind).strip("-").lower()
+
+
 class TraceCounter:
     """Wraps a function so each trace (i.e. each compilation) is counted."""
 
@@ -99,13 +107,12 @@ class TraceCounter:
 
 
 def _seed_stats(metrics: dict) -> dict:
+    """Mean over seeds of every metric; the headline ones also get their std."""
     row = {}
     for k, v in metrics.items():
-        v = np.asarray(v, np.float64)
-        finite = np.isfinite(v).any()
-        row[k] = float(np.nanmean(v)) if finite else float("nan")
+        row[k], std = _mean_std(v)
         if k in HEADLINE:
-            row[k + "_std"] = float(np.nanstd(v)) if finite else float("nan")
+            row[k + "_std"] = std
     return row
 
 

@@ -62,6 +62,15 @@ class EpisodeStats:
         }
 
 
+def whole_run(init, train_chunk, num_chunks: int):
+    """`train(rng)`: the entire run as one function (a scan over chunks)."""
+
+    def train(rng):
+        return jax.lax.scan(lambda ts, _: train_chunk(ts), init(rng), None, length=num_chunks)
+
+    return train
+
+
 def msr_hparams(msr: MSRConfig, spec) -> dict:
     """The traced MSR hyper-parameters (vmappable: one value per run)."""
     eps = spec.msr_epsilon if msr.epsilon is None else msr.epsilon

@@ -27,6 +27,7 @@ from msr_jax.agents.common import (
     msr_hparams,
     msr_term,
     validate_msr_epsilon,
+    whole_run,
 )
 from msr_jax.msr import MSRConfig
 from msr_jax.networks import SquashedGaussianActor, TwinQNetwork, tanh_gaussian_sample
@@ -235,12 +236,8 @@ def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
         metrics["env_steps"] = ts.step * E
         return ts, metrics
 
-    def train(rng):
-        ts = init(rng)
-        return jax.lax.scan(lambda ts, _: train_chunk(ts), ts, None, length=num_chunks)
-
     return Agent(
-        init=init, train_chunk=train_chunk, train=train, num_chunks=num_chunks,
+        init=init, train_chunk=train_chunk, train=whole_run(init, train_chunk, num_chunks), num_chunks=num_chunks,
         steps_per_chunk=steps_per_chunk * E, policy_dist=policy_dist, act=act,
         params_of=lambda ts: ts.actor_params,
     )
