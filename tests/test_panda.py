@@ -82,12 +82,12 @@ class Harness:
 
 @pytest.fixture(scope="module")
 def reach():
-    return Harness(ReachTask(ReachConfig()))
+    return Harness(ReachTask(ReachConfig(backend="mjx")))  # C MuJoCo: tests/test_panda_backend.py
 
 
 @pytest.fixture(scope="module")
 def push():
-    return Harness(PushTask(PushConfig()))
+    return Harness(PushTask(PushConfig(backend="mjx")))
 
 
 # --- facts of the model (C MuJoCo) --------------------------------------------

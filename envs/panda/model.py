@@ -282,29 +282,52 @@ def xml_path(task: str) -> str:
     return os.path.join(ASSETS, f"{task}.xml")
 
 
-# --- MJX simulation shared by the tasks -----------------------------------------
+# --- simulation shared by the tasks ---------------------------------------------
+
+# Physics backends of the tasks' `backend` config field; "auto" is resolved
+# when the env is built (`resolve_backend`).
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+def check_backend(task: str, backend: str, threads: int = 0) -> None:
+    """The config checks of the physics backend; one-line errors."""
+    if backend not in BACKENDS:
+        raise ValueError(f"{task}: backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
+    if threads < 0:
+        raise ValueError(f"{task}: mujoco_threads must be >= 0 (0: one per CPU), got {threads}")
+
+
+def resolve_backend(backend: str) -> str:
+    """"auto" -> C MuJoCo on a CPU JAX backend (several times faster there),
+    MJX on an accelerator (where it runs thousands of envs in parallel)."""
+    if backend == "auto":
+        return "mujoco" if jax.default_backend() == "cpu" else "mjx"
+    if backend not in BACKENDS:
+        raise ValueError(f"panda: backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
+    return backend
 
 
 class PandaSim:
-    """The MJX model of one scene and the control step both tasks use.
+    """The model of one scene and the control step both tasks use.
 
-    The per-env simulation state kept in `State.sim` is small: ``qpos``,
-    ``qvel`` and the constraint solver's warm start ``qacc_warmstart``; an
-    `mjx.Data` is rebuilt from them on a template each step (everything else in
-    it is recomputed by `mjx.forward`).
+    The per-env simulation state kept in `State.sim` is small and the same for
+    both backends: ``qpos``, ``qvel`` and the constraint solver's warm start
+    ``qacc_warmstart``. `backend` "mjx" rebuilds an `mjx.Data` from them on a
+    template each step (everything else in it is recomputed by `mjx.forward`);
+    "mujoco" steps C MuJoCo on the host (`envs.panda.host`). "auto" picks by
+    `jax.default_backend()`.
     """
 
-    def __init__(self, task: str, xml: str | None = None, substeps: int | None = None):
+    def __init__(self, task: str, xml: str | None = None, substeps: int | None = None,
+                 backend: str = "mjx", threads: int = 0):
         import mujoco
-        from mujoco import mjx
 
         self.task = task
+        self.backend = resolve_backend(backend)
         self.mj_model = (
             mujoco.MjModel.from_xml_string(xml) if xml is not None else mujoco.MjModel.from_xml_path(xml_path(task))
         )
         self.substeps = int(substeps if substeps is not None else round(0.04 / self.mj_model.opt.timestep))
-        self.mx = mjx.put_model(self.mj_model)
-        self.template = mjx.make_data(self.mx)
         self.ee_site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, "ee")
         self.arm_jnt = np.array(
             [mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_JOINT, f"joint{i + 1}") for i in range(7)]
@@ -324,9 +347,20 @@ class PandaSim:
         mm = self.mj_model
         assert mm.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST and not mm.dof_damping.any()
         assert (mm.actuator_trnid[:, 0] == self.arm_jnt).all() and (mm.actuator_gear[:, 0] == 1).all()
+        if self.backend == "mujoco":
+            from envs.panda.host import HostPhysics
+
+            self.host = HostPhysics(mm, self.substeps, threads)
+            self._physics = self.host.advance
+            return
+        from mujoco import mjx
+
+        self.mx = mjx.put_model(mm)
+        self.template = mjx.make_data(self.mx)
         self._kv = jnp.asarray(-mm.actuator_biasprm[:, 2], jnp.float32)  # position actuator: biasprm = (0, -kp, -kv)
         self._force_hi = jnp.asarray(mm.actuator_forcerange[:, 1] * (1 - 1e-6), jnp.float32)
         self._joint_force_hi = jnp.asarray(mm.jnt_actfrcrange[self.arm_jnt, 1] * (1 - 1e-6), jnp.float32)
+        self._physics = self._mjx_physics
 
     def initial_sim(self, qpos):
         return {
@@ -357,12 +391,17 @@ class PandaSim:
         return mjx.euler(self.mx.replace(dof_damping=damping), d)
 
     def control_step(self, sim, action):
-        """One 25 Hz control step: returns (new sim, mjx.Data with fresh kinematics)."""
-        from mujoco import mjx
-
+        """One 25 Hz control step: returns (new sim, data with fresh kinematics:
+        an `mjx.Data`, or `host.HostKinematics` with the fields the tasks read)."""
         a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
         q = sim["qpos"][:7]
         target = jnp.clip(q + 0.05 * a, self.q_low, self.q_high)
+        return self._physics(sim, target)
+
+    def _mjx_physics(self, sim, target):
+        """`substeps` MJX steps with the joint targets held in ``ctrl``."""
+        from mujoco import mjx
+
         d = self.template.replace(
             qpos=sim["qpos"], qvel=sim["qvel"], qacc_warmstart=sim["qacc_warmstart"], ctrl=target
         )

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import GoalSpec, DistanceGoalTask, check_distance_task_config, State, make_state
-from envs.panda.model import CUBE_HALF, CUBE_START, PandaSim
+from envs.panda.model import CUBE_HALF, CUBE_START, PandaSim, check_backend
 
 
 @dataclasses.dataclass(frozen=True)
@@ -28,9 +28,14 @@ class PushConfig:
     distance_threshold: float = 0.05
     reward_type: str = "sparse"  # "dense": −d ; "sparse": −1[d > δ]
     max_episode_steps: int = 50
+    # Physics: "mjx", "mujoco" (C MuJoCo on host threads, one callback per step)
+    # or "auto" (resolved when the env is built: "mujoco" on CPU, "mjx" otherwise).
+    backend: str = "auto"
+    mujoco_threads: int = 0  # host threads of the "mujoco" backend (0: one per CPU)
 
     def __post_init__(self):
         check_distance_task_config("push", self)
+        check_backend("push", self.backend, self.mujoco_threads)
         if self.goal_range <= 0:
             raise ValueError(f"push: goal_range must be > 0, got {self.goal_range}")
         if not 0 <= self.obj_xy_range <= 0.5:
@@ -61,7 +66,7 @@ def quat_rotate(q, v):
 class PushTask(DistanceGoalTask):
     def __init__(self, config: PushConfig = PushConfig()):
         self.config = config
-        self.sim = PandaSim("push")
+        self.sim = PandaSim("push", backend=config.backend, threads=config.mujoco_threads)
         self.obs_dim = 18
         self.goal_dim = 3
         self.action_dim = 7

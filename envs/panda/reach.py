@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import GoalSpec, DistanceGoalTask, check_distance_task_config, State, make_state
-from envs.panda.model import PandaSim
+from envs.panda.model import PandaSim, check_backend
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,9 +24,14 @@ class ReachConfig:
     distance_threshold: float = 0.01
     reward_type: str = "dense"  # "dense": −d ; "sparse": −1[d > δ]
     max_episode_steps: int = 50
+    # Physics: "mjx", "mujoco" (C MuJoCo on host threads, one callback per step)
+    # or "auto" (resolved when the env is built: "mujoco" on CPU, "mjx" otherwise).
+    backend: str = "auto"
+    mujoco_threads: int = 0  # host threads of the "mujoco" backend (0: one per CPU)
 
     def __post_init__(self):
         check_distance_task_config("reach", self)
+        check_backend("reach", self.backend, self.mujoco_threads)
         if self.goal_range <= 0:
             raise ValueError(f"reach: goal_range must be > 0, got {self.goal_range}")
 
@@ -39,7 +44,7 @@ class ReachConfig:
 class ReachTask(DistanceGoalTask):
     def __init__(self, config: ReachConfig = ReachConfig()):
         self.config = config
-        self.sim = PandaSim("reach")
+        self.sim = PandaSim("reach", backend=config.backend, threads=config.mujoco_threads)
         self.obs_dim = 6
         self.goal_dim = 3
         self.action_dim = 7

@@ -1,0 +1,160 @@
+"""C MuJoCo physics for the Panda tasks: a batch of scenes stepped on host
+threads behind ONE `jax.pure_callback` per control step.
+
+The simulation state stays in JAX (`State.sim`: ``qpos``, ``qvel``,
+``qacc_warmstart``, float32), so the env is as pure, checkpointable and
+deterministic as the MJX one: the callback loads the given states into a
+`mujoco.batch.Batch`, runs ``mj_step`` ``substeps`` times with the joint
+targets held in ``ctrl`` (as the MJX path holds them), and returns the new
+states plus the position-stage kinematics the tasks read (``site_xpos``,
+``xaxis``, ``xanchor``), current at the new state. Nothing persists between
+calls but scratch memory: every input the step reads is written on each call.
+
+Why `mujoco.batch` rather than `mujoco.rollout`: rollout returns neither the
+constraint solver's warm start after the last substep nor kinematics at the
+final state; the batch does both (``stage=mjSTAGE_POS``), threads across
+simulations with the GIL released, and is bit-identical to a loop over one
+``MjData`` per simulation at any thread count. Raw stepping costs the same as
+rollout; the position stage adds ~10 % (measured in benchmarks/throughput.py).
+
+Under `jax.vmap` (one env lifted to a batch, then maybe over seeds) the
+callback is called once with every leading axis (``vmap_method="broadcast_all"``)
+and flattens them into one batch of simulations.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import os
+import threading
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Batches kept per simulation count (training, evaluation and tests use a few sizes).
+_MAX_CACHED = 8
+
+
+class HostKinematics(NamedTuple):
+    """The fields of an `mjx.Data` the tasks read after a control step."""
+
+    qpos: jax.Array  # [nq]
+    qvel: jax.Array  # [nv]
+    site_xpos: jax.Array  # [nsite, 3]
+    xaxis: jax.Array  # [njnt, 3]
+    xanchor: jax.Array  # [njnt, 3]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Layout:
+    """Column slices of the packed callback input and output (one array each
+    way: a callback's cost grows with its number of arguments)."""
+
+    nq: int
+    nv: int
+    nu: int
+    nsite: int
+    njnt: int
+
+    @property
+    def n_in(self) -> int:  # qpos, qvel, qacc_warmstart, ctrl
+        return self.nq + 2 * self.nv + self.nu
+
+    @property
+    def n_out(self) -> int:  # qpos, qvel, qacc_warmstart, site_xpos, xaxis, xanchor
+        return self.nq + 2 * self.nv + 3 * self.nsite + 6 * self.njnt
+
+    def split(self, packed, sizes):
+        out, c = [], 0
+        for n in sizes:
+            out.append(packed[..., c : c + n])
+            c += n
+        return out
+
+    def split_in(self, packed):
+        return self.split(packed, (self.nq, self.nv, self.nv, self.nu))
+
+    def split_out(self, packed):
+        return self.split(packed, (self.nq, self.nv, self.nv, 3 * self.nsite, 3 * self.njnt, 3 * self.njnt))
+
+
+class _Sims:
+    """A `mujoco.batch.Batch` of n simulations and its bound fields."""
+
+    def __init__(self, model, n: int, threads: int):
+        import mujoco
+        from mujoco import batch
+
+        self.batch = batch.Batch(model, nsim=n, nthread=min(n, threads))
+        b = self.batch
+        self.inputs = (b.bind("qpos"), b.bind("qvel"), b.bind("qacc_warmstart"), b.bind("ctrl"))
+        self.time = b.bind("time")
+        self.outputs = (b.bind("qpos"), b.bind("qvel"), b.bind("qacc_warmstart"),
+                        b.bind("site_xpos"), b.bind("xaxis"), b.bind("xanchor"))
+        self.stage = mujoco.mjtStage.mjSTAGE_POS.value
+
+
+class HostPhysics:
+    """`advance(sim, ctrl)`: one control step of `substeps` C MuJoCo steps."""
+
+    def __init__(self, mj_model, substeps: int, threads: int = 0):
+        if threads < 0:
+            raise ValueError(f"panda: mujoco_threads must be >= 0 (0: one per CPU), got {threads}")
+        self.model = mj_model
+        self.substeps = int(substeps)
+        self.threads = threads or os.cpu_count() or 1
+        m = mj_model
+        self.layout = _Layout(m.nq, m.nv, m.nu, m.nsite, m.njnt)
+        self._sims: collections.OrderedDict[int, _Sims] = collections.OrderedDict()
+        # A Batch must not be called from two threads at once; XLA may run
+        # independent callbacks concurrently.
+        self._lock = threading.Lock()
+
+    def _get(self, n: int) -> _Sims:
+        sims = self._sims.get(n)
+        if sims is None:
+            sims = self._sims[n] = _Sims(self.model, n, self.threads)
+            if len(self._sims) > _MAX_CACHED:
+                self._sims.popitem(last=False)
+        self._sims.move_to_end(n)
+        return sims
+
+    def host_step(self, packed: np.ndarray) -> np.ndarray:
+        """[..., n_in] float32 -> [..., n_out] float32, any leading axes."""
+        packed = np.asarray(packed)
+        lead = packed.shape[:-1]
+        flat = packed.reshape(-1, self.layout.n_in)
+        n = flat.shape[0]
+        out = np.empty((n, self.layout.n_out), np.float32)
+        if n == 0:
+            return out.reshape((*lead, self.layout.n_out))
+        with self._lock:
+            sims = self._get(n)
+            for view, value in zip(sims.inputs, self.layout.split_in(flat)):
+                view[...] = value
+            sims.time[...] = 0.0  # unused by the physics; keeps every call's rows alike
+            sims.batch.step(nstep=self.substeps, stage=sims.stage)
+            c = 0
+            for view in sims.outputs:
+                w = int(np.prod(view.shape[1:]))
+                out[:, c : c + w] = view.reshape(n, w)
+                c += w
+        return out.reshape((*lead, self.layout.n_out))
+
+    def advance(self, sim: dict, ctrl: jax.Array):
+        """One env's (vmappable) control step: returns (new sim, `HostKinematics`)."""
+        L = self.layout
+        packed = jnp.concatenate([sim["qpos"], sim["qvel"], sim["qacc_warmstart"], ctrl]).astype(jnp.float32)
+        result = jax.pure_callback(
+            self.host_step,
+            jax.ShapeDtypeStruct((L.n_out,), jnp.float32),
+            packed,
+            vmap_method="broadcast_all",
+        )
+        qpos, qvel, warm, site, axis, anchor = L.split_out(result)
+        new = {"qpos": qpos, "qvel": qvel, "qacc_warmstart": warm}
+        kin = HostKinematics(qpos, qvel, site.reshape(L.nsite, 3), axis.reshape(L.njnt, 3), anchor.reshape(L.njnt, 3))
+        return new, kin
