@@ -29,6 +29,8 @@ class Args:
     """GC-SAC, HER (SAC + hindsight relabelling) or GC-PPO."""
     task: str = "point"
     """Task name (see envs.TASKS)."""
+    backend: Literal["auto", "mjx", "mujoco"] = "auto"
+    """Physics of reach/push: MJX, C MuJoCo on host threads, or auto (mujoco on CPU, mjx otherwise)."""
     msr: bool = False
     """Add the MSR regulariser (the paper's MSR-* rows)."""
     preset: Literal["fast", "paper"] = "fast"
@@ -131,7 +133,15 @@ def build(args: Args):
     host_task = args.task == "vvc"
     if host_task and args.num_seeds > 1:
         raise ValueError("num_seeds: the vvc task runs in a host simulator pool and trains one seed per run")
-    env = make_env(args.task, num_envs=cfg.num_envs) if host_task else make_env(args.task)
+    panda_task = args.task in ("reach", "push")
+    if args.backend != "auto" and not panda_task:
+        raise ValueError(f"backend: only the Panda tasks (reach, push) have a physics backend, not {args.task!r}")
+    if host_task:
+        env = make_env(args.task, num_envs=cfg.num_envs)
+    elif panda_task:
+        env = make_env(args.task, backend=args.backend)
+    else:
+        env = make_env(args.task)
     return cfg, env
 
 
