@@ -129,6 +129,16 @@ def seed_map(fn, vmappable: bool = True):
     return one
 
 
+def _run_keys(num_seeds: int, seed_index=None):
+    """`base -> [num_seeds] keys`: one per seed, or the keys of the seeds in `seed_index`."""
+    if seed_index is None:
+        return lambda base: jax.random.split(jax.random.PRNGKey(base), num_seeds)
+    index = np.asarray(seed_index, np.int64)
+    if index.shape != (num_seeds,) or (index < 0).any():
+        raise ValueError(f"seed_index: needs {num_seeds} seeds >= 0, got {seed_index!r}")
+    return lambda base: jax.random.split(jax.random.PRNGKey(base), int(index.max()) + 1)[index]
+
+
 @jax.jit
 def _nonfinite(state, metrics):
     """Which losses and which parts of the train state hold a NaN/Inf."""
@@ -239,8 +249,17 @@ def run(
     continuity_goals: int = 100,
     eval_every: int = 0,
     log=print,
+    msr_hp: dict | None = None,
+    seed_index=None,
 ) -> dict:
-    """Train `num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`."""
+    """Train `num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`.
+
+    For sweeps: `msr_hp` gives each of the `num_seeds` runs its own traced MSR
+    hyper-parameters (`msr_hparams` leaves with a leading run axis), and
+    `seed_index` the seed each run uses (default 0, 1, ...); runs sharing a
+    seed start from the same key and are evaluated on the same goals, so they
+    differ only by their hyper-parameters.
+    """
     if checkpoint_every < 1:
         raise ValueError(f"checkpoint_every: must be >= 1, got {checkpoint_every}")
     if continuity_goals < 0 or eval_every < 0:
@@ -256,11 +275,13 @@ def run(
     vmappable = getattr(env, "vmappable", True)
     if not vmappable and num_seeds != 1:
         raise ValueError("num_seeds: a host-simulated env trains one seed per run")
-    keys = jax.random.split(jax.random.PRNGKey(seed), num_seeds)
+    run_keys = _run_keys(num_seeds, seed_index)
+    keys = run_keys(seed)
     chunk_fn = TraceCounter(seed_map(agent.train_chunk, vmappable))
     chunk = jax.jit(chunk_fn, donate_argnums=0)
     t_start = time.perf_counter()
-    state = jax.jit(seed_map(agent.init, vmappable))(keys)
+    init_args = (keys,) if msr_hp is None else (keys, msr_hp)
+    state = jax.jit(seed_map(agent.init, vmappable))(*init_args)
     ckpt = Checkpointer(path, keep_checkpoints)
     start = 0
     if resume:
@@ -286,7 +307,7 @@ def run(
     metrics_log = _CsvLog(path / "metrics.csv", start)
     timing_log = _CsvLog(path / "timing.csv", start)
     total = agent.num_chunks * agent.steps_per_chunk
-    rates, compile_time = [], 0.0
+    rates, compile_time, last = [], 0.0, None
     try:
         with _progress(progress) as bar, _stop_on_signals() as stop:
             task = bar.add_task("training", total=total, completed=start * agent.steps_per_chunk,
@@ -311,13 +332,14 @@ def run(
                 row = {"chunk": i, **_seed_stats(metrics)}
                 if periodic is not None:
                     due = (i + 1) % eval_every == 0 or i + 1 == agent.num_chunks
-                    keys_i = jax.random.split(jax.random.PRNGKey(seed + 20_000 + i), num_seeds)
+                    keys_i = run_keys(seed + 20_000 + i)
                     ev = jax.device_get(periodic(agent.params_of(state), keys_i)) if due else None
                     names = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate")
                     for name in names:
                         val = _seed_stats({name: ev[name]})[name] if ev is not None and name in ev else float("nan")
                         row["eval_" + name] = val
                 metrics_log.write(row)
+                last = metrics
                 rate = agent.steps_per_chunk * num_seeds / dt
                 timing_log.write({"chunk": i, "wall_time_s": time.perf_counter() - t_train, "chunk_s": dt,
                                   "steps_per_second": rate})
@@ -337,7 +359,7 @@ def run(
         ckpt.close()
 
     t_eval = time.perf_counter()
-    eval_keys = jax.random.split(jax.random.PRNGKey(seed + 10_000), num_seeds)
+    eval_keys = run_keys(seed + 10_000)
     final = evaluator(eval_episodes, continuity_goals, grids=continuity_goals > 0)
     results = jax.device_get(final(agent.params_of(state), eval_keys))
     results, grids = results if continuity_goals > 0 else (results, None)
@@ -352,6 +374,8 @@ def run(
             summary.update({f"{k}_std" if j else k: x for j, x in enumerate(_mean_std(v))})
     summary.update({
         "per_seed": {k: np.asarray(v).tolist() for k, v in results.items()},
+        # The last chunk's training metrics of each seed (a sweep's runs are told apart here).
+        **({"final_chunk_per_seed": {k: np.asarray(v).tolist() for k, v in last.items()}} if last else {}),
         "eval_time_s": time.perf_counter() - t_eval,
         "eval_episodes": eval_episodes,
         "num_seeds": num_seeds,
