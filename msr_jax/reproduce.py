@@ -49,6 +49,8 @@ ALGO_NAMES = {"sac": "MSR-GC-SAC", "her": "MSR-HER", "ppo": "MSR-GC-PPO"}
 ABLATIONS = {"epsilon": "epsilon", "strength": "strength", "lambda": "strength", "beta": "beta",
              "num_perturbations": "num_perturbations", "n": "num_perturbations"}
 TRACED = ("epsilon", "strength", "beta")
+WALL_NOTE = ("Wall time: the run's summary.json (compilation and evaluation included; a resumed run counts its "
+             "last session only).")
 SYMBOLS = {"epsilon": "ε'", "strength": "λ", "beta": "β", "num_perturbations": "N"}
 
 
@@ -383,6 +385,7 @@ def plan_rows(a: Args, out: Path) -> Plan:
         "success columns in %. In parentheses: the paper's mean (Tables 1, 7, 8, 9); — where it gives none.",
         "D_KL(π_{g+ε}, π_g), return gap J(π_{g+ε}) − J(π_g) and adjacent success over the 11 × 11 grids "
         "around achievable goals (SPEC §4); J and success % over the evaluation episodes.",
+        WALL_NOTE,
     ]
     return plan
 
@@ -450,6 +453,7 @@ def plan_ablation(a: Args, out: Path) -> Plan:
         f"Each row: {ALGO_NAMES[a.algo]} with {SYMBOLS[param]} set as shown, the other MSR settings at the "
         f"paper's defaults; {how}.",
         "Mean ± std over seeds (population std over the seeds with a finite value); success columns in %.",
+        WALL_NOTE,
     ]
     return plan
 

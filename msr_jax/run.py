@@ -384,7 +384,9 @@ def run(
         "wall_time_s": time.perf_counter() - t_start,
         "train_time_s": train_time,
         "compile_time_s": compile_time,
-        "steps_per_second": float(np.median(rates)) if rates else total * num_seeds / max(compile_time, 1e-9),
+        # Without a second chunk, the first (compile included); NaN if no chunk ran (resumed at the end).
+        "steps_per_second": (float(np.median(rates)) if rates
+                             else total * num_seeds / compile_time if compile_time > 0 else float("nan")),
         "chunk_traces": chunk_fn.traces,
         "machine": machine_info(),
     })
