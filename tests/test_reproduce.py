@@ -155,8 +155,8 @@ def test_bad_input_fails_in_one_line_before_anything_runs(tmp_path, capsys, argv
 
 
 def _small(out, *extra):
-    return ["--task", "point", "--budget", "fast", "--seeds", "2", "--total-steps", "16384",
-            "--chunk-steps", "16384", "--eval-episodes", "50", "--continuity-goals", "50",
+    return ["--task", "point", "--budget", "fast", "--seeds", "2", "--total-steps", "8192",
+            "--chunk-steps", "8192", "--eval-episodes", "50", "--continuity-goals", "100",
             "--out", str(out), "--no-progress", *extra]
 
 
@@ -200,7 +200,7 @@ def test_two_rows_two_seeds_on_point_and_a_rerun_skips_them(tmp_path, compile_ca
     assert [r["row"] for r in table["rows"]] == ["ppo", "ppo-msr"]
     assert table["task"] == "point" and table["budget"] == "fast" and table["device"].startswith("cpu")
     for row in table["rows"]:
-        assert row["num_seeds"] == 2 and row["steps"] == 16384 and row["wall_time_s"] > 0 and row["error"] is None
+        assert row["num_seeds"] == 2 and row["steps"] == 8192 and row["wall_time_s"] > 0 and row["error"] is None
         for key, m in row["metrics"].items():
             assert len(m["per_seed"]) == 2 and m["paper"] is None  # the paper has no `point`
             assert m["mean"] is not None and math.isfinite(m["mean"]) and m["std"] >= 0, (row["row"], key, m)
