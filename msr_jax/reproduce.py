@@ -20,11 +20,9 @@ array shapes, so it loops, one run per value.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
