@@ -60,6 +60,8 @@ class Args:
     msr_num_perturbations: int = 16
     msr_margin: Literal["sample", "batch"] = "sample"
     """Hinge per sample (Algorithm 1) or on the batch mean KL (Eq. 6)."""
+    time_budget: Optional[float] = None
+    """Minutes of training after which the run stops, checkpoints and is evaluated (resumable)."""
     checkpoint_every: int = 10
     """Save the whole train state every this many chunks (and at the end)."""
     keep_checkpoints: int = 3
@@ -163,8 +165,12 @@ def main(argv=None) -> dict:
     args = tyro.cli(Args, args=argv)
     try:
         if args.resume is not None:
-            progress = args.progress
-            args = dataclasses.replace(_resumed_args(args.resume), progress=progress)
+            given = args
+            args = _resumed_args(args.resume)
+            args = dataclasses.replace(args, progress=given.progress,
+                                       time_budget=args.time_budget if given.time_budget is None else given.time_budget)
+        if args.time_budget is not None and not args.time_budget > 0:
+            raise ValueError(f"--time-budget: must be > 0 minutes, got {args.time_budget}")
         cfg, env = build(args)
         from msr_jax.agents import make_train
         from msr_jax.run import prepare_run_dir, run
@@ -192,6 +198,7 @@ def main(argv=None) -> dict:
             checkpoint_every=args.checkpoint_every, keep_checkpoints=args.keep_checkpoints,
             resume=args.resume is not None,
             continuity_goals=args.continuity_goals, eval_every=args.eval_every,
+            time_budget_s=None if args.time_budget is None else 60.0 * args.time_budget,
         )
     except (TrainingDiverged, CheckpointError) as err:
         print(f"error: {err}", file=sys.stderr)

@@ -251,6 +251,7 @@ def run(
     log=print,
     msr_hp: dict | None = None,
     seed_index=None,
+    time_budget_s: float | None = None,
 ) -> dict:
     """Train `num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`.
 
@@ -259,9 +260,15 @@ def run(
     `seed_index` the seed each run uses (default 0, 1, ...); runs sharing a
     seed start from the same key and are evaluated on the same goals, so they
     differ only by their hyper-parameters.
+
+    `time_budget_s`: stop training after the first chunk that ends past this
+    many seconds of training (compilation included), checkpoint, and evaluate
+    as if the run had ended; `--resume` continues it towards `total_steps`.
     """
     if checkpoint_every < 1:
         raise ValueError(f"checkpoint_every: must be >= 1, got {checkpoint_every}")
+    if time_budget_s is not None and time_budget_s <= 0:
+        raise ValueError(f"time_budget: must be > 0, got {time_budget_s}")
     if continuity_goals < 0 or eval_every < 0:
         raise ValueError("continuity_goals and eval_every: must be >= 0")
     if resume:
@@ -313,6 +320,7 @@ def run(
             task = bar.add_task("training", total=total, completed=start * agent.steps_per_chunk,
                                 rate="-", ret="-", succ="-")
             t_train = time.perf_counter()
+            done, out_of_time = start, False
             for i in range(start, agent.num_chunks):
                 t0 = time.perf_counter()
                 state, metrics = chunk(state)
@@ -346,12 +354,18 @@ def run(
                 bar.update(task, completed=(i + 1) * agent.steps_per_chunk, rate=f"{rate:,.0f}",
                            ret=f"{row['return_mean']:.2f}", succ=f"{row['success_rate']:.2f}")
                 done = i + 1
-                if done % checkpoint_every == 0 or done == agent.num_chunks or stop["signal"]:
+                out_of_time = (time_budget_s is not None and done < agent.num_chunks
+                               and time.perf_counter() - t_train >= time_budget_s)
+                if done % checkpoint_every == 0 or done == agent.num_chunks or stop["signal"] or out_of_time:
                     ckpt.save(done, state)
                 if stop["signal"]:
                     log(f"{stop['signal']}: checkpoint saved at chunk {done}/{agent.num_chunks}; "
                         f"continue with: python train.py --resume {path}")
                     raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
+                if out_of_time:
+                    log(f"time budget of {time_budget_s:.0f}s reached after chunk {done}/{agent.num_chunks}; "
+                        f"evaluating now (python train.py --resume {path} trains on)")
+                    break
         train_time = time.perf_counter() - t_train
     finally:
         metrics_log.close()
@@ -379,7 +393,9 @@ def run(
         "eval_time_s": time.perf_counter() - t_eval,
         "eval_episodes": eval_episodes,
         "num_seeds": num_seeds,
-        "steps": int(total),
+        "steps": int(done * agent.steps_per_chunk),
+        "planned_steps": int(total),
+        "stopped_by_time_budget": out_of_time,
         "resumed_at_chunk": start,
         "wall_time_s": time.perf_counter() - t_start,
         "train_time_s": train_time,

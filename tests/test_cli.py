@@ -36,6 +36,7 @@ def _cli(*argv, cwd=ROOT):
         (["--total-steps", "-5"], "total_steps"),
         (["--set", "batch_size=300000"], "batch_size"),
         (["--algo", "ppo", "--set", "minibatch_size=1000"], "minibatch_size"),
+        (["--time-budget", "0"], "time-budget"),
     ],
 )
 def test_invalid_options_fail_before_compiling_with_a_reason(tmp_path, argv, needle):

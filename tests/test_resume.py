@@ -20,6 +20,9 @@ SMALL = {
     "her": ["--algo", "her", "--task", "point_sparse", "--total-steps", "8000", "--set", "chunk_steps=2000",
             "learning_starts=500"],
     "ppo": ["--algo", "ppo", "--total-steps", "32768", "--set", "chunk_steps=8192"],
+    # Panda Reach, HER: 4 envs, 4 chunks of 25 vector steps, small networks.
+    "her-reach": ["--algo", "her", "--task", "reach", "--num-envs", "4", "--total-steps", "400", "--set",
+                  "chunk_steps=100", "learning_starts=100", "batch_size=64", "hidden=32,32", "updates_per_step=1"],
 }
 COMMON = ["--no-progress", "--eval-episodes", "50", "--continuity-goals", "0", "--checkpoint-every", "1"]
 
@@ -42,7 +45,7 @@ def _wait_for_checkpoint(run_dir, chunk, proc, timeout=240):
         time.sleep(0.05)
 
 
-@pytest.mark.parametrize("algo", ["sac", "her", "ppo"])
+@pytest.mark.parametrize("algo", ["sac", "her", "ppo", "her-reach"])
 def test_sigkilled_run_resumes_to_bit_identical_params(tmp_path, algo):
     _main(tmp_path / "full", *SMALL[algo])
     kill_after = random.Random(algo).randint(1, 2)  # 4 chunks: die after chunk 1 or 2
@@ -122,3 +125,16 @@ def test_corrupt_checkpoint_fails_with_a_message_not_a_traceback(tmp_path):
     assert p.returncode == 1, p.stderr
     assert "could not be read" in p.stderr and "Traceback" not in p.stderr
     assert os.path.exists(latest)  # nothing was deleted
+
+
+def test_time_budget_stops_early_evaluates_and_resume_finishes_bit_identical(tmp_path):
+    _main(tmp_path / "full", *SMALL["ppo"])
+    # A budget of ~0: the first chunk (compilation included) already spends it.
+    out = _main(tmp_path / "cut", *SMALL["ppo"], "--time-budget", "1e-6")
+    s = out["summary"]
+    assert s["stopped_by_time_budget"] and s["steps"] == 8192 and s["planned_steps"] == 32768
+    assert 0.0 <= s["success_rate"] <= 1.0 and (tmp_path / "cut" / "checkpoints" / "1").is_dir()
+    out = train.main(["--resume", str(tmp_path / "cut"), "--no-progress", "--time-budget", "60"])
+    assert not out["summary"]["stopped_by_time_budget"] and out["summary"]["steps"] == 32768
+    full, cut = (tmp_path / d / "params.msgpack" for d in ("full", "cut"))
+    assert full.read_bytes() == cut.read_bytes()
