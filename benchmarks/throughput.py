@@ -2,14 +2,25 @@
 actions, inside one jitted `lax.scan` (as training runs it).
 
     python benchmarks/throughput.py --task reach --batches 1 64 1024 8192
+    python benchmarks/throughput.py --task push --backend mjx mujoco --raw --batches 1 8 64 256 1024
 
-Writes benchmarks/results/throughput-<task>-<device>.json and a PNG plot.
+`--backend` (reach, push): the physics, one or several of auto / mjx / mujoco
+(auto: mujoco on CPU, mjx otherwise), timed batch by batch in interleaved
+rounds, so that on a shared machine their ratio is taken under the same load. `--raw`
+also times bare C MuJoCo physics for the same batch and substeps:
+`mujoco.rollout` from each state, ``substeps`` steps at a held joint target per
+agent step, chained in a Python loop (no JAX, no task logic, no resets), on one
+thread per CPU; the ratio mujoco/raw is what the env adds around the physics.
+
+Writes benchmarks/results/throughput-<task>-<device>.json (rows per backend and
+batch, and the ratios per batch) and a PNG plot.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -17,15 +28,41 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 from envs import AutoResetGoalEnv, make_env  # noqa: E402
 from msr_jax.run import device_tag, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
+PANDA = ("reach", "push")
 
 
-def measure(task: str, batch: int, steps: int, repeats: int) -> dict:
-    env = AutoResetGoalEnv(make_env(task))
+def _row(batch: int, steps: int, first: float, times: list[float], **extra) -> dict:
+    return {"batch": batch, "steps_per_call": steps, "compile_s": first, "times_s": times,
+            "agent_steps_per_s": batch * steps / min(times),
+            "agent_steps_per_s_median": batch * steps / sorted(times)[len(times) // 2], **extra}
+
+
+def interleaved(runners: dict, batch: int, steps: int, repeats: int) -> list[dict]:
+    """Times `runners` ({backend: call(i)}) in turn, `repeats` rounds after a first
+    (compiling) call each, so that on a shared machine all see the same load."""
+    first, times = {}, {name: [] for name in runners}
+    for name, call in runners.items():
+        t0 = time.perf_counter()
+        call(0)
+        first[name] = time.perf_counter() - t0
+    for i in range(repeats):
+        for name, call in runners.items():
+            t0 = time.perf_counter()
+            call(1 + i)
+            times[name].append(time.perf_counter() - t0)
+    return [_row(batch, steps, first[n], times[n], backend=n, load_average_1min=os.getloadavg()[0]) for n in runners]
+
+
+def jax_runner(task: str, batch: int, steps: int, backend: str = "auto"):
+    """(backend name, call(i)): `steps` auto-reset env steps of random actions in one jitted scan."""
+    env = make_env(task, backend=backend) if task in PANDA else make_env(task)
+    env = AutoResetGoalEnv(env)
 
     def rollout(state, key):
         def body(carry, k):
@@ -38,20 +75,89 @@ def measure(task: str, batch: int, steps: int, repeats: int) -> dict:
 
     run = jax.jit(rollout, donate_argnums=0)
     state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), batch))
-    t0 = time.perf_counter()
-    state, r = run(state, jax.random.PRNGKey(1))
-    jax.block_until_ready(r)
-    compile_s = time.perf_counter() - t0
-    times = []
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        state, r = run(state, jax.random.PRNGKey(2 + i))
+
+    def call(i):
+        nonlocal state
+        state, r = run(state, jax.random.PRNGKey(1 + i))
         jax.block_until_ready(r)
-        times.append(time.perf_counter() - t0)
-    best = min(times)
-    return {"batch": batch, "steps_per_call": steps, "compile_s": compile_s, "times_s": times,
-            "agent_steps_per_s": batch * steps / best,
-            "agent_steps_per_s_median": batch * steps / sorted(times)[len(times) // 2]}
+
+    return (env.env.task.sim.backend if task in PANDA else "jax"), call
+
+
+def measure(task: str, batch: int, steps: int, repeats: int, backend: str = "auto") -> dict:
+    name, call = jax_runner(task, batch, steps, backend)
+    return interleaved({name: call}, batch, steps, repeats)[0]
+
+
+def raw_runner(task: str, batch: int, steps: int):
+    """call(i): bare `mujoco.rollout` physics, `steps` agent steps of `substeps`
+    each from the reset states, one thread per CPU; and a close()."""
+    import mujoco
+    from mujoco import rollout
+
+    from envs.panda import make
+
+    t = make(task, backend="mujoco")
+    m, substeps = t.sim.mj_model, t.sim.substeps
+    lo, hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    qpos = np.asarray(jax.jit(jax.vmap(t.reset_one))(jax.random.split(jax.random.PRNGKey(0), batch)).sim["qpos"])
+    d = mujoco.MjData(m)
+    state0 = np.empty((batch, mujoco.mj_stateSize(m, spec)))
+    for i in range(batch):
+        d.qpos[:] = qpos[i]
+        mujoco.mj_getState(m, d, state0[i], spec)
+    nthread = (os.cpu_count() or 1) if batch > 1 else 0  # 0: on the calling thread
+    datas = [mujoco.MjData(m) for _ in range(max(nthread, 1))]
+    rng = np.random.default_rng(0)
+    runner = rollout.Rollout(nthread=nthread)
+    q_slice = slice(1, 1 + 7)  # FULLPHYSICS: time, qpos, qvel
+
+    def call(i):
+        state = state0
+        actions = rng.uniform(-1, 1, (steps, batch, 1, m.nu))
+        for k in range(steps):
+            ctrl = np.clip(state[:, None, q_slice] + 0.05 * actions[k], lo, hi)
+            out, _ = runner.rollout(m, datas, state, ctrl, nstep=substeps)
+            state = out[:, -1]
+
+    return call, runner.close
+
+
+def ratios(rows: list[dict]) -> list[dict]:
+    """Per batch: steps/s of every pair (a / b) of the backends measured."""
+    by = {}
+    for r in rows:
+        by.setdefault(r["batch"], {})[r["backend"]] = r["agent_steps_per_s"]
+    out = []
+    for b, speeds in sorted(by.items()):
+        row = {"batch": b}
+        for num, den in (("mujoco", "mjx"), ("mujoco", "raw-rollout"), ("mjx", "raw-rollout")):
+            if num in speeds and den in speeds:
+                row[f"{num}/{den}"] = speeds[num] / speeds[den]
+        out.append(row)
+    return out
+
+
+def plot(rows: list[dict], title: str, path: Path) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for name in dict.fromkeys(r["backend"] for r in rows):
+        sel = [r for r in rows if r["backend"] == name]
+        ax.loglog([r["batch"] for r in sel], [r["agent_steps_per_s"] for r in sel], "o-", label=name)
+    ax.set_xlabel("parallel envs")
+    ax.set_ylabel("agent steps / s")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
 
 
 def main(argv=None):
@@ -60,39 +166,41 @@ def main(argv=None):
     p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64, 256, 1024, 4096, 8192])
     p.add_argument("--steps", type=int, default=50, help="env steps per timed call")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--backend", nargs="+", default=["auto"], choices=["auto", "mjx", "mujoco"],
+                   help="physics of reach/push, one or several")
+    p.add_argument("--raw", action="store_true", help="also time bare mujoco.rollout physics (reach/push)")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
     if min(args.batches) < 1 or args.steps < 1 or args.repeats < 1:
         p.error("batches, steps and repeats must be >= 1")
+    if args.task not in PANDA and (args.raw or args.backend != ["auto"]):
+        p.error("--backend and --raw apply to the Panda tasks (reach, push) only")
     tag = device_tag()
     rows = []
     for b in args.batches:
-        row = measure(args.task, b, args.steps, args.repeats)
-        rows.append(row)
-        print(f"{args.task} batch {b:6d}: {row['agent_steps_per_s']:12,.0f} agent steps/s  "
-              f"(compile {row['compile_s']:.1f}s)", flush=True)
+        runners = dict(jax_runner(args.task, b, args.steps, be) for be in args.backend)
+        close = None
+        if args.raw:
+            runners["raw-rollout"], close = raw_runner(args.task, b, args.steps)
+        try:
+            batch_rows = interleaved(runners, b, args.steps, args.repeats)
+        finally:
+            if close is not None:
+                close()
+        for row in batch_rows:
+            rows.append(row)
+            print(f"{args.task} {row['backend']:>11} batch {b:6d}: {row['agent_steps_per_s']:12,.0f} agent steps/s  "
+                  f"(first call {row['compile_s']:.1f}s)", flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "throughput", "task": args.task, "machine": machine_info(),
-              "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "rows": rows}
+              "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+              "rows": rows, "ratios": ratios(rows)}
+    for r in (r for r in result["ratios"] if len(r) > 1):
+        print("  ".join([f"batch {r['batch']:6d}"] + [f"{k} {v:.2f}" for k, v in r.items() if k != "batch"]))
     path = out / f"throughput-{args.task}-{tag}.json"
     path.write_text(json.dumps(result, indent=2))
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig, ax = plt.subplots(figsize=(5, 3.5))
-        ax.loglog([r["batch"] for r in rows], [r["agent_steps_per_s"] for r in rows], "o-")
-        ax.set_xlabel("parallel envs")
-        ax.set_ylabel("agent steps / s")
-        ax.set_title(f"{args.task} on {tag}")
-        ax.grid(True, which="both", alpha=0.3)
-        fig.tight_layout()
-        fig.savefig(path.with_suffix(".png"), dpi=120)
-    except ImportError:
-        pass
+    plot(rows, f"{args.task} on {tag}", path.with_suffix(".png"))
     print(f"wrote {path}")
 
 
