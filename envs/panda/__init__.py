@@ -1,4 +1,5 @@
-"""Panda Reach and Push (SPEC §3.1): panda-gym v3 semantics, MuJoCo MJX physics.
+"""Panda Reach and Push (SPEC §3.1): panda-gym v3 semantics, MuJoCo physics on
+MJX or C MuJoCo.
 
 Importing this package makes sure the XLA CPU flags MJX needs are in
 ``XLA_FLAGS`` (`ensure_xla_flags`, on top of `envs.xla_cpu`, which
@@ -10,6 +11,37 @@ says so otherwise.
 
 Scene: our own MJCF (`envs.panda.model`, files under ``envs/panda/assets``),
 `xml_path("reach" | "push")`.
+
+Physics backends (``backend`` in `ReachConfig` / `PushConfig`, ``make_env("reach",
+backend=...)``, ``train.py --backend``): the same MJCF, state and task logic
+(observations, rewards, goals, terminations, the control law below) in JAX;
+only the physics steps differ.
+
+* ``"mjx"``: `mujoco.mjx` inside the jitted step; for accelerators (thousands
+  of envs per device).
+* ``"mujoco"``: C MuJoCo on host threads (`envs.panda.host`): ONE
+  `jax.pure_callback` per env step for the whole batch (under `jax.vmap` over
+  envs and seeds alike), which loads the float32 JAX states into a
+  `mujoco.batch.Batch`, runs the 5 substeps with the joint targets held, and
+  returns the new states and the kinematics the tasks read. The env stays pure
+  (works in jit and `lax.scan`, checkpoints, vmaps) and deterministic at any
+  thread count (``mujoco_threads``, 0 = one per CPU). On a 2-core CPU it steps
+  1.8-3.6x (Reach) and 2.9-11x (Push) as many envs per second as MJX over
+  batches 1-1024, at 0.34-1.1x the rate of bare `mujoco.rollout` physics, and
+  compiles in 1-4 s instead of 17-47 s
+  (benchmarks/results/throughput-{reach,push}-cpu-2core.json). A host callback
+  costs ~0.25 ms there, which dominates at batch 1.
+* ``"auto"`` (default): ``"mujoco"`` if `jax.default_backend()` is "cpu", else
+  ``"mjx"``; resolved when the env is built (`model.resolve_backend`).
+
+The two agree to float32 rounding on the arm (ee trajectories within ~1e-6 m
+over an episode of random actions) and on an untouched cube once it has settled
+(MJX lets the cube, which starts exactly on the table, sink 0.33 mm in the
+first step and spring back over ~5 steps; C MuJoCo 4 µm). Where the fingers
+strike the cube their contact models differ (MJX's capsule-box and box-box
+collision functions are not C MuJoCo's), and the cube's trajectories part (by
+1.5 cm after one strike measured): the same task, not the same numbers
+(tests/test_panda_backend.py).
 
 Control (like panda-gym's joints control): the action in [-1, 1]^7 is
 clipped; the joint target is the measured joint angles + 0.05·a (clipped to
@@ -96,7 +128,8 @@ from envs.panda.model import TASKS, xml_path  # noqa: E402
 
 
 def make(task_name: str, **options):
-    """The single-env `JaxGoalTask` for "reach" or "push"; options go to its config."""
+    """The single-env `JaxGoalTask` for "reach" or "push"; options go to its config
+    (``backend="mjx" | "mujoco" | "auto"`` picks the physics)."""
     if task_name == "reach":
         from envs.panda.reach import ReachConfig, ReachTask
 

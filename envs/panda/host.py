@@ -14,8 +14,8 @@ Why `mujoco.batch` rather than `mujoco.rollout`: rollout returns neither the
 constraint solver's warm start after the last substep nor kinematics at the
 final state; the batch does both (``stage=mjSTAGE_POS``), threads across
 simulations with the GIL released, and is bit-identical to a loop over one
-``MjData`` per simulation at any thread count. Raw stepping costs the same as
-rollout; the position stage adds ~10 % (measured in benchmarks/throughput.py).
+``MjData`` per simulation at any thread count. Its bare stepping costs what
+rollout's does; the position stage adds ~10 % (1024 envs, 2-core CPU).
 
 Under `jax.vmap` (one env lifted to a batch, then maybe over seeds) the
 callback is called once with every leading axis (``vmap_method="broadcast_all"``)

@@ -39,8 +39,9 @@ robot description (pybullet_data ``franka_panda/panda.urdf``):
   feels gravity in full.
 
 Integrator, time step, solver and servo gains are constants below; `PandaSim`
-is the MJX side (one control step = 5 physics steps). See ``envs.panda`` for
-the control loop, the integrator choice and how the servo was calibrated.
+steps the scene on MJX or C MuJoCo (one control step = 5 physics steps). See
+``envs.panda`` for the backends, the control loop, the integrator choice and
+how the servo was calibrated.
 Regenerate the assets after editing this file:
 ``python -c "from envs.panda.model import write_assets; write_assets()"``.
 """
