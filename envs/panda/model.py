@@ -48,12 +48,16 @@ Regenerate the assets after editing this file:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from envs.core import check_distance_task_config
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 TASKS = ("reach", "push")
@@ -296,6 +300,27 @@ def check_backend(task: str, backend: str, threads: int = 0) -> None:
         raise ValueError(f"{task}: backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
     if threads < 0:
         raise ValueError(f"{task}: mujoco_threads must be >= 0 (0: one per CPU), got {threads}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PandaTaskConfig:
+    """The options both Panda tasks share; `ReachConfig`/`PushConfig` set their defaults."""
+
+    goal_range: float = 0.5
+    distance_threshold: float = 0.01
+    reward_type: str = "dense"  # "dense": −d ; "sparse": −1[d > δ]
+    max_episode_steps: int = 50
+    # Physics: "mjx", "mujoco" (C MuJoCo on host threads, one callback per step)
+    # or "auto" (resolved when the env is built: "mujoco" on CPU, "mjx" otherwise).
+    backend: str = "auto"
+    mujoco_threads: int = 0  # host threads of the "mujoco" backend (0: one per CPU)
+    task_name: ClassVar[str] = "panda"
+
+    def __post_init__(self):
+        check_distance_task_config(self.task_name, self)
+        check_backend(self.task_name, self.backend, self.mujoco_threads)
+        if self.goal_range <= 0:
+            raise ValueError(f"{self.task_name}: goal_range must be > 0, got {self.goal_range}")
 
 
 def resolve_backend(backend: str) -> str:

@@ -13,31 +13,26 @@ ranges 0.3). Physics and control: see `envs.panda`.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, DistanceGoalTask, check_distance_task_config, State, make_state
-from envs.panda.model import CUBE_HALF, CUBE_START, PandaSim, check_backend
+from envs.core import GoalSpec, DistanceGoalTask, State, make_state
+from envs.panda.model import CUBE_HALF, CUBE_START, PandaSim, PandaTaskConfig
 
 
 @dataclasses.dataclass(frozen=True)
-class PushConfig:
-    goal_range: float = 0.5  # goal x, y ~ U[−r/2, r/2]; z = 0.02
-    obj_xy_range: float = 0.0  # cube start x, y ~ U[−r/2, r/2] (0: fixed at (0, 0))
+class PushConfig(PandaTaskConfig):
+    """goal x, y ~ U[−r/2, r/2] with r = ``goal_range``, z = 0.02; sparse reward, δ 0.05."""
+
     distance_threshold: float = 0.05
-    reward_type: str = "sparse"  # "dense": −d ; "sparse": −1[d > δ]
-    max_episode_steps: int = 50
-    # Physics: "mjx", "mujoco" (C MuJoCo on host threads, one callback per step)
-    # or "auto" (resolved when the env is built: "mujoco" on CPU, "mjx" otherwise).
-    backend: str = "auto"
-    mujoco_threads: int = 0  # host threads of the "mujoco" backend (0: one per CPU)
+    reward_type: str = "sparse"
+    obj_xy_range: float = 0.0  # cube start x, y ~ U[−r/2, r/2] (0: fixed at (0, 0))
+    task_name: ClassVar[str] = "push"
 
     def __post_init__(self):
-        check_distance_task_config("push", self)
-        check_backend("push", self.backend, self.mujoco_threads)
-        if self.goal_range <= 0:
-            raise ValueError(f"push: goal_range must be > 0, got {self.goal_range}")
+        super().__post_init__()
         if not 0 <= self.obj_xy_range <= 0.5:
             raise ValueError(f"push: obj_xy_range must be in [0, 0.5] (the table), got {self.obj_xy_range}")
 

@@ -10,30 +10,20 @@ dense reward −d, success d < 0.01, 50 steps, success terminates.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, DistanceGoalTask, check_distance_task_config, State, make_state
-from envs.panda.model import PandaSim, check_backend
+from envs.core import GoalSpec, DistanceGoalTask, State, make_state
+from envs.panda.model import PandaSim, PandaTaskConfig
 
 
 @dataclasses.dataclass(frozen=True)
-class ReachConfig:
-    goal_range: float = 0.5  # goal x, y ~ U[−r/2, r/2], z ~ U[0, r]
-    distance_threshold: float = 0.01
-    reward_type: str = "dense"  # "dense": −d ; "sparse": −1[d > δ]
-    max_episode_steps: int = 50
-    # Physics: "mjx", "mujoco" (C MuJoCo on host threads, one callback per step)
-    # or "auto" (resolved when the env is built: "mujoco" on CPU, "mjx" otherwise).
-    backend: str = "auto"
-    mujoco_threads: int = 0  # host threads of the "mujoco" backend (0: one per CPU)
+class ReachConfig(PandaTaskConfig):
+    """goal x, y ~ U[−r/2, r/2], z ~ U[0, r] with r = ``goal_range``; dense reward, δ 0.01."""
 
-    def __post_init__(self):
-        check_distance_task_config("reach", self)
-        check_backend("reach", self.backend, self.mujoco_threads)
-        if self.goal_range <= 0:
-            raise ValueError(f"reach: goal_range must be > 0, got {self.goal_range}")
+    task_name: ClassVar[str] = "reach"
 
     @classmethod
     def panda_gym(cls, **overrides) -> "ReachConfig":
