@@ -120,6 +120,28 @@ def _angle_np(a, d):
     return np.rad2deg(np.arccos(np.clip(c, -1, 1)))
 
 
+def test_a_diverging_simulation_is_flagged_and_never_overflows_float32(sim):
+    class Node:
+        def __init__(self, v):
+            self.v = v
+
+        def get_double_value(self):
+            return self.v
+
+    sim.reset(0)
+    good = sim.step(NEUTRAL)
+    nodes = sim._obs_nodes
+    try:
+        # Finite in float64 but beyond float32 (what a blown-up JSBSim state returned in training).
+        sim._obs_nodes = [Node(1e300 if i == 3 else 0.0) for i in range(len(nodes))]
+        out = sim._observe(crashed=False, ok=True)
+    finally:
+        sim._obs_nodes = nodes
+    assert not out["ok"] and np.all(np.isfinite(out["raw"]))
+    np.testing.assert_array_equal(out["raw"], good["raw"])  # the last good state is kept
+    sim.reset(0)
+
+
 def test_reward_and_success_match_a_hand_computation():
     rng = np.random.default_rng(1)
     n = 512
@@ -360,3 +382,30 @@ def test_batch_size_must_match():
     with pytest.raises(ValueError, match="num_envs=2"):
         env.reset(jax.random.split(jax.random.key(0), 3))
     env.close()
+
+
+# ----------------------------------------------------------------------------- train.py
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo", ["her", "ppo"])
+def test_train_py_runs_msr_rows_on_vvc_end_to_end(tmp_path, algo):
+    import json
+
+    import train
+
+    small = (["--total-steps", "256", "--set", "chunk_steps=128", "learning_starts=64", "batch_size=32",
+              "hidden=16,16"] if algo == "her" else
+             ["--total-steps", "256", "--set", "chunk_steps=128", "n_steps=32", "minibatch_size=32",
+              "hidden=16,16"])
+    run = tmp_path / "run"
+    out = train.main(["--algo", algo, "--task", "vvc", "--msr", "--num-envs", "4", *small, "--no-progress",
+                      "--eval-episodes", "4", "--continuity-goals", "0", "--run-dir", str(run)])
+    s = out["summary"]
+    assert s["steps"] == 256 and 0.0 <= s["success_rate"] <= 1.0 and s["return_mean"] < 0.0
+    rows = (run / "metrics.csv").read_text().strip().splitlines()
+    header = rows[0].split(",")
+    assert len(rows) == 3 and float(dict(zip(header, rows[-1].split(",")))["msr_kl"]) >= 0.0
+    # ε' = 0.1·δ per goal dimension, as the paper sets it for VVC, reached the loss.
+    assert json.loads((run / "config.json").read_text())["algo_config"]["msr"]["epsilon"] is None
+    np.testing.assert_allclose(np.ravel(out["state"].msr_hp["epsilon"]), 0.1 * np.asarray(task.DELTA), rtol=1e-6)

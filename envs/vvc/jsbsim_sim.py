@@ -33,8 +33,8 @@ v_north), body roll rate p, altitude above sea level; `nz` = load factor in g
 (+1 in level flight; −accelerations/n-pilot-z-norm); `crashed` = the aircraft
 touched the ground (h < crash altitude, or any gear/contact force) in any
 substep, since JSBSim's ground reactions make it bounce and `run()` keeps
-returning True; `ok` = the simulation stayed finite (else the last finite
-state is returned and `ok` is False).
+returning True; `ok` = the simulation stayed finite and bounded (else the last
+good state is returned and `ok` is False, which the task treats as a crash).
 """
 
 from __future__ import annotations
@@ -124,6 +124,9 @@ _OBS_PROPS = (
 )
 
 
+_BLOWN_UP = 1e7  # magnitude of any observed quantity past which the simulation has diverged
+
+
 class F16Sim:
     """One trimmed F-16; `reset(seed)` / `step(action)` return `RESULT_SPEC` dicts."""
 
@@ -186,7 +189,9 @@ class F16Sim:
             np.float64,
         )
         nz = -npz
-        if not (np.all(np.isfinite(raw)) and math.isfinite(nz)):
+        # A diverging simulation may stay finite in float64 yet overflow float32 (or
+        # any later square of it): bound it far beyond flight (|h|, |v|, rates < 1e7).
+        if not (np.all(np.abs(raw) < _BLOWN_UP) and abs(nz) < _BLOWN_UP):
             ok = False
             if self._last is not None:
                 raw, nz = self._last["raw"], self._last["nz"]
