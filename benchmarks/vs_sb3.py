@@ -1,5 +1,5 @@
 """Side by side with the paper's stack: SB3 SAC+HER on panda-gym Reach (joints,
-PyBullet) against our HER on our Reach (MJX), on the same machine, in one run.
+PyBullet) against our HER on our Reach (C MuJoCo on CPU, MJX on GPU: `--backend auto`), on the same machine, in one run.
 
 Both sides use the paper's HER settings (SPEC Table 4): one env, one gradient
 step per env step (update-to-data ratio 1), batch 256, [256, 256] networks,
@@ -130,12 +130,13 @@ def main(argv=None):
 
     import jax
 
+    from envs.panda.model import resolve_backend
     from msr_jax.run import device_tag, machine_info
 
     result = {"benchmark": "vs_sb3", "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "settings": {"steps": args.steps, "window_start": args.window_start, "update_to_data": 1,
                            "batch_size": 256, "hidden": [256, 256], "sb3_env": SB3_ENV,
-                           "ours_task": "reach (MJX)", "ours_preset": "paper"},
+                           "ours_task": f"reach ({resolve_backend('auto')} backend)", "ours_preset": "paper"},
               "versions": {"stable_baselines3": stable_baselines3.__version__, "jax": jax.__version__}}
     print("env steps/s (random actions) ...", flush=True)
     result["sb3_env_steps_per_s"] = sb3_env_steps_per_s(args.env_steps)
