@@ -254,7 +254,7 @@ def test_no_orphans_when_the_parent_ends(mode):
         elif mode == "sigkill":
             time.sleep(0.2)
             proc.kill()  # no atexit, no finalizer: the workers must notice on their own
-        proc.wait(timeout=20)
+        proc.wait(timeout=60)  # generous: a loaded 2-core machine once took > 20 s here
     finally:
         if proc.poll() is None:
             proc.kill()
