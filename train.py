@@ -135,15 +135,7 @@ def build(args: Args):
     host_task = args.task == "vvc"
     if host_task and args.num_seeds > 1:
         raise ValueError("num_seeds: the vvc task runs in a host simulator pool and trains one seed per run")
-    panda_task = args.task in ("reach", "push")
-    if args.backend != "auto" and not panda_task:
-        raise ValueError(f"backend: only the Panda tasks (reach, push) have a physics backend, not {args.task!r}")
-    if host_task:
-        env = make_env(args.task, num_envs=cfg.num_envs)
-    elif panda_task:
-        env = make_env(args.task, backend=args.backend)
-    else:
-        env = make_env(args.task)
+    env = make_env(args.task, backend=args.backend, **({"num_envs": cfg.num_envs} if host_task else {}))
     return cfg, env
 
 

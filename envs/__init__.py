@@ -13,7 +13,12 @@ TASKS = ("point", "point_sparse", "reach", "push", "vvc")
 
 
 def make_env(name: str, **options) -> GoalEnv:
-    """The batched env for a task name. Options go to the task's config."""
+    """The batched env for a task name. Options go to the task's config.
+
+    ``backend`` (physics) is a Panda option; every task accepts ``"auto"``, so
+    callers can pass it through without knowing the task."""
+    if name not in ("reach", "push") and options.pop("backend", "auto") != "auto":
+        raise ValueError(f"backend: only the Panda tasks (reach, push) have a physics backend, not {name!r}")
     if name in ("point", "point_sparse"):
         from envs.point import PointConfig, PointTask
 

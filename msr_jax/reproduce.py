@@ -157,11 +157,10 @@ class RowResult:
 
 def mean_std(values) -> tuple[Optional[float], Optional[float]]:
     """Mean and (population) std over the finite values, as summary.json; None if there is none."""
-    v = np.asarray(values, np.float64).reshape(-1)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return None, None
-    return float(v.mean()), float(v.std())
+    from msr_jax.run import _mean_std
+
+    mean, std = _mean_std(values)
+    return _finite_or_none(mean), _finite_or_none(std)
 
 
 def _finite_or_none(x: float) -> Optional[float]:
@@ -357,7 +356,7 @@ def _task_env(a: Args):
     """The task's env, to read its spec and whether seeds vmap (no simulator starts)."""
     from envs import make_env
 
-    return make_env(a.task, backend=a.backend) if a.task in ("reach", "push") else make_env(a.task)
+    return make_env(a.task, backend=a.backend)
 
 
 def _vmappable(env) -> bool:
