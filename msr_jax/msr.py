@@ -212,9 +212,12 @@ def msr_loss(
         Default False: gradients flow through both branches, as in the reference code.
 
     Returns:
-      ``(loss, info)`` with ``info = {"kl_mean", "kl_max", "active_fraction"}``;
-      ``active_fraction`` is the share of (i, j) terms with KL > beta for ``margin="sample"``,
-      and 1.0 / 0.0 (mean KL > beta or not) for ``margin="batch"``.
+      ``(loss, info)`` with ``info = {"kl_mean", "kl_max", "active_fraction", "clean_mean",
+      "clean_log_std"}``; ``active_fraction`` is the share of (i, j) terms with KL > beta for
+      ``margin="sample"``, and 1.0 / 0.0 (mean KL > beta or not) for ``margin="batch"``.
+      ``clean_mean`` / ``clean_log_std`` (``[M, A]``) are pi(.|s, g) from the same forward
+      pass, gradient attached (also with ``stop_gradient_clean``): an agent's own loss can use
+      them instead of running the actor on the M clean rows a second time.
     """
     if margin not in MARGINS:
         raise ValueError(f"margin must be one of {MARGINS}, got {margin!r}")
@@ -283,6 +286,7 @@ def msr_loss(
     log_std_all = log_std_all.reshape((n + 1, m) + log_std_all.shape[1:])
     mean_c, log_std_c = mean_all[0], log_std_all[0]
     mean_p, log_std_p = mean_all[1:], log_std_all[1:]
+    clean_mean, clean_log_std = mean_c, log_std_c  # returned with their gradient, for reuse
     if stop_gradient_clean:
         mean_c = jax.lax.stop_gradient(mean_c)
         log_std_c = jax.lax.stop_gradient(log_std_c)
@@ -301,6 +305,8 @@ def msr_loss(
         "kl_mean": jax.lax.stop_gradient(kl_mean),
         "kl_max": jax.lax.stop_gradient(jnp.max(kl)),
         "active_fraction": jax.lax.stop_gradient(active),
+        "clean_mean": clean_mean,
+        "clean_log_std": clean_log_std,
     }
     return loss, info
 

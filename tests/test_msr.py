@@ -277,6 +277,30 @@ def test_gradients_flow_through_both_branches():
     assert float(sum(jnp.sum(jnp.abs(x)) for x in jax.tree.leaves(g_c))) > 1e-6
 
 
+@pytest.mark.parametrize("stop_gradient_clean", [False, True])
+def test_clean_outputs_are_the_policy_on_clean_goals_with_their_gradient(stop_gradient_clean):
+    # Agents reuse info's clean (mean, log_std) for their own loss instead of a second
+    # forward pass, so they must equal pi(.|s, g) and differentiate like it, whatever
+    # stop_gradient_clean does to the KL.
+    params, obs, goal = _mlp_setup()
+    key = jax.random.PRNGKey(5)
+    _, info = msr_loss(mlp_policy, params, obs, goal, key, epsilon=0.3, stop_gradient_clean=stop_gradient_clean)
+    mean, log_std = mlp_policy(params, obs, goal)
+    np.testing.assert_allclose(info["clean_mean"], mean, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(info["clean_log_std"], log_std, rtol=1e-6, atol=1e-7)
+
+    def via_info(p):
+        _, inf = msr_loss(mlp_policy, p, obs, goal, key, epsilon=0.3, stop_gradient_clean=stop_gradient_clean)
+        return jnp.sum(inf["clean_mean"] ** 2) + jnp.sum(jnp.sin(inf["clean_log_std"]))
+
+    def direct(p):
+        m, ls = mlp_policy(p, obs, goal)
+        return jnp.sum(m**2) + jnp.sum(jnp.sin(ls))
+
+    for a, b in zip(jax.tree.leaves(jax.grad(via_info)(params)), jax.tree.leaves(jax.grad(direct)(params))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
 def test_vmap_over_keys_and_beta_strength_epsilon():
     params, obs, goal = _mlp_setup()
     keys = jax.random.split(jax.random.PRNGKey(0), 3)

@@ -88,10 +88,15 @@ def validate_msr_epsilon(msr: MSRConfig, goal_dim: int) -> None:
 
 
 def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
-    """L_MSR and its diagnostics, or zeros when MSR is off."""
+    """(L_MSR, its diagnostics, clean (mean, log_std) or None).
+
+    With MSR on, the clean policy outputs come from MSR's own (N+1)·M-row forward pass,
+    so the agent's RL loss reuses them rather than running the actor again; with MSR off
+    the loss and diagnostics are zeros and the clean outputs None.
+    """
     if not msr.enabled:
         z = jnp.float32(0.0)
-        return z, {"msr_loss": z, "msr_kl": z, "msr_active": z}
+        return z, {"msr_loss": z, "msr_kl": z, "msr_active": z}, None
     low = jnp.asarray(spec.goal_low, jnp.float32) if msr.clip_to_goal_box else None
     high = jnp.asarray(spec.goal_high, jnp.float32) if msr.clip_to_goal_box else None
     loss, info = msr_loss(
@@ -109,7 +114,8 @@ def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
         margin=msr.margin,
         stop_gradient_clean=msr.stop_gradient_clean,
     )
-    return loss, {"msr_loss": loss, "msr_kl": info["kl_mean"], "msr_active": info["active_fraction"]}
+    metrics = {"msr_loss": loss, "msr_kl": info["kl_mean"], "msr_active": info["active_fraction"]}
+    return loss, metrics, (info["clean_mean"], info["clean_log_std"])
 
 
 def chunk_layout(total_steps: int, num_envs: int, chunk_steps: int) -> tuple[int, int]:

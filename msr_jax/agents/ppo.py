@@ -91,6 +91,35 @@ class Rollout:
     done: jax.Array
 
 
+def bootstrap_truncation(reward, terminated, truncated, final_value, gamma):
+    """r + γ·V(s_final) where the episode was cut by the time limit but not terminated.
+
+    The rollout then marks that step done like a termination, and GAE stops there, so the
+    value beyond the cut enters through the reward instead.
+    """
+    cut = truncated & ~terminated
+    return reward + gamma * jnp.where(cut, final_value, 0.0)
+
+
+def gae(reward, value, done, last_value, gamma, lam):
+    """Generalised advantage estimates and returns over a rollout of `[T, E]` arrays.
+
+    δ_t = r_t + γ V_{t+1} (1 − d_t) − V_t,  A_t = δ_t + γ λ (1 − d_t) A_{t+1};
+    `last_value` is V of the state after the last step. Returns (A, A + V).
+    """
+
+    def back(carry, x):
+        adv_next, v_next = carry
+        r, v, d = x
+        nonterminal = 1.0 - d.astype(jnp.float32)
+        delta = r + gamma * v_next * nonterminal - v
+        adv = delta + gamma * lam * nonterminal * adv_next
+        return (adv, v), adv
+
+    _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value), (reward, value, done), reverse=True)
+    return adv, adv + value
+
+
 def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     validate_msr_epsilon(cfg.msr, env.goal_dim)
     env = AutoResetGoalEnv(env)
@@ -133,28 +162,15 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
         value = critic.apply(ts.params["critic"], s.obs, s.desired_goal)
         # The env clips; the log-probability is of the unclipped sample.
         nxt = env.step(s, jnp.clip(action, -1.0, 1.0), jax.random.split(k_reset, E))
-        cut = nxt.truncated & ~nxt.terminated
         final_value = critic.apply(ts.params["critic"], nxt.final_obs, s.desired_goal)
-        reward = nxt.reward + cfg.gamma * jnp.where(cut, final_value, 0.0)
+        reward = bootstrap_truncation(nxt.reward, nxt.terminated, nxt.truncated, final_value, cfg.gamma)
         ts = ts.replace(env_state=nxt, rng=rng, step=ts.step + 1,
                         stats=ts.stats.record(nxt.reward, nxt.done, nxt.success))
         return ts, Rollout(s.obs, s.desired_goal, action, log_prob, value, reward, nxt.done)
 
-    def gae(traj: Rollout, last_value):
-        def back(carry, x):
-            adv_next, v_next = carry
-            reward, value, done = x
-            nonterminal = 1.0 - done.astype(jnp.float32)
-            delta = reward + cfg.gamma * v_next * nonterminal - value
-            adv = delta + cfg.gamma * cfg.gae_lambda * nonterminal * adv_next
-            return (adv, value), adv
-
-        _, adv = jax.lax.scan(back, (jnp.zeros_like(last_value), last_value),
-                              (traj.reward, traj.value, traj.done), reverse=True)
-        return adv, adv + traj.value
-
     def loss_fn(params, mb: Rollout, adv, ret, msr_hp, key):
-        mean, log_std = policy_dist(params["actor"], mb.obs, mb.goal)
+        reg, info, clean = msr_term(cfg.msr, msr_hp, env.spec, policy_dist, params["actor"], mb.obs, mb.goal, key)
+        mean, log_std = clean if clean is not None else policy_dist(params["actor"], mb.obs, mb.goal)
         log_prob = gaussian_log_prob(mb.action, mean, log_std)
         ratio = jnp.exp(log_prob - mb.log_prob)
         if cfg.normalize_advantage:
@@ -163,7 +179,6 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
         value = critic.apply(params["critic"], mb.obs, mb.goal)
         v_loss = 0.5 * ((value - ret) ** 2).mean()
         entropy = gaussian_entropy(log_std).mean()
-        reg, info = msr_term(cfg.msr, msr_hp, env.spec, policy_dist, params["actor"], mb.obs, mb.goal, key)
         total = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy + reg
         return total, {"pg_loss": pg, "v_loss": v_loss, "entropy": entropy,
                        "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(), **info}
@@ -171,7 +186,7 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     def iteration(ts: TrainState, _):
         ts, traj = jax.lax.scan(collect, ts, None, length=T)
         last_value = critic.apply(ts.params["critic"], ts.env_state.obs, ts.env_state.desired_goal)
-        adv, ret = gae(traj, last_value)
+        adv, ret = gae(traj.reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda)
         flat = jax.tree.map(lambda x: x.reshape((rollout_steps,) + x.shape[2:]), (traj, adv, ret))
 
         def epoch(carry, key):

@@ -92,6 +92,15 @@ class TrainState:
     updates: jax.Array  # gradient steps taken
 
 
+def soft_q_target(reward, terminated, q_next, next_logp, alpha, gamma):
+    """The soft Bellman target r + γ (1 − terminated) (min_k Q'_k(s', a') − α log π(a'|s')).
+
+    `q_next` stacks the target twins on axis 0 (clipped double Q). A time-limit cut is not a
+    termination, so it bootstraps like any other step.
+    """
+    return reward + gamma * (1.0 - terminated) * (q_next.min(axis=0) - alpha * next_logp)
+
+
 def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
     validate_msr_epsilon(cfg.msr, env.goal_dim)
     env = AutoResetGoalEnv(env)
@@ -152,9 +161,9 @@ def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
         # Critic: soft Bellman target from the target twins; no bootstrap past a termination.
         mean, log_std = policy_dist(ts.actor_params, b.next_obs, b.desired_goal)
         next_action, next_logp = tanh_gaussian_sample(k_next, mean, log_std)
-        q_next = critic.apply(ts.q_target, b.next_obs, b.desired_goal, next_action).min(axis=0)
-        target = b.reward + cfg.gamma * (1.0 - b.terminated) * (q_next - alpha * next_logp)
-        target = jax.lax.stop_gradient(target)
+        q_next = critic.apply(ts.q_target, b.next_obs, b.desired_goal, next_action)
+        target = jax.lax.stop_gradient(
+            soft_q_target(b.reward, b.terminated, q_next, next_logp, alpha, cfg.gamma))
 
         def q_loss_fn(qp):
             q = critic.apply(qp, b.obs, b.desired_goal, b.action)
@@ -166,11 +175,11 @@ def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
 
         # Actor: L_RL + L_MSR (MSR on the same, possibly relabelled, goals).
         def actor_loss_fn(ap):
-            m, ls = policy_dist(ap, b.obs, b.desired_goal)
+            reg, info, clean = msr_term(cfg.msr, ts.msr_hp, env.spec, policy_dist, ap, b.obs, b.desired_goal, k_msr)
+            m, ls = clean if clean is not None else policy_dist(ap, b.obs, b.desired_goal)
             a, logp = tanh_gaussian_sample(k_pi, m, ls)
             q = critic.apply(q_params, b.obs, b.desired_goal, a).min(axis=0)
             rl = (alpha * logp - q).mean()
-            reg, info = msr_term(cfg.msr, ts.msr_hp, env.spec, policy_dist, ap, b.obs, b.desired_goal, k_msr)
             return rl + reg, (rl, logp, info)
 
         (_, (actor_rl, logp, msr_info)), a_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
