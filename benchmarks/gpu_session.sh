@@ -1,12 +1,16 @@
 #!/usr/bin/env bash
-# One device session: install carried wheels, then the GPU benchmarks in order.
-# Usage (on the GPU machine): bash benchmarks/gpu_session.sh OUT_DIR
+# One device session (about 9 minutes): what MSR costs per training step, then Panda
+# throughput on the GPU (MJX, up to 65k envs) and beside C MuJoCo on the host's cores.
+# Usage (on the GPU machine, with .wheels carried): bash benchmarks/gpu_session.sh OUT_DIR
 set -u
 out=${1:?out dir}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .wheels/*.whl >/dev/null 2>&1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-nvidia-smi -L
-python -c "import jax, flax, optax, tyro, mujoco.mjx; print(jax.__version__, jax.devices())" || exit 1
-timeout 250 python benchmarks/msr_overhead.py --repeats 3 --sac-steps 300 --ppo-rollouts 1 --out "$out"
-timeout 130 python benchmarks/throughput.py --task reach --batches 64 1024 8192 32768 --steps 50 --out "$out"
-timeout 130 python benchmarks/throughput.py --task push --batches 64 1024 8192 --steps 50 --out "$out"
+nvidia-smi -L; nproc
+tag=$(python -c "from msr_jax.run import device_tag; print(device_tag())") || exit 1
+echo "device tag: $tag"
+timeout 300 python benchmarks/msr_overhead.py --repeats 5 --sac-steps 500 --no-flops --out "$out"
+timeout 100 python benchmarks/throughput.py --task reach --backend mjx --batches 1024 8192 65536 --steps 25 --repeats 2 --out "$out"
+timeout 80 python benchmarks/throughput.py --task push --backend mjx --batches 1024 8192 32768 --steps 25 --repeats 2 --out "$out"
+timeout 70 python benchmarks/throughput.py --task reach --backend mjx mujoco --batches 256 1024 4096 --steps 25 --repeats 2 \
+  --tag "$tag-vs-mujoco-$(nproc)core" --out "$out"

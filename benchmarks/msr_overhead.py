@@ -60,7 +60,7 @@ def flops(fn, *args) -> float:
     return float(cost.get("flops", float("nan"))) if cost else float("nan")
 
 
-def build(algo: str, msr: MSRConfig, size: int):
+def build(algo: str, msr: MSRConfig, size: int, count_flops: bool = True):
     env = make_env("point")
     cfg = sac_config(size, msr) if algo == "sac" else ppo_config(size, msr)
     agent = make_train(cfg, env)
@@ -76,15 +76,15 @@ def build(algo: str, msr: MSRConfig, size: int):
     # The arithmetic of one training step: a chunk of one env step (SAC) or one rollout (PPO).
     one = make_train(dataclasses.replace(cfg, chunk_steps=cfg.num_envs if algo == "sac" else cfg.chunk_steps // size),
                      env)
-    step_flops = flops(one.train_chunk, jax.jit(one.init)(jax.random.PRNGKey(0)))
+    step_flops = flops(one.train_chunk, jax.jit(one.init)(jax.random.PRNGKey(0))) if count_flops else float("nan")
     return {"chunk": chunk, "state": state, "steps": agent.steps_per_chunk, "compile_s": compile_s,
             "flops": step_flops, "flops_steps": one.steps_per_chunk}
 
 
-def measure(algo: str, ns: list[int], repeats: int, size: int) -> dict:
+def measure(algo: str, ns: list[int], repeats: int, size: int, count_flops: bool = True) -> dict:
     variants = {"off": MSRConfig(enabled=False)}
     variants.update({f"N={n}": MSRConfig(enabled=True, num_perturbations=n) for n in ns})
-    built = {k: build(algo, v, size) for k, v in variants.items()}
+    built = {k: build(algo, v, size, count_flops) for k, v in variants.items()}
     times = {k: [] for k in variants}
     for _ in range(repeats):  # round-robin: noise lands on every variant
         for k, b in built.items():
@@ -120,6 +120,9 @@ def main(argv=None):
     p.add_argument("--sac-steps", type=int, default=500, help="SAC training steps per timed chunk")
     p.add_argument("--ppo-rollouts", type=int, default=1, help="PPO rollouts per timed chunk")
     p.add_argument("--algos", nargs="+", default=["sac", "ppo"], choices=["sac", "ppo"])
+    p.add_argument("--no-flops", action="store_true",
+                   help="skip the FLOP count (a second compile per variant); the floor is then NaN. "
+                        "XLA's FLOP count is the program's, so a CPU run's floor holds for a GPU too")
     p.add_argument("--tag", default=None, help="name in the output file (default: the backend)")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
@@ -130,7 +133,7 @@ def main(argv=None):
               "task": "point", "repeats": args.repeats, "results": {}}
     for algo in args.algos:
         size = args.sac_steps if algo == "sac" else args.ppo_rollouts
-        result["results"][algo] = measure(algo, args.n, args.repeats, size)
+        result["results"][algo] = measure(algo, args.n, args.repeats, size, not args.no_flops)
     tag = args.tag or device_tag()
     out = Path(args.out) / f"msr_overhead-{tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)

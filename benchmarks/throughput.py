@@ -169,13 +169,14 @@ def main(argv=None):
     p.add_argument("--backend", nargs="+", default=["auto"], choices=["auto", "mjx", "mujoco"],
                    help="physics of reach/push, one or several")
     p.add_argument("--raw", action="store_true", help="also time bare mujoco.rollout physics (reach/push)")
+    p.add_argument("--tag", default=None, help="name in the output file (default: the device)")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
     if min(args.batches) < 1 or args.steps < 1 or args.repeats < 1:
         p.error("batches, steps and repeats must be >= 1")
     if args.task not in PANDA and (args.raw or args.backend != ["auto"]):
         p.error("--backend and --raw apply to the Panda tasks (reach, push) only")
-    tag = device_tag()
+    tag = args.tag or device_tag()
     rows = []
     for b in args.batches:
         runners = dict(jax_runner(args.task, b, args.steps, be) for be in args.backend)
