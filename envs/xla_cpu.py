@@ -5,12 +5,15 @@
 - `--xla_cpu_enable_concurrency_optimized_scheduler=false`: with it, large
   vmapped training steps deadlock on CPU (seen with MJX at batch >= 192 and with
   two vmapped SAC seeds on `point`).
-Both only touch the CPU backend; GPU runs are unaffected.
+Both only touch the CPU backend; GPU runs are unaffected. jaxlib 0.11 dropped the
+first flag and refuses to start with it (and needs neither), so they are set for
+jaxlib 0.10.x and older only.
 """
 
 from __future__ import annotations
 
 import os
+from importlib import metadata
 
 FLAGS = (
     "--xla_cpu_use_fusion_emitters=false",
@@ -18,8 +21,24 @@ FLAGS = (
 )
 
 
+def needed(jaxlib_version: str | None = None) -> bool:
+    """True for the jaxlib releases these flags exist in and are needed by (< 0.11)."""
+    if jaxlib_version is None:
+        try:
+            jaxlib_version = metadata.version("jaxlib")
+        except metadata.PackageNotFoundError:  # pragma: no cover - jax is a dependency
+            return False
+    try:
+        major, minor = (int(x) for x in jaxlib_version.split(".")[:2])
+    except ValueError:
+        return False
+    return (major, minor) < (0, 11)
+
+
 def apply() -> None:
-    """Add the flags to XLA_FLAGS unless the user already set them either way."""
+    """Add the flags to XLA_FLAGS (jaxlib < 0.11) unless the user already set them either way."""
+    if not needed():
+        return
     current = os.environ.get("XLA_FLAGS", "")
     extra = [f for f in FLAGS if f.split("=")[0] not in current]
     if extra:

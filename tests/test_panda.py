@@ -116,6 +116,20 @@ def dh_fk(q):
     return t[:3, 3]
 
 
+def test_xla_cpu_flags_go_only_to_the_jaxlib_that_knows_them(monkeypatch):
+    from envs import xla_cpu
+
+    assert xla_cpu.needed("0.10.2") and xla_cpu.needed("0.4.38")
+    # jaxlib 0.11 aborts at start-up on an unknown --xla_cpu_use_fusion_emitters.
+    assert not xla_cpu.needed("0.11.2") and not xla_cpu.needed("1.0.0")
+    monkeypatch.setattr(xla_cpu.metadata, "version", lambda name: "0.11.2")
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    xla_cpu.apply()
+    assert panda.ensure_xla_flags()
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
+
+
+@pytest.mark.skipif(not __import__("envs.xla_cpu").xla_cpu.needed(), reason="this jaxlib takes none of the flags")
 def test_xla_flags_are_set():
     flags = os.environ.get("XLA_FLAGS", "")
     for f in panda.XLA_CPU_FLAGS:

@@ -106,7 +106,9 @@ def ensure_xla_flags() -> bool:
 
     Returns True if they take effect, i.e. they were there before a JAX backend
     started; warns and returns False otherwise (they are still added, for child
-    processes)."""
+    processes). With a jaxlib that needs none of them (>= 0.11) it returns True."""
+    if not xla_cpu.needed():
+        return True
     before = os.environ.get("XLA_FLAGS", "")
     missing = [f for f in XLA_CPU_FLAGS if f.split("=")[0] not in before]
     xla_cpu.apply()
