@@ -409,3 +409,21 @@ def test_train_py_runs_msr_rows_on_vvc_end_to_end(tmp_path, algo):
     # ε' = 0.1·δ per goal dimension, as the paper sets it for VVC, reached the loss.
     assert json.loads((run / "config.json").read_text())["algo_config"]["msr"]["epsilon"] is None
     np.testing.assert_allclose(np.ravel(out["state"].msr_hp["epsilon"]), 0.1 * np.asarray(task.DELTA), rtol=1e-6)
+
+
+def test_jsbsim_data_is_found_beside_a_package_off_site_packages(tmp_path):
+    # `pip install --target DIR` + PYTHONPATH: jsbsim's own search of site-packages fails.
+    import types
+
+    from envs.vvc.jsbsim_sim import jsbsim_root_dir
+
+    (tmp_path / "jsbsim" / "aircraft").mkdir(parents=True)
+
+    def not_found():
+        raise OSError("Can't find the default root directory")
+
+    fake = types.SimpleNamespace(__file__=str(tmp_path / "jsbsim" / "__init__.py"), get_default_root_dir=not_found)
+    assert jsbsim_root_dir(fake) == str(tmp_path / "jsbsim")
+    (tmp_path / "jsbsim" / "aircraft").rmdir()
+    with pytest.raises(OSError, match="default root"):
+        jsbsim_root_dir(fake)

@@ -127,6 +127,22 @@ _OBS_PROPS = (
 _BLOWN_UP = 1e7  # magnitude of any observed quantity past which the simulation has diverged
 
 
+def jsbsim_root_dir(jsbsim) -> str:
+    """JSBSim's data (aircraft/, engine/, systems/) as installed with the wheel.
+
+    `get_default_root_dir` searches the interpreter's site-packages only, so a package
+    put on `PYTHONPATH` (e.g. `pip install --target`) is not found; its data lies beside
+    the module then.
+    """
+    try:
+        return jsbsim.get_default_root_dir()
+    except OSError:
+        here = os.path.dirname(os.path.abspath(jsbsim.__file__))
+        if os.path.isdir(os.path.join(here, "aircraft")):
+            return here
+        raise
+
+
 class F16Sim:
     """One trimmed F-16; `reset(seed)` / `step(action)` return `RESULT_SPEC` dicts."""
 
@@ -134,7 +150,7 @@ class F16Sim:
         import jsbsim
 
         self.config = config
-        fdm = jsbsim.FGFDMExec(config.root_dir or jsbsim.get_default_root_dir())
+        fdm = jsbsim.FGFDMExec(config.root_dir or jsbsim_root_dir(jsbsim))
         fdm.set_debug_level(0)
         if not fdm.load_model(config.model):
             raise RuntimeError(f"JSBSim could not load aircraft {config.model!r}")
