@@ -236,6 +236,14 @@ _SCRIPT = textwrap.dedent(
 )
 
 
+def _signal_status(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            return " ".join(line.split()[0] + line.split()[1] for line in fh if line.startswith(("SigBlk", "SigIgn", "SigCgt")))
+    except OSError:
+        return "unknown"
+
+
 @pytest.mark.parametrize("mode", ["exit", "raise", "sigint", "sigkill"])
 def test_no_orphans_when_the_parent_ends(mode):
     script = _SCRIPT.format(root=ROOT, envs=os.path.join(ROOT, "envs"))
@@ -254,7 +262,13 @@ def test_no_orphans_when_the_parent_ends(mode):
         elif mode == "sigkill":
             time.sleep(0.2)
             proc.kill()  # no atexit, no finalizer: the workers must notice on their own
-        proc.wait(timeout=60)  # generous: a loaded 2-core machine once took > 20 s here
+        status = _signal_status(proc.pid)
+        try:
+            proc.wait(timeout=60)  # generous: a loaded 2-core machine once took > 20 s here
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            pytest.fail(f"the parent outlived {mode} by 60 s; its signal masks: {status}; "
+                        f"its stderr:\n{proc.stderr.read()[-3000:]}")
     finally:
         if proc.poll() is None:
             proc.kill()
