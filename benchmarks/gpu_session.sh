@@ -11,6 +11,6 @@ tag=$(python -c "from msr_jax.run import device_tag; print(device_tag())") || ex
 echo "device tag: $tag"
 timeout 300 python benchmarks/msr_overhead.py --repeats 5 --sac-steps 500 --no-flops --out "$out"
 timeout 100 python benchmarks/throughput.py --task reach --backend mjx --batches 1024 8192 65536 --steps 25 --repeats 2 --out "$out"
-timeout 80 python benchmarks/throughput.py --task push --backend mjx --batches 1024 8192 32768 --steps 25 --repeats 2 --out "$out"
+timeout 150 python benchmarks/throughput.py --task push --backend mjx --batches 1024 8192 32768 --steps 25 --repeats 2 --out "$out"
 timeout 70 python benchmarks/throughput.py --task reach --backend mjx mujoco --batches 256 1024 4096 --steps 25 --repeats 2 \
   --tag "$tag-vs-mujoco-$(nproc)core" --out "$out"
