@@ -257,6 +257,9 @@ class _Worker:
         self.conn: Connection | None = None
 
 
+_POLL_S = 0.25  # longest single wait on a worker's pipe
+
+
 class _Resources:
     """Everything that must be released; referenced by the finalizer, not the pool."""
 
@@ -408,7 +411,10 @@ class HostPool:
             pass  # it died at once: _await_ready reports it
 
     def _await_ready(self, w: _Worker) -> None:
-        if not w.conn.poll(self.start_timeout):
+        deadline = time.monotonic() + self.start_timeout
+        while not w.conn.poll(_POLL_S) and time.monotonic() < deadline:
+            pass  # short polls, as in _collect, so Ctrl-C is not held up
+        if not w.conn.poll(0):
             self._res.kill_worker(w)
             raise RuntimeError(f"HostPool: worker {w.index} did not start within {self.start_timeout:.0f} s")
         try:
@@ -509,10 +515,15 @@ class HostPool:
         failed, errors = [], []
         deadline = time.monotonic() + self.step_timeout
         while self._inflight:
-            conns = {workers[k].conn: workers[k] for k in self._inflight}
-            ready = wait(list(conns), timeout=max(0.0, deadline - time.monotonic()))
-            if not ready:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
                 break  # the rest are hung
+            conns = {workers[k].conn: workers[k] for k in self._inflight}
+            # Short waits: a Ctrl-C that the kernel handed to another thread is only
+            # raised when this thread runs Python again, so never block for long.
+            ready = wait(list(conns), timeout=min(remaining, _POLL_S))
+            if not ready:
+                continue
             for conn in ready:
                 w = conns[conn]
                 try:
