@@ -219,7 +219,10 @@ def test_no_worker_left_after_close():
 
 _SCRIPT = textwrap.dedent(
     """
-    import json, sys, time, types
+    import json, signal, sys, time, types
+    # A shell without job control starts background jobs with SIGINT ignored, and the
+    # test runner may be one: give this parent Ctrl-C as an interactive shell would.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.path.insert(0, {root!r})
     stub = types.ModuleType("envs"); stub.__path__ = [{envs!r}]; sys.modules["envs"] = stub  # no JAX
     import numpy as np
