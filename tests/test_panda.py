@@ -129,14 +129,15 @@ def test_xla_cpu_flags_go_only_to_the_jaxlib_that_knows_them(monkeypatch):
     assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
 
 
-@pytest.mark.skipif(not __import__("envs.xla_cpu").xla_cpu.needed(), reason="this jaxlib takes none of the flags")
-def test_xla_flags_are_set():
+def test_xla_flags_are_set_where_this_jaxlib_takes_them():
+    from envs import xla_cpu
+
     flags = os.environ.get("XLA_FLAGS", "")
     for f in panda.XLA_CPU_FLAGS:
-        assert f in flags
+        assert (f in flags) == xla_cpu.needed()
     panda.ensure_xla_flags()  # idempotent
     for f in panda.XLA_CPU_FLAGS:
-        assert os.environ["XLA_FLAGS"].count(f.split("=")[0]) == 1
+        assert os.environ.get("XLA_FLAGS", "").count(f.split("=")[0]) == int(xla_cpu.needed())
     assert set(panda.XLA_CPU_FLAGS) == {
         "--xla_cpu_use_fusion_emitters=false",
         "--xla_cpu_enable_concurrency_optimized_scheduler=false",
