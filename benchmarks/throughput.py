@@ -61,8 +61,7 @@ def interleaved(runners: dict, batch: int, steps: int, repeats: int) -> list[dic
 
 def jax_runner(task: str, batch: int, steps: int, backend: str = "auto"):
     """(backend name, call(i)): `steps` auto-reset env steps of random actions in one jitted scan."""
-    env = make_env(task, backend=backend) if task in PANDA else make_env(task)
-    env = AutoResetGoalEnv(env)
+    env = AutoResetGoalEnv(make_env(task, backend=backend))
 
     def rollout(state, key):
         def body(carry, k):
