@@ -157,9 +157,9 @@ class RowResult:
 
 def mean_std(values) -> tuple[Optional[float], Optional[float]]:
     """Mean and (population) std over the finite values, as summary.json; None if there is none."""
-    from msr_jax.run import _mean_std
+    from msr_jax.run import nan_mean_std
 
-    mean, std = _mean_std(values)
+    mean, std = nan_mean_std(values)
     return _finite_or_none(mean), _finite_or_none(std)
 
 

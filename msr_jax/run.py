@@ -110,7 +110,7 @@ def _seed_stats(metrics: dict) -> dict:
     """Mean over seeds of every metric; the headline ones also get their std."""
     row = {}
     for k, v in metrics.items():
-        row[k], std = _mean_std(v)
+        row[k], std = nan_mean_std(v)
         if k in HEADLINE:
             row[k + "_std"] = std
     return row
@@ -152,7 +152,8 @@ def _nonfinite(state, metrics):
     return out
 
 
-def _mean_std(v) -> tuple[float, float]:
+def nan_mean_std(v) -> tuple[float, float]:
+    """Mean and population std over seeds, ignoring NaN (a seed with no finished episode); NaN if none."""
     v = np.asarray(v, np.float64)
     if not np.isfinite(v).any():
         return float("nan"), float("nan")
@@ -385,7 +386,7 @@ def run(
     }
     for k, v in results.items():  # continuity metrics: mean and std over seeds (NaN-aware)
         if k not in summary and k not in ("success_rate", "return_mean"):
-            summary.update({f"{k}_std" if j else k: x for j, x in enumerate(_mean_std(v))})
+            summary.update({f"{k}_std" if j else k: x for j, x in enumerate(nan_mean_std(v))})
     summary.update({
         "per_seed": {k: np.asarray(v).tolist() for k, v in results.items()},
         # The last chunk's training metrics of each seed (a sweep's runs are told apart here).
