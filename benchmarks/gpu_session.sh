@@ -4,9 +4,7 @@
 # Usage (on the GPU machine, with .wheels carried): bash benchmarks/gpu_session.sh OUT_DIR
 set -u
 out=${1:?out dir}
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site .wheels/*.whl >/dev/null 2>&1
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-nvidia-smi -L; nproc
+source "$(dirname "$0")/device_env.sh"
 tag=$(python -c "from msr_jax.run import device_tag; print(device_tag())") || exit 1
 echo "device tag: $tag"
 timeout 300 python benchmarks/msr_overhead.py --repeats 5 --sac-steps 500 --no-flops --out "$out"
