@@ -412,11 +412,10 @@ class HostPool:
 
     def _await_ready(self, w: _Worker) -> None:
         deadline = time.monotonic() + self.start_timeout
-        while not w.conn.poll(_POLL_S) and time.monotonic() < deadline:
-            pass  # short polls, as in _collect, so Ctrl-C is not held up
-        if not w.conn.poll(0):
-            self._res.kill_worker(w)
-            raise RuntimeError(f"HostPool: worker {w.index} did not start within {self.start_timeout:.0f} s")
+        while not w.conn.poll(_POLL_S):  # short polls, as in _collect, so Ctrl-C is not held up
+            if time.monotonic() >= deadline:
+                self._res.kill_worker(w)
+                raise RuntimeError(f"HostPool: worker {w.index} did not start within {self.start_timeout:.0f} s")
         try:
             msg = w.conn.recv_bytes()
         except (EOFError, OSError):
