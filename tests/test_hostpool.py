@@ -45,6 +45,12 @@ class _BrokenFactory(ToySimFactory):
         raise RuntimeError("cannot build this simulator")
 
 
+class _SlowFactory(ToySimFactory):
+    def __call__(self, index):
+        time.sleep(30.0)
+        return super().__call__(index)
+
+
 def _gone(pid: int) -> bool:
     import psutil
 
@@ -203,6 +209,17 @@ def test_factory_failure_is_reported_and_leaves_no_process():
     before = {p.pid for p in psutil.Process().children()}
     with pytest.raises(HostSimError, match="cannot build this simulator"):
         HostPool(_BrokenFactory(), 2, num_workers=2)
+    assert {p.pid for p in psutil.Process().children() if not _gone(p.pid)} <= before
+
+
+def test_a_worker_that_does_not_start_in_time_is_killed_and_reported():
+    import psutil
+
+    before = {p.pid for p in psutil.Process().children()}
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match="did not start within 1 s"):
+        HostPool(_SlowFactory(), 1, num_workers=1, start_timeout=1.0)
+    assert time.monotonic() - t0 < 15.0  # the 30 s build was not waited for
     assert {p.pid for p in psutil.Process().children() if not _gone(p.pid)} <= before
 
 
