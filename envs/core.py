@@ -1,9 +1,11 @@
 """The goal-env interface every task implements and every agent uses.
 
 An agent only ever sees a *batched* `GoalEnv`: `reset(keys[B]) -> State` and
-`step(state, action[B, A]) -> State`. Pure-JAX tasks write the single-env
-version (`JaxGoalTask`) and are lifted with `VmapGoalEnv`; host-simulated tasks
-implement the batched form directly (one host callback per step).
+`step(state, action[B, A]) -> State`, with its capabilities declared as
+attributes (`vmappable`, `num_envs`, `autoresets`, `close`). Pure-JAX tasks write
+the single-env version (`JaxGoalTask`) and are lifted with `VmapGoalEnv`;
+host-simulated tasks subclass `GoalEnv` directly (one host callback per step).
+Wrappers (`Wrapper`) forward every attribute they do not define to the inner env.
 
 Observation, achieved goal and desired goal are kept apart, so MSR and HER
 address the goal by name rather than by slicing a flat vector.
@@ -16,7 +18,7 @@ through a time limit in `State.final_obs` / `State.final_achieved_goal`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Protocol
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +54,8 @@ class State:
 
 @dataclasses.dataclass(frozen=True)
 class GoalSpec:
-    """What a task declares about its goals (SPEC §3, first paragraph)."""
+    """What a task declares about its goals: the box goals are sampled from, δ, the
+    paper's ε' and the two dimensions the adjacent-goal grid spans."""
 
     goal_low: tuple[float, ...]
     goal_high: tuple[float, ...]
@@ -68,28 +71,79 @@ class GoalSpec:
         return len(self.goal_low)
 
 
-class GoalEnv(Protocol):
-    """Batched goal env, as agents see it."""
+class GoalEnv:
+    """Batched goal env, as agents see it: `reset(keys[B]) -> State`,
+    `step(state, action[B, A]) -> State`, and the task's goal functions.
+
+    Subclasses set the dimensions and `spec`, and declare what they can do through
+    the capability attributes below (callers read them; nothing probes with hasattr).
+    """
 
     obs_dim: int
     goal_dim: int
     action_dim: int
     max_episode_steps: int
     spec: GoalSpec
+    # Reaching the goal ends the episode; HER recomputes terminations with it.
+    terminate_on_success: bool = True
+    # Seeds can be vmapped. False for host-simulated envs: their one ordered callback
+    # per step cannot be vmapped, and their state partly lives outside JAX.
+    vmappable: bool = True
+    # The one batch size the env accepts (a pool of host simulators), or None for any.
+    num_envs: int | None = None
+    # `step_autoreset` restarts ended episodes itself, more cheaply than `AutoResetGoalEnv`.
+    autoresets: bool = False
 
-    def reset(self, keys: jax.Array) -> State: ...
+    def reset(self, keys: jax.Array) -> State:
+        raise NotImplementedError
 
-    def step(self, state: State, action: jax.Array) -> State: ...
+    def step(self, state: State, action: jax.Array) -> State:
+        raise NotImplementedError
 
-    def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array: ...
+    def step_autoreset(self, state: State, action: jax.Array, reset_keys: jax.Array) -> State:
+        raise NotImplementedError(f"{type(self).__name__} declares autoresets={self.autoresets}")
 
-    def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array: ...
+    def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+        raise NotImplementedError
 
-    # Whether reaching the goal ends the episode; HER recomputes terminations with it.
-    terminate_on_success: bool
-    # False for host-simulated envs: their one ordered callback per step cannot be
-    # vmapped over seeds, and their state partly lives outside JAX.
-    vmappable: bool
+    def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release host resources (worker processes); nothing to do for pure-JAX envs."""
+
+
+class Wrapper(GoalEnv):
+    """A GoalEnv around another: every attribute it does not define is the inner
+    env's (as Brax's wrappers forward), the declared capabilities included."""
+
+    def __init__(self, env: GoalEnv):
+        self.env = env
+
+    def __getattr__(self, name):
+        if name == "env":  # not set yet (e.g. while unpickling)
+            raise AttributeError(name)
+        return getattr(self.env, name)
+
+    terminate_on_success = property(lambda self: self.env.terminate_on_success)
+    vmappable = property(lambda self: self.env.vmappable)
+    num_envs = property(lambda self: self.env.num_envs)
+    autoresets = property(lambda self: self.env.autoresets)
+
+    def reset(self, keys):
+        return self.env.reset(keys)
+
+    def step(self, state, action):
+        return self.env.step(state, action)
+
+    def compute_reward(self, achieved_goal, desired_goal):
+        return self.env.compute_reward(achieved_goal, desired_goal)
+
+    def is_success(self, achieved_goal, desired_goal):
+        return self.env.is_success(achieved_goal, desired_goal)
+
+    def close(self) -> None:
+        self.env.close()
 
 
 class JaxGoalTask:
@@ -106,7 +160,6 @@ class JaxGoalTask:
     max_episode_steps: int
     spec: GoalSpec
     terminate_on_success: bool = True
-    vmappable: bool = True
 
     def reset_one(self, key: jax.Array) -> State:
         raise NotImplementedError
@@ -173,16 +226,20 @@ def make_state(obs, achieved_goal, desired_goal, reward, terminated, success, st
     )
 
 
-class VmapGoalEnv:
-    """Lifts a single-env `JaxGoalTask` to the batched `GoalEnv` interface."""
+class VmapGoalEnv(GoalEnv):
+    """Lifts a single-env `JaxGoalTask` to the batched `GoalEnv` interface; the
+    dimensions, spec and goal functions are the task's."""
 
     def __init__(self, task: JaxGoalTask):
         self.task = task
-        for name in ("obs_dim", "goal_dim", "action_dim", "max_episode_steps", "spec", "terminate_on_success"):
-            setattr(self, name, getattr(task, name))
-        self.vmappable = True
+        self.terminate_on_success = task.terminate_on_success
         self._reset = jax.vmap(task.reset_one)
         self._step = jax.vmap(lambda s, a: task.with_time_limit(task.step_one(s, a)))
+
+    def __getattr__(self, name):
+        if name == "task":
+            raise AttributeError(name)
+        return getattr(self.task, name)
 
     def reset(self, keys: jax.Array) -> State:
         return self._reset(keys)
@@ -197,35 +254,19 @@ class VmapGoalEnv:
         return self.task.is_success(achieved_goal, desired_goal)
 
 
-class AutoResetGoalEnv:
+class AutoResetGoalEnv(Wrapper):
     """Starts a new episode in every env whose episode ended on this step.
 
     The returned state carries the *new* episode's observation in `obs` and the
     observation the old episode ended in in `final_obs`; `reward`, `terminated`,
     `truncated` and `success` still describe the transition that just happened.
-    A batched env that can restart episodes more cheaply itself (a host pool
-    does it inside its one callback) provides `step_autoreset` with the same
-    signature, and it is used instead.
+    An env that declares `autoresets` (a host pool restarts episodes inside its one
+    callback) does this itself in `step_autoreset`, which is used instead.
     """
-
-    def __init__(self, env: GoalEnv):
-        self.env = env
-        for name in ("obs_dim", "goal_dim", "action_dim", "max_episode_steps", "spec", "terminate_on_success"):
-            setattr(self, name, getattr(env, name))
-        self.vmappable = getattr(env, "vmappable", True)
-
-    def compute_reward(self, achieved_goal, desired_goal):
-        return self.env.compute_reward(achieved_goal, desired_goal)
-
-    def is_success(self, achieved_goal, desired_goal):
-        return self.env.is_success(achieved_goal, desired_goal)
-
-    def reset(self, keys: jax.Array) -> State:
-        return self.env.reset(keys)
 
     def step(self, state: State, action: jax.Array, reset_keys: jax.Array) -> State:
         """`reset_keys[B]`: fresh keys for the episodes that restart."""
-        if hasattr(self.env, "step_autoreset"):
+        if self.env.autoresets:
             return self.env.step_autoreset(state, action, reset_keys)
         nxt = self.env.step(state, action)
         fresh = self.env.reset(reset_keys)

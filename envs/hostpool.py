@@ -56,7 +56,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-__all__ = ["HostPool", "HostSimError", "ToySimFactory", "split_slices"]
+__all__ = ["HostPool", "HostSimError", "split_slices"]
 
 _ALIGN = 64
 _INPUTS = ("actions", "seeds", "reset_mask", "step_mask")
@@ -324,7 +324,7 @@ class HostPool:
       num_workers: processes (default `os.cpu_count()`, at most B).
       action_shape / action_dtype: per-env action (default from the factory).
       result_spec: `{name: (shape, dtype)}` per env (default from the factory).
-        Dtypes should be JAX-friendly (float32, int32, uint32, bool).
+        Dtypes: 4-byte (float32, int32, uint32) or bool, so one uint32 block carries them all.
       step_timeout: seconds a worker may take for one call before it is
         declared hung, killed and restarted.
       start_timeout: seconds a worker may take to build its simulators.
@@ -357,6 +357,9 @@ class HostPool:
         self.action_dtype = np.dtype(action_dtype or getattr(factory, "action_dtype", np.float32))
         spec = result_spec if result_spec is not None else getattr(factory, "result_spec")
         self.result_spec = {k: (tuple(s), np.dtype(d)) for k, (s, d) in spec.items()}
+        for name, (_, dtype) in [("action", ((), self.action_dtype)), *self.result_spec.items()]:
+            if dtype.itemsize != 4 and dtype != np.bool_:
+                raise ValueError(f"HostPool: {name} must be a 4-byte or bool dtype, got {dtype}")
         self.step_timeout = float(step_timeout)
         self.start_timeout = float(start_timeout)
         self.max_restarts = int(max_restarts)
@@ -559,21 +562,11 @@ class HostPool:
     # packed into one uint32 [B, A + 3] array and results come back packed into
     # one uint32 [B, K] array: 32-bit fields are bitcast, bools stored as 0/1.
 
-    def result_shape_dtypes(self):
-        import jax
-
-        B = self.num_envs
-        out = {k: jax.ShapeDtypeStruct((B, *s), d) for k, (s, d) in self.result_spec.items()}
-        out["restarted"] = jax.ShapeDtypeStruct((B,), np.bool_)
-        return out
-
     def _packing(self):
-        """[(name, column slice, shape, dtype)] of the packed results, or None if a field is not packable."""
+        """[(name, column slice, shape, dtype)] of the packed results."""
         fields = [*self.result_spec.items(), ("restarted", ((), np.dtype(np.bool_)))]
         cols, c = [], 0
         for name, (shape, dtype) in fields:
-            if dtype.itemsize != 4 and dtype != np.bool_:
-                return None
             n = int(np.prod(shape, dtype=np.int64))
             cols.append((name, slice(c, c + n), shape, dtype))
             c += n
@@ -597,10 +590,6 @@ class HostPool:
         seeds = jnp.asarray(seeds).astype(jnp.uint32).reshape(B)
         step_mask = jnp.asarray(step_mask, bool).reshape(B)
         packing = self._packing()
-        if packing is None or self.action_dtype.itemsize != 4:
-            return io_callback(
-                self._host_callback, self.result_shape_dtypes(), actions, reset_mask, seeds, step_mask, ordered=True
-            )
         u32 = jnp.uint32
         packed_in = jnp.concatenate(
             [
@@ -634,50 +623,3 @@ class HostPool:
             value = np.asarray(out[name]).reshape(B, -1)
             packed[:, cols] = value.astype(np.uint32) if dtype == np.bool_ else value.astype(dtype).view(np.uint32)
         return packed
-
-    def _host_callback(self, actions, reset_mask, seeds, step_mask):
-        out = self.step(np.asarray(actions), np.asarray(reset_mask), np.asarray(seeds), np.asarray(step_mask))
-        dtypes = {k: d for k, (_, d) in self.result_spec.items()}
-        return {k: np.asarray(a, dtype=dtypes.get(k, np.bool_)) for k, a in out.items()}
-
-
-# ----------------------------------------------------------------------------- toy simulator
-
-
-class _ToySim:
-    def __init__(self, index: int, dim: int, work_s: float):
-        self.index, self.dim, self.work_s = index, dim, work_s
-        self.x = np.zeros(dim, np.float32)
-        self.t = 0
-
-    def reset(self, seed: int):
-        rng = np.random.default_rng(seed)
-        self.x = rng.uniform(-1.0, 1.0, self.dim).astype(np.float32)
-        self.t = 0
-        return {"x": self.x, "t": self.t, "index": self.index}
-
-    def step(self, action):
-        if self.work_s > 0:  # emulate an expensive simulator
-            end = time.perf_counter() + self.work_s
-            while time.perf_counter() < end:
-                pass
-        self.x = (0.9 * self.x + np.asarray(action, np.float32)).astype(np.float32)
-        self.t += 1
-        return {"x": self.x, "t": self.t, "index": self.index}
-
-
-class ToySimFactory:
-    """A deterministic linear toy simulator (x ← 0.9 x + a; reset x ~ U[-1,1] from the seed).
-
-    For tests and for measuring the pool's own overhead; `work_s` busy-waits
-    that long per step to emulate simulator cost.
-    """
-
-    def __init__(self, dim: int = 2, work_s: float = 0.0):
-        self.dim, self.work_s = dim, work_s
-        self.action_shape = (dim,)
-        self.action_dtype = np.float32
-        self.result_spec = {"x": ((dim,), np.float32), "t": ((), np.int32), "index": ((), np.int32)}
-
-    def __call__(self, index: int) -> _ToySim:
-        return _ToySim(index, self.dim, self.work_s)

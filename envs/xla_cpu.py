@@ -13,6 +13,7 @@ jaxlib 0.10.x and older only.
 from __future__ import annotations
 
 import os
+import warnings
 from importlib import metadata
 
 FLAGS = (
@@ -35,14 +36,25 @@ def needed(jaxlib_version: str | None = None) -> bool:
     return (major, minor) < (0, 11)
 
 
-def apply() -> None:
-    """Add the flags to XLA_FLAGS (jaxlib < 0.11) unless the user already set them either way."""
+def apply() -> bool:
+    """Add the flags to XLA_FLAGS (jaxlib < 0.11) unless the user already set them either way.
+
+    Returns whether they take effect: False (with a warning) when a JAX backend
+    started before they were added; they still reach child processes then."""
     if not needed():
-        return
+        return True
     current = os.environ.get("XLA_FLAGS", "")
     extra = [f for f in FLAGS if f.split("=")[0] not in current]
-    if extra:
-        os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
+    if not extra:
+        return True
+    os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
+    if backend_started():
+        warnings.warn(
+            f"a JAX backend started before the XLA:CPU flags {' '.join(extra)} were set; MJX on CPU will be "
+            "very slow and vmapped training may deadlock. Import envs before the first JAX computation.",
+            RuntimeWarning, stacklevel=2)
+        return False
+    return True
 
 
 def backend_started() -> bool:

@@ -9,7 +9,7 @@ import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
-from envs import make_env
+from envs import Wrapper, make_env
 from msr_jax import evaluate as ev
 from msr_jax import plots
 
@@ -105,20 +105,21 @@ def test_rollout_with_goals_overwrites_goal_and_keeps_start(env):
     np.testing.assert_array_equal(ep["obs"][0], env.reset(keys).obs)  # start state of the reset key
     assert bool(ep["success"].all())
     np.testing.assert_array_equal(ep["alive"].sum(0), ep["length"])
-    # same keys, no goals: the env's own goals, same numbers as rollout_episodes
+    # same keys, no goals: the env's own goals, the same episodes as from a plain reset
     own = ev.rollout_with_goals(env, perfect_act, None, jax.random.PRNGKey(5), None, num_episodes=16, trajectory=False)
-    ref = ev.rollout_episodes(env, perfect_act, None, jax.random.PRNGKey(5), 16)
+    ref = ev._scan_episodes(env, perfect_act, None, env.reset(jax.random.split(jax.random.PRNGKey(5), 16)))
     for k in ("return", "success", "length"):
         np.testing.assert_array_equal(own[k], ref[k])
 
 
-class FixedBatchEnv:
+class FixedBatchEnv(Wrapper):
     """A host-pool-like env that only accepts batches of `num_envs`."""
 
     def __init__(self, env, num_envs):
-        self.env, self.num_envs = env, num_envs
-        for name in ("obs_dim", "goal_dim", "action_dim", "max_episode_steps", "spec", "terminate_on_success"):
-            setattr(self, name, getattr(env, name))
+        super().__init__(env)
+        self.fixed = num_envs
+
+    num_envs = property(lambda self: self.fixed)
 
     def _check(self, n):
         if n != self.num_envs:
@@ -132,11 +133,6 @@ class FixedBatchEnv:
         self._check(action.shape[0])
         return self.env.step(state, action)
 
-    def is_success(self, a, d):
-        return self.env.is_success(a, d)
-
-    def compute_reward(self, a, d):
-        return self.env.compute_reward(a, d)
 
 
 def test_fixed_batch_env_runs_in_chunks(env):
@@ -269,7 +265,7 @@ def test_evaluate_full_flat_dict(env):
     key = jax.random.PRNGKey(13)
     f = jax.jit(lambda k: ev.evaluate_full(env, flip_act, flip_dist, None, k, num_episodes=64, num_goals=4,
                                            multiplier=(0.1, 1.0), size=5, goal_batch=2))
-    out = ev.to_floats(f(key))
+    out = {k: float(v) for k, v in jax.device_get(f(key)).items()}
     ref = ev.evaluate_policy(env, flip_act, None, jax.random.split(key)[0], 64)
     assert out["success_rate"] == pytest.approx(float(ref["success_rate"]))
     assert out["return_mean"] == pytest.approx(float(ref["return_mean"]), rel=1e-6)

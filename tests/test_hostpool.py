@@ -19,7 +19,8 @@ import time
 import numpy as np
 import pytest
 
-from envs.hostpool import HostPool, HostSimError, ToySimFactory, split_slices
+from envs.hostpool import HostPool, HostSimError, split_slices
+from toysim import ToySimFactory
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -240,10 +241,11 @@ _SCRIPT = textwrap.dedent(
     # A shell without job control starts background jobs with SIGINT ignored, and the
     # test runner may be one: give this parent Ctrl-C as an interactive shell would.
     signal.signal(signal.SIGINT, signal.default_int_handler)
-    sys.path.insert(0, {root!r})
+    sys.path[:0] = [{root!r}, {tests!r}]
     stub = types.ModuleType("envs"); stub.__path__ = [{envs!r}]; sys.modules["envs"] = stub  # no JAX
     import numpy as np
-    from envs.hostpool import HostPool, ToySimFactory
+    from envs.hostpool import HostPool
+    from toysim import ToySimFactory
     pool = HostPool(ToySimFactory(work_s=0.001), 4, num_workers=2)
     print(json.dumps(pool.worker_pids()), flush=True)
     mode = sys.argv[1]
@@ -266,7 +268,7 @@ def _signal_status(pid: int) -> str:
 
 @pytest.mark.parametrize("mode", ["exit", "raise", "sigint", "sigkill"])
 def test_no_orphans_when_the_parent_ends(mode):
-    script = _SCRIPT.format(root=ROOT, envs=os.path.join(ROOT, "envs"))
+    script = _SCRIPT.format(root=ROOT, envs=os.path.join(ROOT, "envs"), tests=os.path.join(ROOT, "tests"))
     proc = subprocess.Popen(
         [sys.executable, "-c", script, "loop" if mode in ("sigint", "sigkill") else mode],
         stdout=subprocess.PIPE,

@@ -124,8 +124,7 @@ def test_xla_cpu_flags_go_only_to_the_jaxlib_that_knows_them(monkeypatch):
     assert not xla_cpu.needed("0.11.2") and not xla_cpu.needed("1.0.0")
     monkeypatch.setattr(xla_cpu.metadata, "version", lambda name: "0.11.2")
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-    xla_cpu.apply()
-    assert panda.ensure_xla_flags()
+    assert xla_cpu.apply()
     assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=2"
 
 
@@ -133,12 +132,12 @@ def test_xla_flags_are_set_where_this_jaxlib_takes_them():
     from envs import xla_cpu
 
     flags = os.environ.get("XLA_FLAGS", "")
-    for f in panda.XLA_CPU_FLAGS:
+    for f in xla_cpu.FLAGS:
         assert (f in flags) == xla_cpu.needed()
-    panda.ensure_xla_flags()  # idempotent
-    for f in panda.XLA_CPU_FLAGS:
+    assert xla_cpu.apply()  # idempotent, and in effect: nothing had to be added late
+    for f in xla_cpu.FLAGS:
         assert os.environ.get("XLA_FLAGS", "").count(f.split("=")[0]) == int(xla_cpu.needed())
-    assert set(panda.XLA_CPU_FLAGS) == {
+    assert set(xla_cpu.FLAGS) == {
         "--xla_cpu_use_fusion_emitters=false",
         "--xla_cpu_enable_concurrency_optimized_scheduler=false",
     }

@@ -1,47 +1,8 @@
-"""Our own MJCF of the Franka Panda scene of panda-gym v3 (SPEC §3.1), for MJX.
-
-Everything here is derived from the facts in SPEC §3.1 and from panda-gym's
-robot description (pybullet_data ``franka_panda/panda.urdf``):
-
-* Kinematics: the modified-DH chain (a, d, α) of SPEC §3.1. Body *i* is placed
-  in body *i−1* at ``(a, −sin α · d, cos α · d)`` with orientation ``Rx(α)``
-  and carries joint *i* about its own z axis; because ``Tz(d)`` commutes with
-  ``Rz(q)`` and ``Tx(a)`` with ``Rx(α)``, this is exactly Craig's
-  ``Rx(α) Tx(a) Rz(q) Tz(d)``, and the body frames coincide with the URDF link
-  frames. Flange = link 7 + 0.107 m along z; hand = flange rotated −π/4 about
-  z; grasp point (site ``ee``) = hand + 0.105 m along the hand's z. At the
-  neutral pose the site is at (0.0384, 0.0, 0.1974) (checked in the tests with
-  C MuJoCo ``mj_kinematics``).
-* Base fixed at (−0.6, 0, 0); table box 1.1 × 0.7 × 0.4 centred at
-  (−0.3, 0, −0.2) (top at z = 0); floor plane at z = −0.4 (panda-gym's plane).
-* Masses and centres of mass per link from the URDF panda-gym loads. PyBullet
-  ignores that file's placeholder inertia tensors (it recomputes them from the
-  collision shape's bounding box unless URDF_USE_INERTIA_FROM_FILE is passed,
-  which panda-gym does not), so we do the same: solid-box inertias of
-  approximate link bounding boxes (``_LINKS`` below; rough, ±30 %).
-* Gripper blocked closed: no finger joints; the closed finger pair is one
-  fixed capsule (radius 1.5 cm, from hand z 0.0584 to the tips at 0.112), the
-  hand a visual capsule. Primitive geometry only.
-* Collisions: Reach has none (contype = conaffinity = 0 on every geom). Push
-  enables exactly three pairs: fingers vs cube, cube vs table, cube vs floor.
-  The hand does not collide: with the fingers closed it sits ≥ 4.6 cm above
-  the finger tips, so it can only reach the 4 cm cube when the tips are below
-  the table top. The robot does not collide with the table (the fingers can
-  dip into it). Friction combines by max in MuJoCo, so fingers 0.5 and
-  cube = table = floor 0.25 give finger–cube 0.5 and cube–table 0.25.
-  Two side-by-side finger capsules (4 contact points on one cube face) made
-  the constraint solver converge much more slowly than one.
-* Gravity on, compensated for the arm links (``gravcomp=1``) *through the
-  actuators* (``actuatorgravcomp``), so gravity holding counts against the
-  joint force limits, as with PyBullet's motors; the joint-level
-  ``actuatorfrcrange`` clamps servo + gravity compensation to the same limits
-  [87, 87, 87, 87, 12, 120, 120] N·m as the actuators' ``forcerange``. The cube
-  feels gravity in full.
-
-Integrator, time step, solver and servo gains are constants below; `PandaSim`
-steps the scene on MJX or C MuJoCo (one control step = 5 physics steps). See
-``envs.panda`` for the backends, the control loop, the integrator choice and
-how the servo was calibrated.
+"""Our own MJCF of the Franka Panda scene of panda-gym v3, built from its facts
+(modified-DH kinematics, link masses, table, cube, friction, force limits) with
+primitive geometry only; `PandaSim` steps it on MJX or C MuJoCo (one control
+step = 5 physics steps). docs/panda-model.md gives the derivation of every
+piece and the calibration of the constants below.
 Regenerate the assets after editing this file:
 ``python -c "from envs.panda.model import write_assets; write_assets()"``.
 """
@@ -62,7 +23,7 @@ from envs.core import check_distance_task_config
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 TASKS = ("reach", "push")
 
-# --- facts of SPEC §3.1 -------------------------------------------------------
+# --- facts of panda-gym v3's Panda -------------------------------------------------------
 BASE_POS = (-0.6, 0.0, 0.0)
 # (a_{i-1}, d_i, alpha_{i-1}) for joints 1..7 (modified DH, Craig)
 DH = (

@@ -26,7 +26,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, State
+from envs.core import GoalEnv, GoalSpec, State
 from envs.vvc import task
 from envs.vvc.jsbsim_sim import F16Config, F16SimFactory, initial_result
 
@@ -38,7 +38,7 @@ class VVCConfig:
     num_envs: int = 16
     num_workers: int | None = None  # worker processes; None = os.cpu_count() (at most num_envs)
     step_timeout: float = 60.0  # s before a silent worker counts as hung and is restarted
-    # flight (SPEC §3.2)
+    # flight
     altitude_m: float = 5000.0
     speed_mps: float = 200.0
     heading_deg: float = 0.0
@@ -80,17 +80,18 @@ def _where(mask, a, b):
     return jax.tree.map(lambda x, y: jnp.where(mask.reshape(mask.shape + (1,) * (x.ndim - mask.ndim)), x, y), a, b)
 
 
-class VVCEnv:
+class VVCEnv(GoalEnv):
     """Batched VVC env of `config.num_envs` aircraft; see the module doc."""
 
     obs_dim = 8
     goal_dim = 3
     action_dim = 3
     terminate_on_success = True
+    vmappable = False  # one ordered host callback per step
+    autoresets = True  # `step_autoreset` restarts episodes without a second callback
 
     def __init__(self, config: VVCConfig = VVCConfig()):
         self.config = config
-        self.vmappable = False  # one ordered host callback per step
         self.num_envs = config.num_envs
         self.max_episode_steps = config.max_episode_steps
         self.rules = config.rules

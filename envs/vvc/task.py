@@ -1,4 +1,4 @@
-"""VVC task rules in JAX (SPEC §3.2): goals, observation scaling, reward,
+"""VVC task rules in JAX: goals, observation scaling, reward,
 success and the terminations, as pure functions of the host's flight state.
 
 The host (`jsbsim_sim`) only flies the aircraft; everything that depends on the
@@ -14,7 +14,7 @@ replaces the dense one (`"replace"`): success 0; timeout −1; crash, extreme
 state, moving away, continuous roll and negative-g bank −(1 − γ^(T − t))/(1 − γ)
 with t the step count after the step, T = 400, γ = 0.995.
 
-Terminations, the first that fires wins (SPEC order): success (|Δv| < 10 and
+Terminations, the first that fires wins, in this order: success (|Δv| < 10 and
 angle < 3°), crash (h < 0 or ground contact in any substep, or a non-finite
 simulation), extreme state (v > 400 or |p| > 300), timeout (t ≥ 400: a
 *truncation*), moving away (μ and χ errors each grew on 20 consecutive steps;
@@ -35,10 +35,8 @@ from flax import struct
 from envs.core import State
 
 # Observation [φ, θ, ψ, v, μ, χ, p, h] and its fixed scaling bounds (deg, m/s, deg/s, m).
-OBS_NAMES = ("phi", "theta", "psi", "v", "mu", "chi", "p", "h")
 OBS_LOW = (-180.0, -90.0, -180.0, 0.0, -90.0, -180.0, -300.0, 0.0)
 OBS_HIGH = (180.0, 90.0, 180.0, 1000.0, 90.0, 180.0, 300.0, 20000.0)
-GOAL_NAMES = ("v", "mu", "chi")
 GOAL_SLICE = slice(3, 6)  # achieved goal = raw[..., GOAL_SLICE] = (v, μ, χ)
 GOAL_LOW = (150.0, -30.0, -60.0)
 GOAL_HIGH = (250.0, 30.0, 60.0)

@@ -1,0 +1,85 @@
+"""Task names -> how to build them and what they are, at the edge of the env layer.
+
+Each `TaskInfo` declares what callers need before an env exists (which preset
+table applies, whether seeds can be vmapped, whether the batch is fixed when the
+env is built); the env itself declares the same capabilities as attributes
+(`envs.core.GoalEnv`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+from envs.core import GoalEnv, VmapGoalEnv
+
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskInfo:
+    name: str
+    family: str  # "point", "panda" or "vvc": the preset table that applies
+    build: Callable[..., GoalEnv]  # (num_envs, backend, **options) -> env
+    summary: str
+    physics_backends: tuple[str, ...] = ("auto",)  # what `backend` may be
+    vmappable: bool = True  # seeds can be vmapped (see GoalEnv.vmappable)
+    fixed_batch: bool = False  # the env is built for one batch size, `num_envs`
+
+
+def _point(num_envs, backend, sparse=False, **options):
+    from envs.point import PointConfig, PointTask
+
+    return VmapGoalEnv(PointTask(PointConfig(**({"reward_type": "sparse"} if sparse else {}), **options)))
+
+
+def _panda(name):
+    def build(num_envs, backend, **options):
+        from envs.panda import make
+
+        return VmapGoalEnv(make(name, backend=backend, **options))
+
+    return build
+
+
+def _vvc(num_envs, backend, **options):
+    from envs.vvc.pool import VVCConfig, VVCEnv
+
+    return VVCEnv(VVCConfig(**({} if num_envs is None else {"num_envs": num_envs}), **options))
+
+
+TASKS: dict[str, TaskInfo] = {
+    t.name: t
+    for t in (
+        TaskInfo("point", "point", _point, "a 2-D point mass reaching a goal, dense reward (pure JAX)"),
+        TaskInfo("point_sparse", "point", lambda n, b, **o: _point(n, b, sparse=True, **o),
+                 "the same with the sparse reward −1[d > δ]"),
+        TaskInfo("reach", "panda", _panda("reach"), "Franka Panda Reach, panda-gym v3 semantics",
+                 physics_backends=BACKENDS),
+        TaskInfo("push", "panda", _panda("push"), "Franka Panda Push of a 4 cm cube", physics_backends=BACKENDS),
+        TaskInfo("vvc", "vvc", _vvc, "F-16 velocity-vector control on JSBSim, in a pool of worker processes",
+                 vmappable=False, fixed_batch=True),
+    )
+}
+
+
+def task_info(name: str) -> TaskInfo:
+    if name not in TASKS:
+        raise ValueError(f"task: unknown task {name!r}; choose one of {', '.join(TASKS)}")
+    return TASKS[name]
+
+
+def check_backend(name: str, backend: str) -> None:
+    info = task_info(name)
+    if backend not in info.physics_backends:
+        if info.physics_backends == ("auto",):
+            raise ValueError(f"backend: only the Panda tasks (reach, push) have a physics backend, not {name!r}")
+        raise ValueError(f"{name}: backend must be one of {', '.join(info.physics_backends)}, got {backend!r}")
+
+
+def make_env(name: str, *, backend: str = "auto", num_envs: int | None = None, **options) -> GoalEnv:
+    """The batched env of a task. `num_envs` is used where the task fixes its batch
+    when built (`TaskInfo.fixed_batch`); other options go to the task's config."""
+    info = task_info(name)
+    check_backend(name, backend)
+    return info.build(num_envs if info.fixed_batch else None, backend, **options)
