@@ -1,4 +1,5 @@
-"""Evaluation of a deterministic goal-conditioned policy (SPEC §4).
+"""Evaluation of a deterministic goal-conditioned policy: the paper's success rate,
+J(π) and continuity metrics.
 
 Everything here is a pure function of (params, key) built from `lax.scan`,
 `lax.map` and `lax.while_loop`, so it can be jitted and vmapped over seeds.
@@ -7,8 +8,8 @@ episodes that already ended), so the same code serves pure-JAX envs and
 host-pool envs: an env that declares a fixed `num_envs` (the VVC pool) gets its
 B episodes in `lax.map`-ed chunks of exactly `num_envs`.
 
-- `rollout_episodes` / `evaluate_policy`: episodes on reset-sampled goals;
-  success rate and J(π) (mean return).
+- `evaluate_policy`: episodes on reset-sampled goals; success rate and J(π)
+  (mean return).
 - `rollout_with_goals`: episodes on given desired goals (reset, then overwrite
   `desired_goal`), optionally from given reset keys (so a goal and its
   perturbations start from the same state) and returning the trajectory.
@@ -33,7 +34,7 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 
-from msr_jax.msr import gaussian_kl
+from msr_jax.distributions import gaussian_kl
 
 KL_DIRECTIONS = ("perturbed||clean", "clean||perturbed")
 
@@ -44,8 +45,7 @@ KL_DIRECTIONS = ("perturbed||clean", "clean||perturbed")
 def _scan_episodes(env, act: Callable, params, state, trajectory: bool = False):
     """One episode in each env of the batched `state`, `env.max_episode_steps` steps.
 
-    Success counts the steps taken (as `rollout_episodes` always did), not a goal
-    that already holds at reset.
+    Success counts the steps taken, not a goal that already holds at reset.
     """
     B = state.reward.shape[0]
 
@@ -66,13 +66,6 @@ def _scan_episodes(env, act: Callable, params, state, trajectory: bool = False):
     if trajectory:
         out["obs"], out["alive"] = traj  # [T, B, obs_dim], [T, B]
     return out
-
-
-def rollout_episodes(env, act: Callable, params, key: jax.Array, num_episodes: int) -> dict:
-    """Per-episode `return`, `success` (reached the goal before the episode
-    ended) and `length`, each `[num_episodes]`; `act(params, obs, goal)`."""
-    state = env.reset(jax.random.split(key, num_episodes))
-    return _scan_episodes(env, act, params, state)
 
 
 def evaluate_policy(env, act: Callable, params, key: jax.Array, num_episodes: int = 1000) -> dict:
@@ -116,8 +109,8 @@ def rollout_with_goals(
       reset_keys: `[B]` keys for `env.reset`; equal keys give equal start
         states, so pass the same key for a goal and its perturbed versions.
       trajectory: also return the states the policy acted in.
-      env_batch: the batch the env accepts (default `env.num_envs` if the env
-        has one, else any); B is then padded and run in `lax.map` chunks.
+      env_batch: the batch the env accepts (default `env.num_envs`, which is
+        None for envs that take any); B is then padded and run in `lax.map` chunks.
 
     Returns:
       `return`, `success`, `length` `[B]`; `goal` `[B, G]` (the goals used);
@@ -146,7 +139,7 @@ def rollout_with_goals(
         ep["goal"] = state.desired_goal
         return ep
 
-    n = env_batch if env_batch is not None else getattr(env, "num_envs", None)
+    n = env_batch if env_batch is not None else env.num_envs
     if n is None or n == B:
         return run(reset_keys, goals)
     chunks = -(-B // n)
@@ -280,7 +273,7 @@ def continuity_metrics(
     dims: Sequence[int] | None = None,
     kl_direction: str = "perturbed||clean",
 ) -> dict:
-    """Continuity of the policy around achievable goals (SPEC §4, paper Fig. 1).
+    """Continuity of the policy around achievable goals (the paper's Fig. 1).
 
     For each goal g (`goals` `[n, G]` where `mask`) an episode is run on g from
     the start state of `reset_keys[i]` (default: keys split from `key`), and one
@@ -288,7 +281,7 @@ def continuity_metrics(
     state. Per cell:
 
     - `kl`: D_KL(π_{g+ε}, π_g), read as KL(π(·|s, g+ε) ‖ π(·|s, g)) (the first
-      argument is the perturbed policy, as SPEC §4 writes it), of the Gaussians
+      argument is the perturbed policy, as the paper writes it), of the Gaussians
       `policy_dist(params, obs, goal) -> (mean, log_std)` (pre-tanh for SAC,
       which is exact for the squashed policy too), summed over action dims and
       averaged over the states s of g's trajectory (those the policy acted in).
@@ -324,11 +317,6 @@ def continuity_metrics(
     pad_ok = (jnp.arange(chunks * gb) < n).reshape(chunks, gb)
     mask = jnp.asarray(mask, bool)
 
-    def flat_dist(obs, goal):
-        lead = obs.shape[:-1]
-        m, ls = policy_dist(params, obs.reshape(-1, obs.shape[-1]), goal.reshape(-1, goal.shape[-1]))
-        return m.reshape(*lead, m.shape[-1]), ls.reshape(*lead, ls.shape[-1])
-
     def chunk(x):
         g, keys, ok = x  # [gb, G], [gb], [gb]
         base = rollout_with_goals(env, act, params, None, g, reset_keys=keys, trajectory=True)
@@ -337,15 +325,7 @@ def continuity_metrics(
         pert = rollout_with_goals(
             env, act, params, None, grid.reshape(gb * C, -1), reset_keys=_take(keys, rep), trajectory=False
         )
-        obs, alive = base["obs"], base["alive"]  # [T, gb, D], [T, gb]
-        T = obs.shape[0]
-        m0, s0 = flat_dist(obs, jnp.broadcast_to(g, (T,) + g.shape))  # [T, gb, A]
-        obs_c = jnp.broadcast_to(obs[:, :, None, :], (T, gb, C, obs.shape[-1]))
-        m1, s1 = flat_dist(obs_c, jnp.broadcast_to(grid, (T,) + grid.shape))  # [T, gb, C, A]
-        m0, s0 = m0[:, :, None], s0[:, :, None]
-        kl = gaussian_kl(m1, s1, m0, s0) if kl_direction == "perturbed||clean" else gaussian_kl(m0, s0, m1, s1)
-        w = alive.astype(jnp.float32)[:, :, None]
-        kl = (kl * w).sum(0) / jnp.maximum(w.sum(0), 1.0)  # [gb, C]
+        kl = cell_kl(policy_dist, params, base["obs"], base["alive"], g, grid, kl_direction)
         gap = pert["return"].reshape(gb, C) - base["return"][:, None]
         succ = pert["success"].reshape(gb, C).astype(jnp.float32)
         return kl, gap, succ, ok & base["success"]
@@ -353,8 +333,33 @@ def continuity_metrics(
     xs = (goals[idx], _take(reset_keys, idx), mask[idx] & pad_ok)
     kl, gap, succ, valid = jax.lax.map(chunk, xs)
     kl, gap, succ = (a.reshape(chunks * gb, C)[:n] for a in (kl, gap, succ))
-    valid = valid.reshape(-1)[:n]
+    return grid_summary(kl, gap, succ, valid.reshape(-1)[:n], grid_axes(spec, multiplier, size, dims), size)
 
+
+def cell_kl(policy_dist: Callable, params, obs, alive, goals, grid, kl_direction: str = "perturbed||clean"):
+    """D_KL per grid cell `[gb, C]`, averaged over the states each goal's policy acted in.
+
+    `obs` `[T, gb, D]` and `alive` `[T, gb]`: the trajectories on `goals` `[gb, G]`;
+    `grid` `[gb, C, G]`: their adjacent goals."""
+    T, gb, C = obs.shape[0], goals.shape[0], grid.shape[1]
+
+    def flat_dist(o, g):
+        lead = o.shape[:-1]
+        m, ls = policy_dist(params, o.reshape(-1, o.shape[-1]), g.reshape(-1, g.shape[-1]))
+        return m.reshape(*lead, m.shape[-1]), ls.reshape(*lead, ls.shape[-1])
+
+    m0, s0 = flat_dist(obs, jnp.broadcast_to(goals, (T,) + goals.shape))  # [T, gb, A]
+    obs_c = jnp.broadcast_to(obs[:, :, None, :], (T, gb, C, obs.shape[-1]))
+    m1, s1 = flat_dist(obs_c, jnp.broadcast_to(grid, (T,) + grid.shape))  # [T, gb, C, A]
+    m0, s0 = m0[:, :, None], s0[:, :, None]
+    kl = gaussian_kl(m1, s1, m0, s0) if kl_direction == "perturbed||clean" else gaussian_kl(m0, s0, m1, s1)
+    w = alive.astype(jnp.float32)[:, :, None]
+    return (kl * w).sum(0) / jnp.maximum(w.sum(0), 1.0)
+
+
+def grid_summary(kl, gap, succ, valid, axes, size: int) -> dict:
+    """The `continuity_metrics` dict from per-goal, per-cell `[n, C]` KL, return gap and
+    success, and the goals `valid` `[n]` that count."""
     w = valid.astype(jnp.float32)
     count = w.sum()
     denom = jnp.where(count > 0, count, jnp.nan)
@@ -365,7 +370,7 @@ def continuity_metrics(
     grids = {"kl": grid_mean(kl), "return_gap": grid_mean(gap), "success": grid_mean(succ)}
     return {
         "grids": grids,
-        "axes": grid_axes(spec, multiplier, size, dims),
+        "axes": axes,
         "kl_adjacent": grids["kl"].mean(),
         "return_gap": grids["return_gap"].mean(),
         "adjacent_success_rate": grids["success"].mean(),
@@ -404,8 +409,7 @@ def evaluate_full(
     multiplier as `<name>_x<m>` (e.g. `kl_adjacent_x0.1`).
 
     Pure and jittable (close over the static arguments:
-    `jax.jit(lambda p, k: evaluate_full(env, act, dist, p, k))`); `to_floats`
-    turns the result into Python floats. `with_grids=True` returns
+    `jax.jit(lambda p, k: evaluate_full(env, act, dist, p, k))`). `with_grids=True` returns
     `(flat, grids)` with `grids[m]` the `continuity_metrics` dict of multiplier m.
     """
     k_eval, k_goal = jax.random.split(key)
@@ -429,9 +433,3 @@ def evaluate_full(
         out["adjacent_success_rate" + sfx] = cm["adjacent_success_rate"]
     out = {k: jnp.asarray(v, jnp.float32) for k, v in out.items()}
     return (out, grids) if with_grids else out
-
-
-def to_floats(metrics: dict) -> dict:
-    """Scalars of a metrics dict as Python floats (arrays with more than one element are left out)."""
-    host = jax.device_get(metrics)
-    return {k: float(v) for k, v in host.items() if jnp.ndim(v) == 0}

@@ -1,6 +1,7 @@
 """Margin-Based Policy Self-Regularization (MSR) for goal-conditioned policies.
 
-Pure JAX; no environment, flax or distribution-library imports. The loss for a batch
+Pure JAX; no environment, flax or distribution-library imports (the closed-form KL
+comes from `msr_jax.distributions`). The loss for a batch
 (s_i, g_i), i = 1..M, with N goal perturbations per sample is (Algorithm 1 of the paper)::
 
     eps_ij ~ U(-eps', +eps')                      independently per goal dimension
@@ -26,6 +27,8 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from msr_jax.distributions import gaussian_kl
 
 __all__ = [
     "MSRConfig",
@@ -121,21 +124,6 @@ def _to_mean_log_std(out: Any) -> tuple[jax.Array, jax.Array]:
 # ----------------------------------------------------------------------------- public API
 
 
-def gaussian_kl(mean_p, log_std_p, mean_q, log_std_q) -> jax.Array:
-    """KL(p || q) of diagonal Gaussians, closed form, summed over the last (action) axis.
-
-    Per dimension: log(s_q/s_p) + (s_p^2 + (m_p - m_q)^2) / (2 s_q^2) - 1/2, computed as
-    0.5*(expm1(2d) - 2d) + 0.5*((m_p - m_q)/s_q)^2 with d = log s_p - log s_q, which is
-    accurate near p == q and never negative. Inputs broadcast against each other.
-    """
-    mean_p, log_std_p = jnp.asarray(mean_p), jnp.asarray(log_std_p)
-    mean_q, log_std_q = jnp.asarray(mean_q), jnp.asarray(log_std_q)
-    d = log_std_p - log_std_q
-    var_term = 0.5 * jnp.maximum(jnp.expm1(2.0 * d) - 2.0 * d, 0.0)
-    mean_term = 0.5 * jnp.square((mean_p - mean_q) * jnp.exp(-log_std_q))
-    return jnp.sum(var_term + mean_term, axis=-1)
-
-
 def sample_goal_perturbations(key, num_perturbations, goal_shape_or_batch_shape, epsilon) -> jax.Array:
     """Sample eps ~ U(-epsilon, +epsilon) independently per goal dimension.
 
@@ -181,134 +169,124 @@ def msr_loss(
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """MSR loss: hinge on KL(pi(.|s, g) || pi(.|s, g + eps)) over N goal perturbations.
 
-    The hinge is applied **per sample** by default (``margin="sample"``:
-    ``strength * mean_ij max(KL_ij - beta, 0)``, as in Algorithm 1 and the authors' code);
-    ``margin="batch"`` gives Eq. 6 as printed, ``strength * max(mean_ij KL_ij - beta, 0)``.
-
-    ``policy_fn`` is called exactly once, on (N+1)*M rows (the M clean rows first, then the
-    N*M perturbed rows, perturbation-major); there is no Python loop over N. Jit-, grad- and vmap-safe
-    (``key``, ``params``, ``beta``, ``strength`` and ``epsilon`` may be traced / vmapped).
+    ``margin="sample"`` (default): ``strength * mean_ij max(KL_ij - beta, 0)``, Algorithm 1 and
+    the authors' code; ``margin="batch"``: Eq. 6 as printed, ``strength * max(mean_ij KL_ij - beta, 0)``.
+    ``policy_fn`` is called once, on (N+1)*M rows (the M clean rows first, then the N*M
+    perturbed ones, perturbation-major); no Python loop over N. Jit-, grad- and vmap-safe
+    (``key``, ``params``, ``beta``, ``strength`` and ``epsilon`` may be traced).
 
     Args:
       policy_fn: ``(params, obs, goal) -> (mean, log_std)`` of a diagonal Gaussian (pre-tanh for
-        squashed SAC policies), or a distribution object with ``.loc`` and ``.scale_diag`` /
-        ``.scale``.
-      params: policy parameters (any pytree).
-      obs: ``[M, ...]`` array or pytree of arrays with leading dimension M.
-      goal: ``[M, G]``.
+        squashed SAC policies), each ``[rows, A]``, or a distribution object with ``.loc`` and
+        ``.scale_diag`` / ``.scale``.
+      obs: ``[M, ...]`` array or pytree of arrays with leading dimension M; goal: ``[M, G]``.
       key: PRNG key for the perturbations (unused when ``perturbations`` is given).
-      epsilon: scalar or ``[G]`` half-width eps' in goal units. Required unless
-        ``perturbations`` is given.
-      beta: margin; KL below it is not penalised.
-      num_perturbations: N, a positive Python int (ignored when ``perturbations`` is given).
-      strength: lambda, the loss weight.
-      goal_low, goal_high: optional goal box (scalar or ``[G]``, either may be None); the
-        perturbed goal is clipped to it. Note: clipping a goal that already lies outside the
-        box (e.g. a relabelled achieved goal) can move it by more than eps'.
-      margin: ``"sample"`` (default) or ``"batch"``.
-      perturbations: optional ``[N, M, G]`` (broadcastable) perturbations used instead of
-        sampling.
-      stop_gradient_clean: if True, no gradient flows through the clean branch pi(.|s, g).
-        Default False: gradients flow through both branches, as in the reference code.
+      epsilon: scalar or ``[G]`` half-width eps' in goal units (required unless ``perturbations``).
+      beta: the margin; strength: lambda; num_perturbations: N, a positive Python int.
+      goal_low, goal_high: optional goal box the perturbed goals are clipped to. Clipping a
+        goal that lies outside the box (a relabelled one) can move it by more than eps'.
+      perturbations: optional ``[N, M, G]`` (broadcastable) offsets used instead of sampling.
+      stop_gradient_clean: no gradient through the clean branch pi(.|s, g) (default: both
+        branches, as the reference code).
 
     Returns:
-      ``(loss, info)`` with ``info = {"kl_mean", "kl_max", "active_fraction", "clean_mean",
-      "clean_log_std"}``; ``active_fraction`` is the share of (i, j) terms with KL > beta for
-      ``margin="sample"``, and 1.0 / 0.0 (mean KL > beta or not) for ``margin="batch"``.
-      ``clean_mean`` / ``clean_log_std`` (``[M, A]``) are pi(.|s, g) from the same forward
-      pass, gradient attached (also with ``stop_gradient_clean``): an agent's own loss can use
-      them instead of running the actor on the M clean rows a second time.
+      ``(loss, info)``, ``info`` = ``kl_mean``, ``kl_max``, ``active_fraction`` (share of (i, j)
+      terms with KL > beta; for ``margin="batch"`` 1.0 or 0.0) and ``clean_mean`` /
+      ``clean_log_std`` ``[M, A]``: pi(.|s, g) from the same forward pass, gradient attached
+      (also with ``stop_gradient_clean``), for an agent's own loss to reuse.
     """
     if margin not in MARGINS:
         raise ValueError(f"margin must be one of {MARGINS}, got {margin!r}")
-    n = _check_num_perturbations(num_perturbations)
     _check_nonneg("beta", beta)
     _check_nonneg("strength", strength)
     _check_nonneg("epsilon", epsilon)
+    goal, m, g_dim = _check_batch(obs, goal)
+    eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
+    perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal_low, goal_high, g_dim)
+    (mean_c, log_std_c), (mean_p, log_std_p) = _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
+    clean = {"clean_mean": mean_c, "clean_log_std": log_std_c}  # with their gradient, for reuse
+    if stop_gradient_clean:
+        mean_c, log_std_c = jax.lax.stop_gradient(mean_c), jax.lax.stop_gradient(log_std_c)
+    kl = gaussian_kl(mean_c[None], log_std_c[None], mean_p, log_std_p)  # [N, M]
+    loss, active = _hinge(kl, beta, strength, margin)
+    info = {
+        "kl_mean": jax.lax.stop_gradient(jnp.mean(kl)),
+        "kl_max": jax.lax.stop_gradient(jnp.max(kl)),
+        "active_fraction": jax.lax.stop_gradient(active),
+        **clean,
+    }
+    return loss, info
 
+
+def _check_batch(obs, goal):
+    """(goal as a float array, M, G); every obs leaf must lead with M."""
     goal = jnp.asarray(goal)
     if goal.ndim != 2:
         raise ValueError(f"goal must have shape [M, G], got shape {tuple(goal.shape)}")
     m, g_dim = goal.shape
     for leaf in jax.tree.leaves(obs):
         if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != m:
-            raise ValueError(
-                f"every obs leaf must have leading dimension M = {m}, got shape {jnp.shape(leaf)}"
-            )
+            raise ValueError(f"every obs leaf must have leading dimension M = {m}, got shape {jnp.shape(leaf)}")
+    if not jnp.issubdtype(goal.dtype, jnp.floating):
+        goal = goal.astype(jnp.result_type(float))
+    return goal, m, g_dim
 
-    # --- perturbations [N, M, G]
-    if perturbations is not None:
-        perturbations = jnp.asarray(perturbations)
-        if perturbations.ndim != 3:
-            raise ValueError(
-                f"perturbations must have shape [N, M, G], got shape {tuple(perturbations.shape)}"
-            )
-        n = perturbations.shape[0]
-        try:
-            eps = jnp.broadcast_to(perturbations, (n, m, g_dim))
-        except ValueError as exc:
-            raise ValueError(
-                f"perturbations of shape {tuple(perturbations.shape)} do not broadcast to "
-                f"[N, M, G] = [{n}, {m}, {g_dim}]"
-            ) from exc
-        if epsilon is not None:
-            _as_goal_vector("epsilon", epsilon, g_dim)
-    else:
+
+def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int) -> jax.Array:
+    """The goal offsets `[N, M, G]`: given, or sampled U(-eps', eps') per goal dimension."""
+    if perturbations is None:
+        n = _check_num_perturbations(num_perturbations)
         if epsilon is None:
             raise ValueError("epsilon is required when perturbations is not given")
         _as_goal_vector("epsilon", epsilon, g_dim)
         if key is None:
             raise ValueError("key is required when perturbations is not given")
-        eps = sample_goal_perturbations(key, n, (m, g_dim), epsilon)
+        return sample_goal_perturbations(key, n, (m, g_dim), epsilon)
+    perturbations = jnp.asarray(perturbations)
+    if perturbations.ndim != 3:
+        raise ValueError(f"perturbations must have shape [N, M, G], got shape {tuple(perturbations.shape)}")
+    if epsilon is not None:
+        _as_goal_vector("epsilon", epsilon, g_dim)
+    n = perturbations.shape[0]
+    try:
+        return jnp.broadcast_to(perturbations, (n, m, g_dim))
+    except ValueError as exc:
+        raise ValueError(f"perturbations of shape {tuple(perturbations.shape)} do not broadcast to "
+                         f"[N, M, G] = [{n}, {m}, {g_dim}]") from exc
 
-    if not jnp.issubdtype(goal.dtype, jnp.floating):
-        goal = goal.astype(jnp.result_type(float))
-    perturbed_goal = goal[None] + eps.astype(goal.dtype)
-    if goal_low is not None:
-        perturbed_goal = jnp.maximum(perturbed_goal, _as_goal_vector("goal_low", goal_low, g_dim))
-    if goal_high is not None:
-        perturbed_goal = jnp.minimum(perturbed_goal, _as_goal_vector("goal_high", goal_high, g_dim))
 
-    # --- one policy call over (N+1)*M rows: block 0 is the clean goal, blocks 1..N perturbed.
+def _clip(goals, low, high, g_dim: int):
+    if low is not None:
+        goals = jnp.maximum(goals, _as_goal_vector("goal_low", low, g_dim))
+    if high is not None:
+        goals = jnp.minimum(goals, _as_goal_vector("goal_high", high, g_dim))
+    return goals
+
+
+def _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal):
+    """One policy call over (N+1)*M rows: ((mean, log_std) at the clean goals `[M, A]`,
+    (mean, log_std) at the perturbed ones `[N, M, A]`)."""
+    n, m, g_dim = perturbed_goal.shape
+
     def tile(x):
         x = jnp.asarray(x)
         return jnp.broadcast_to(x[None], (n + 1,) + x.shape).reshape(((n + 1) * m,) + x.shape[1:])
 
-    obs_t = jax.tree.map(tile, obs)
-    goal_t = jnp.concatenate([goal[None], perturbed_goal], axis=0).reshape((n + 1) * m, g_dim)
-    mean_all, log_std_all = _to_mean_log_std(policy_fn(params, obs_t, goal_t))
-    if mean_all.ndim < 1 or mean_all.shape[0] != (n + 1) * m:
-        raise ValueError(
-            f"policy_fn must return a leading batch dimension of {(n + 1) * m} rows, got shape "
-            f"{tuple(mean_all.shape)}"
-        )
-    mean_all = mean_all.reshape((n + 1, m) + mean_all.shape[1:])
-    log_std_all = log_std_all.reshape((n + 1, m) + log_std_all.shape[1:])
-    mean_c, log_std_c = mean_all[0], log_std_all[0]
-    mean_p, log_std_p = mean_all[1:], log_std_all[1:]
-    clean_mean, clean_log_std = mean_c, log_std_c  # returned with their gradient, for reuse
-    if stop_gradient_clean:
-        mean_c = jax.lax.stop_gradient(mean_c)
-        log_std_c = jax.lax.stop_gradient(log_std_c)
+    goals = jnp.concatenate([goal[None], perturbed_goal], axis=0).reshape((n + 1) * m, g_dim)
+    mean, log_std = _to_mean_log_std(policy_fn(params, jax.tree.map(tile, obs), goals))
+    if mean.ndim != 2 or mean.shape[0] != (n + 1) * m:
+        raise ValueError(f"policy_fn must return mean and log_std of shape [rows, A] = [{(n + 1) * m}, A], got "
+                         f"shape {tuple(mean.shape)}")
+    mean, log_std = (x.reshape((n + 1, m) + x.shape[1:]) for x in (mean, log_std))
+    return (mean[0], log_std[0]), (mean[1:], log_std[1:])
 
-    kl = gaussian_kl(mean_c[None], log_std_c[None], mean_p, log_std_p)  # [N, M]
-    kl_mean = jnp.mean(kl)
 
+def _hinge(kl, beta, strength, margin: str):
+    """(L_MSR, the active fraction) of the KLs `[N, M]`."""
     if margin == "sample":
-        loss = strength * jnp.mean(jnp.maximum(kl - beta, 0.0))
-        active = jnp.mean((kl > beta).astype(jnp.float32))
-    else:
-        loss = strength * jnp.maximum(kl_mean - beta, 0.0)
-        active = (kl_mean > beta).astype(jnp.float32)
-
-    info = {
-        "kl_mean": jax.lax.stop_gradient(kl_mean),
-        "kl_max": jax.lax.stop_gradient(jnp.max(kl)),
-        "active_fraction": jax.lax.stop_gradient(active),
-        "clean_mean": clean_mean,
-        "clean_log_std": clean_log_std,
-    }
-    return loss, info
+        return strength * jnp.mean(jnp.maximum(kl - beta, 0.0)), jnp.mean((kl > beta).astype(jnp.float32))
+    kl_mean = jnp.mean(kl)
+    return strength * jnp.maximum(kl_mean - beta, 0.0), (kl_mean > beta).astype(jnp.float32)
 
 
 # ----------------------------------------------------------------------------- config

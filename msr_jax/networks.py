@@ -6,7 +6,6 @@ from __future__ import annotations
 from typing import Sequence
 
 import flax.linen as nn
-import jax
 import jax.numpy as jnp
 
 ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
@@ -104,23 +103,3 @@ class TwinQNetwork(nn.Module):
         q1 = MLP(self.hidden, 1, self.activation)(x)[..., 0]
         q2 = MLP(self.hidden, 1, self.activation)(x)[..., 0]
         return jnp.stack([q1, q2])
-
-
-def tanh_gaussian_sample(key, mean, log_std):
-    """Reparameterised sample of tanh(N(mean, std)) and its log-probability."""
-    std = jnp.exp(log_std)
-    u = mean + std * jax.random.normal(key, mean.shape)
-    action = jnp.tanh(u)
-    log_prob = gaussian_log_prob(u, mean, log_std)
-    # log|d tanh(u)/du| = 2 (log 2 − u − softplus(−2u)), the stable form.
-    log_prob -= jnp.sum(2.0 * (jnp.log(2.0) - u - jax.nn.softplus(-2.0 * u)), axis=-1)
-    return action, log_prob
-
-
-def gaussian_log_prob(x, mean, log_std):
-    z = (x - mean) * jnp.exp(-log_std)
-    return jnp.sum(-0.5 * z**2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
-
-
-def gaussian_entropy(log_std):
-    return jnp.sum(log_std + 0.5 * (1.0 + jnp.log(2.0 * jnp.pi)), axis=-1)

@@ -16,8 +16,7 @@ class Agent(NamedTuple):
     """What `make_train` returns: pure functions of the run, vmappable over seeds."""
 
     init: Callable  # (rng, msr_hp=None) -> TrainState
-    train_chunk: Callable  # TrainState -> (TrainState, metrics)
-    train: Callable  # rng -> (TrainState, metrics per chunk): the whole run
+    train_chunk: Callable  # TrainState -> (TrainState, metrics); the run is this, num_chunks times
     num_chunks: int
     steps_per_chunk: int  # env steps
     policy_dist: Callable  # (params, obs, goal) -> (mean, log_std) (pre-tanh for SAC)
@@ -60,15 +59,6 @@ class EpisodeStats:
             "return_mean": jnp.where(self.finished > 0, self.return_sum / n, jnp.nan),
             "success_rate": jnp.where(self.finished > 0, self.success_sum / n, jnp.nan),
         }
-
-
-def whole_run(init, train_chunk, num_chunks: int):
-    """`train(rng)`: the entire run as one function (a scan over chunks)."""
-
-    def train(rng):
-        return jax.lax.scan(lambda ts, _: train_chunk(ts), init(rng), None, length=num_chunks)
-
-    return train
 
 
 def msr_hparams(msr: MSRConfig, spec) -> dict:

@@ -9,6 +9,8 @@ is not mistaken for a terminated one.
 from __future__ import annotations
 
 import dataclasses
+from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -24,10 +26,10 @@ from msr_jax.agents.common import (
     msr_hparams,
     msr_term,
     validate_msr_epsilon,
-    whole_run,
 )
+from msr_jax.distributions import gaussian_entropy, gaussian_log_prob
 from msr_jax.msr import MSRConfig
-from msr_jax.networks import GaussianActor, ValueNetwork, gaussian_entropy, gaussian_log_prob
+from msr_jax.networks import GaussianActor, ValueNetwork
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,112 +122,133 @@ def gae(reward, value, done, last_value, gamma, lam):
     return adv, adv + value
 
 
+class PPO(NamedTuple):
+    """What the PPO pieces close over: the config, the auto-resetting env, the networks."""
+
+    cfg: PPOConfig
+    env: AutoResetGoalEnv
+    actor: GaussianActor
+    critic: ValueNetwork
+    tx: optax.GradientTransformation
+    rollouts_per_chunk: int
+    num_minibatches: int
+
+    def policy_dist(self, actor_params, obs, goal):
+        return self.actor.apply(actor_params, obs, goal)
+
+    def act(self, actor_params, obs, goal):
+        return jnp.clip(self.policy_dist(actor_params, obs, goal)[0], -1.0, 1.0)
+
+
+def init(ppo: PPO, rng, msr_hp=None) -> TrainState:
+    rng, k_env, k_a, k_c = jax.random.split(rng, 4)
+    env_state = ppo.env.reset(jax.random.split(k_env, ppo.cfg.num_envs))
+    obs, goal = env_state.obs, env_state.desired_goal
+    params = {"actor": ppo.actor.init(k_a, obs, goal), "critic": ppo.critic.init(k_c, obs, goal)}
+    return TrainState(
+        params=params, opt_state=ppo.tx.init(params), env_state=env_state,
+        stats=EpisodeStats.zeros(ppo.cfg.num_envs),
+        msr_hp=msr_hparams(ppo.cfg.msr, ppo.env.spec) if msr_hp is None else msr_hp,
+        rng=rng, step=jnp.int32(0), updates=jnp.int32(0),
+    )
+
+
+def collect(ppo: PPO, ts: TrainState, _):
+    """One vector env step of the rollout, with the time-limit bootstrap folded into the reward."""
+    rng, k_act, k_reset = jax.random.split(ts.rng, 3)
+    s = ts.env_state
+    mean, log_std = ppo.policy_dist(ts.params["actor"], s.obs, s.desired_goal)
+    action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
+    log_prob = gaussian_log_prob(action, mean, log_std)
+    value = ppo.critic.apply(ts.params["critic"], s.obs, s.desired_goal)
+    # The env clips; the log-probability is of the unclipped sample.
+    nxt = ppo.env.step(s, jnp.clip(action, -1.0, 1.0), jax.random.split(k_reset, ppo.cfg.num_envs))
+    final_value = ppo.critic.apply(ts.params["critic"], nxt.final_obs, s.desired_goal)
+    reward = bootstrap_truncation(nxt.reward, nxt.terminated, nxt.truncated, final_value, ppo.cfg.gamma)
+    ts = ts.replace(env_state=nxt, rng=rng, step=ts.step + 1,
+                    stats=ts.stats.record(nxt.reward, nxt.done, nxt.success))
+    return ts, Rollout(s.obs, s.desired_goal, action, log_prob, value, reward, nxt.done)
+
+
+def loss_fn(ppo: PPO, params, mb: Rollout, adv, ret, msr_hp, key):
+    """Clipped surrogate + value loss − entropy bonus + L_MSR of one minibatch."""
+    cfg = ppo.cfg
+    reg, info, clean = msr_term(cfg.msr, msr_hp, ppo.env.spec, ppo.policy_dist, params["actor"], mb.obs, mb.goal, key)
+    mean, log_std = clean if clean is not None else ppo.policy_dist(params["actor"], mb.obs, mb.goal)
+    log_prob = gaussian_log_prob(mb.action, mean, log_std)
+    ratio = jnp.exp(log_prob - mb.log_prob)
+    if cfg.normalize_advantage:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv).mean()
+    value = ppo.critic.apply(params["critic"], mb.obs, mb.goal)
+    v_loss = 0.5 * ((value - ret) ** 2).mean()
+    entropy = gaussian_entropy(log_std).mean()
+    total = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy + reg
+    return total, {"pg_loss": pg, "v_loss": v_loss, "entropy": entropy,
+                   "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(), **info}
+
+
+def epoch(ppo: PPO, msr_hp, flat, carry, key):
+    """One pass over the rollout `flat` in shuffled minibatches."""
+    n, size = ppo.num_minibatches, ppo.cfg.minibatch_size
+    k_perm, k_msr = jax.random.split(key)
+    perm = jax.random.permutation(k_perm, n * size)
+    shaped = jax.tree.map(lambda x: x[perm].reshape((n, size) + x.shape[1:]), flat)
+
+    def minibatch(carry, xs):
+        params, opt_state = carry
+        (mb, mb_adv, mb_ret), key = xs
+        (_, info), grads = jax.value_and_grad(partial(loss_fn, ppo), has_aux=True)(
+            params, mb, mb_adv, mb_ret, msr_hp, key)
+        updates, opt_state = ppo.tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), info
+
+    return jax.lax.scan(minibatch, carry, (shaped, jax.random.split(k_msr, n)))
+
+
+def iteration(ppo: PPO, ts: TrainState, _):
+    """Collect a rollout of `n_steps` from every env, GAE, then `epochs` of minibatch updates."""
+    cfg = ppo.cfg
+    ts, traj = jax.lax.scan(partial(collect, ppo), ts, None, length=cfg.n_steps)
+    last_value = ppo.critic.apply(ts.params["critic"], ts.env_state.obs, ts.env_state.desired_goal)
+    adv, ret = gae(traj.reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda)
+    rollout_steps = cfg.num_envs * cfg.n_steps
+    flat = jax.tree.map(lambda x: x.reshape((rollout_steps,) + x.shape[2:]), (traj, adv, ret))
+    rng, k_epochs = jax.random.split(ts.rng)
+    (params, opt_state), info = jax.lax.scan(partial(epoch, ppo, ts.msr_hp, flat), (ts.params, ts.opt_state),
+                                             jax.random.split(k_epochs, cfg.epochs))
+    ts = ts.replace(params=params, opt_state=opt_state, rng=rng,
+                    updates=ts.updates + cfg.epochs * ppo.num_minibatches)
+    return ts, jax.tree.map(jnp.mean, info)
+
+
+def train_chunk(ppo: PPO, ts: TrainState):
+    ts = ts.replace(stats=ts.stats.new_chunk())
+    ts, info = jax.lax.scan(partial(iteration, ppo), ts, None, length=ppo.rollouts_per_chunk)
+    metrics = jax.tree.map(jnp.mean, info)
+    metrics.update(ts.stats.summary())
+    metrics["env_steps"] = ts.step * ppo.cfg.num_envs
+    return ts, metrics
+
+
 def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     validate_msr_epsilon(cfg.msr, env.goal_dim)
     env = AutoResetGoalEnv(env)
-    E, T = cfg.num_envs, cfg.n_steps
-    rollout_steps = E * T
+    rollout_steps = cfg.num_envs * cfg.n_steps
     rollouts_per_chunk, num_chunks = chunk_layout(cfg.total_steps, rollout_steps, cfg.chunk_steps)
     num_minibatches = rollout_steps // cfg.minibatch_size
     total_updates = num_chunks * rollouts_per_chunk * cfg.epochs * num_minibatches
-
     box = (env.spec.goal_low, env.spec.goal_high)
-    actor = GaussianActor(env.action_dim, cfg.hidden, cfg.activation, cfg.log_std_init, goal_box=box)
-    critic = ValueNetwork(cfg.hidden, cfg.activation, goal_box=box)
     lr = optax.linear_schedule(cfg.lr, 0.0, total_updates) if cfg.anneal_lr else cfg.lr
-    tx = optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=1e-5))
-
-    def policy_dist(actor_params, obs, goal):
-        return actor.apply(actor_params, obs, goal)
-
-    def act(actor_params, obs, goal):
-        return jnp.clip(policy_dist(actor_params, obs, goal)[0], -1.0, 1.0)
-
-    def init(rng, msr_hp=None) -> TrainState:
-        rng, k_env, k_a, k_c = jax.random.split(rng, 4)
-        env_state = env.reset(jax.random.split(k_env, E))
-        obs, goal = env_state.obs, env_state.desired_goal
-        params = {"actor": actor.init(k_a, obs, goal), "critic": critic.init(k_c, obs, goal)}
-        return TrainState(
-            params=params, opt_state=tx.init(params), env_state=env_state,
-            stats=EpisodeStats.zeros(E),
-            msr_hp=msr_hparams(cfg.msr, env.spec) if msr_hp is None else msr_hp,
-            rng=rng, step=jnp.int32(0), updates=jnp.int32(0),
-        )
-
-    def collect(ts: TrainState, _):
-        rng, k_act, k_reset = jax.random.split(ts.rng, 3)
-        s = ts.env_state
-        mean, log_std = policy_dist(ts.params["actor"], s.obs, s.desired_goal)
-        action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
-        log_prob = gaussian_log_prob(action, mean, log_std)
-        value = critic.apply(ts.params["critic"], s.obs, s.desired_goal)
-        # The env clips; the log-probability is of the unclipped sample.
-        nxt = env.step(s, jnp.clip(action, -1.0, 1.0), jax.random.split(k_reset, E))
-        final_value = critic.apply(ts.params["critic"], nxt.final_obs, s.desired_goal)
-        reward = bootstrap_truncation(nxt.reward, nxt.terminated, nxt.truncated, final_value, cfg.gamma)
-        ts = ts.replace(env_state=nxt, rng=rng, step=ts.step + 1,
-                        stats=ts.stats.record(nxt.reward, nxt.done, nxt.success))
-        return ts, Rollout(s.obs, s.desired_goal, action, log_prob, value, reward, nxt.done)
-
-    def loss_fn(params, mb: Rollout, adv, ret, msr_hp, key):
-        reg, info, clean = msr_term(cfg.msr, msr_hp, env.spec, policy_dist, params["actor"], mb.obs, mb.goal, key)
-        mean, log_std = clean if clean is not None else policy_dist(params["actor"], mb.obs, mb.goal)
-        log_prob = gaussian_log_prob(mb.action, mean, log_std)
-        ratio = jnp.exp(log_prob - mb.log_prob)
-        if cfg.normalize_advantage:
-            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-        pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv).mean()
-        value = critic.apply(params["critic"], mb.obs, mb.goal)
-        v_loss = 0.5 * ((value - ret) ** 2).mean()
-        entropy = gaussian_entropy(log_std).mean()
-        total = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy + reg
-        return total, {"pg_loss": pg, "v_loss": v_loss, "entropy": entropy,
-                       "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(), **info}
-
-    def iteration(ts: TrainState, _):
-        ts, traj = jax.lax.scan(collect, ts, None, length=T)
-        last_value = critic.apply(ts.params["critic"], ts.env_state.obs, ts.env_state.desired_goal)
-        adv, ret = gae(traj.reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda)
-        flat = jax.tree.map(lambda x: x.reshape((rollout_steps,) + x.shape[2:]), (traj, adv, ret))
-
-        def epoch(carry, key):
-            params, opt_state = carry
-            k_perm, k_msr = jax.random.split(key)
-            perm = jax.random.permutation(k_perm, rollout_steps)
-            shaped = jax.tree.map(
-                lambda x: x[perm].reshape((num_minibatches, cfg.minibatch_size) + x.shape[1:]), flat
-            )
-
-            def minibatch(carry, xs):
-                params, opt_state = carry
-                (mb, mb_adv, mb_ret), key = xs
-                (_, info), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                    params, mb, mb_adv, mb_ret, ts.msr_hp, key
-                )
-                updates, opt_state = tx.update(grads, opt_state, params)
-                return (optax.apply_updates(params, updates), opt_state), info
-
-            return jax.lax.scan(minibatch, (params, opt_state),
-                                (shaped, jax.random.split(k_msr, num_minibatches)))
-
-        rng, k_epochs = jax.random.split(ts.rng)
-        (params, opt_state), info = jax.lax.scan(epoch, (ts.params, ts.opt_state),
-                                                 jax.random.split(k_epochs, cfg.epochs))
-        ts = ts.replace(params=params, opt_state=opt_state, rng=rng,
-                        updates=ts.updates + cfg.epochs * num_minibatches)
-        return ts, jax.tree.map(jnp.mean, info)
-
-    def train_chunk(ts: TrainState):
-        ts = ts.replace(stats=ts.stats.new_chunk())
-        ts, info = jax.lax.scan(iteration, ts, None, length=rollouts_per_chunk)
-        metrics = jax.tree.map(jnp.mean, info)
-        metrics.update(ts.stats.summary())
-        metrics["env_steps"] = ts.step * E
-        return ts, metrics
-
+    ppo = PPO(
+        cfg=cfg, env=env,
+        actor=GaussianActor(env.action_dim, cfg.hidden, cfg.activation, cfg.log_std_init, goal_box=box),
+        critic=ValueNetwork(cfg.hidden, cfg.activation, goal_box=box),
+        tx=optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=1e-5)),
+        rollouts_per_chunk=rollouts_per_chunk, num_minibatches=num_minibatches,
+    )
     return Agent(
-        init=init, train_chunk=train_chunk, train=whole_run(init, train_chunk, num_chunks), num_chunks=num_chunks,
-        steps_per_chunk=rollouts_per_chunk * rollout_steps, policy_dist=policy_dist, act=act,
+        init=partial(init, ppo), train_chunk=partial(train_chunk, ppo), num_chunks=num_chunks,
+        steps_per_chunk=rollouts_per_chunk * rollout_steps, policy_dist=ppo.policy_dist, act=ppo.act,
         params_of=lambda ts: ts.params["actor"],
     )
