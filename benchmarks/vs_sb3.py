@@ -1,7 +1,7 @@
 """Side by side with the paper's stack: SB3 SAC+HER on panda-gym Reach (joints,
 PyBullet) against our HER on our Reach (C MuJoCo on CPU, MJX on GPU: `--backend auto`), on the same machine, in one run.
 
-Both sides use the paper's HER settings (SPEC Table 4): one env, one gradient
+Both sides use the paper's HER settings (the paper's Table 4): one env, one gradient
 step per env step (update-to-data ratio 1), batch 256, [256, 256] networks,
 γ 0.95, learning starts at step 100, "future" relabelling with k = 4. Two
 numbers per side:
@@ -102,7 +102,7 @@ def ours_training_steps_per_s(steps: int, window_start: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         train.main(["--algo", "her", "--task", "reach", "--preset", "paper", "--total-steps", str(steps),
-                    "--set", f"chunk_steps={window_start}", "--no-progress", "--eval-episodes", "10",
+                    "--algo.chunk-steps", str(window_start), "--no-progress", "--eval-episodes", "10",
                     "--continuity-goals", "0", "--checkpoint-every", "1000", "--run-dir", tmp])
         total = time.perf_counter() - t0
         with open(Path(tmp) / "timing.csv") as f:

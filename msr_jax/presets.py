@@ -1,4 +1,4 @@
-"""Named hyper-parameter presets.
+"""Named hyper-parameter presets: `preset(algo, family, task, name, msr, platform)`.
 
 `paper`: the paper's Tables 4 and 5 (and, for VVC, the authors' code: SAC
 learning_starts 10240, τ 0.005, target entropy −3, tanh activations; PPO GAE
@@ -15,65 +15,56 @@ from msr_jax.agents.ppo import PPOConfig
 from msr_jax.agents.sac import SACConfig
 from msr_jax.msr import MSRConfig
 
-ALGOS = ("sac", "her", "ppo")
 PRESETS = ("fast", "paper")
 
 
-def _family(task: str) -> str:
-    if task.startswith("vvc"):
-        return "vvc"
-    if task.startswith("point"):
-        return "point"
-    return "panda"  # reach, push
+def _ppo(family: str, name: str) -> PPOConfig:
+    if family == "vvc":
+        cfg = PPOConfig(hidden=(128, 128), gamma=0.995, minibatch_size=4096, n_steps=512,
+                        epochs=5, num_envs=64, total_steps=200_000_000, chunk_steps=64 * 512 * 4)
+    else:
+        cfg = PPOConfig(hidden=(256, 256), gamma=0.95, minibatch_size=512, n_steps=512, epochs=5,
+                        num_envs=16, total_steps=10_000_000, chunk_steps=16 * 512 * 8)
+    if name == "paper":
+        return cfg
+    if family == "point":
+        return dataclasses.replace(cfg, hidden=(64, 64), num_envs=64, n_steps=64,
+                                   minibatch_size=1024, total_steps=200_000, chunk_steps=32_768)
+    return dataclasses.replace(cfg, num_envs=1024, n_steps=64, minibatch_size=8192, chunk_steps=1024 * 64 * 4)
 
 
-def preset(algo: str, task: str, name: str = "fast", msr: MSRConfig = MSRConfig()):
-    """The config of `algo` on `task` under preset `name`."""
-    if algo not in ALGOS:
-        raise ValueError(f"algo: must be one of {', '.join(ALGOS)}, got {algo!r}")
-    if name not in PRESETS:
-        raise ValueError(f"preset: must be one of {', '.join(PRESETS)}, got {name!r}")
-    family = _family(task)
-    her = algo == "her"
-
-    if algo == "ppo":
-        if family == "vvc":
-            cfg = PPOConfig(hidden=(128, 128), gamma=0.995, minibatch_size=4096, n_steps=512,
-                            epochs=5, num_envs=64, total_steps=200_000_000, chunk_steps=64 * 512 * 4)
-        else:
-            cfg = PPOConfig(hidden=(256, 256), gamma=0.95, minibatch_size=512, n_steps=512, epochs=5,
-                            num_envs=16, total_steps=10_000_000, chunk_steps=16 * 512 * 8)
-        if name == "fast":
-            if family == "point":
-                cfg = dataclasses.replace(cfg, hidden=(64, 64), num_envs=64, n_steps=64,
-                                          minibatch_size=1024, total_steps=200_000, chunk_steps=32_768)
-            else:
-                cfg = dataclasses.replace(cfg, num_envs=1024, n_steps=64, minibatch_size=8192,
-                                          chunk_steps=1024 * 64 * 4)
-        return dataclasses.replace(cfg, msr=msr)
-
-    # SAC / HER
+def _sac(family: str, task: str, name: str, her: bool) -> SACConfig:
     if family == "vvc":
         cfg = SACConfig(hidden=(128, 128), activation="tanh", gamma=0.995, batch_size=1024,
                         buffer_size=200_000, learning_starts=10_240, tau=0.005, target_entropy=-3.0,
                         num_envs=1, updates_per_step=1, total_steps=500_000 if her else 1_000_000,
                         chunk_steps=10_000, her=her)
     else:
-        steps = (50_000 if task.startswith("reach") else 1_000_000) if her else 1_000_000
+        steps = (50_000 if task == "reach" else 1_000_000) if her else 1_000_000
         cfg = SACConfig(hidden=(256, 256), gamma=0.95, batch_size=256, buffer_size=200_000,
                         learning_starts=100, num_envs=1, updates_per_step=1, total_steps=steps,
                         chunk_steps=5_000, her=her)
-    if name == "fast":
-        if family == "point":
-            cfg = dataclasses.replace(cfg, hidden=(64, 64), num_envs=8, updates_per_step=1, init_alpha=0.1,
-                                      learning_starts=1_000, total_steps=40_000, chunk_steps=4_000)
-        elif family == "panda":
-            # 16 envs, 2 gradient steps per vector step: an update-to-data ratio of 1/8
-            # that keeps a 2-core CPU busy on learning rather than waiting on physics.
-            cfg = dataclasses.replace(cfg, num_envs=16, updates_per_step=2, learning_starts=2_000,
-                                      init_alpha=0.1, total_steps=400_000 if task.startswith("reach") else 2_000_000,
-                                      chunk_steps=16 * 1_000)
-        else:
-            cfg = dataclasses.replace(cfg, num_envs=16, updates_per_step=4, learning_starts=10_240,
-                                      chunk_steps=16 * 1_000)
+    if name == "paper":
+        return cfg
+    if family == "point":
+        return dataclasses.replace(cfg, hidden=(64, 64), num_envs=8, updates_per_step=1, init_alpha=0.1,
+                                   learning_starts=1_000, total_steps=40_000, chunk_steps=4_000)
+    if family == "panda":
+        # 16 envs, 2 gradient steps per vector step: an update-to-data ratio of 1/8
+        # that keeps a 2-core CPU busy on learning rather than waiting on physics.
+        return dataclasses.replace(cfg, num_envs=16, updates_per_step=2, learning_starts=2_000,
+                                   init_alpha=0.1, total_steps=400_000 if task == "reach" else 2_000_000,
+                                   chunk_steps=16 * 1_000)
+    return dataclasses.replace(cfg, num_envs=16, updates_per_step=4, learning_starts=10_240,
+                               chunk_steps=16 * 1_000)
+
+
+def preset(algo: str, family: str, task: str, name: str = "fast", msr: MSRConfig = MSRConfig(),
+           platform: str | None = None):
+    """The config of `algo` ("sac", "her", "ppo") on `task` (of preset `family`:
+    "point", "panda", "vvc") under preset `name`, with `msr` nested. `platform`
+    is JAX's backend name ("cpu", "gpu", "tpu"; default: the running one)."""
+    if name not in PRESETS:
+        raise ValueError(f"preset: must be one of {', '.join(PRESETS)}, got {name!r}")
+    cfg = _ppo(family, name) if algo == "ppo" else _sac(family, task, name, her=algo == "her")
     return dataclasses.replace(cfg, msr=msr)

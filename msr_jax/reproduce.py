@@ -1,11 +1,12 @@
 """Reproduce the paper's tables (or an MSR ablation) with one command.
 
     python -m msr_jax.reproduce --task reach --seeds 5
-    python -m msr_jax.reproduce --task point --budget fast --rows her,her-msr --seeds 3
+    python -m msr_jax.reproduce --task point --preset fast --rows her,her-msr --seeds 3
     python -m msr_jax.reproduce --task reach --ablate beta --values 0 0.01 0.1 --algo her
     python -m msr_jax.reproduce --task reach --ablate epsilon --values 0.1 0.5 1 --per-delta
 
-Each row is one `msr_jax.run.run` of its seeds, vmapped (the `vvc` simulators
+Each row is an `Experiment` (`msr_jax.experiment`) whose seeds train in one
+`msr_jax.run.run`, vmapped (the `vvc` simulators
 live in host processes, so there it is one run per seed), evaluated with
 `evaluate_full`; its run dir stays under `<out>/runs/`. A rerun skips runs that
 finished and resumes an interrupted one from its last checkpoint (`--force`
@@ -31,8 +32,10 @@ import numpy as np
 import tyro
 
 import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
+from envs.registry import TASKS, task_info
+from msr_jax.presets import PRESETS
 
-# Row id -> (train.py --algo, --msr, the paper's name).
+# Row id -> (algorithm, MSR on, the paper's name).
 ROWS = {
     "ppo": ("ppo", False, "GC-PPO"),
     "ppo-msr": ("ppo", True, "MSR-GC-PPO"),
@@ -41,7 +44,6 @@ ROWS = {
     "her": ("her", False, "HER"),
     "her-msr": ("her", True, "MSR-HER"),
 }
-BUDGETS = ("paper", "fast")
 ALGO_NAMES = {"sac": "MSR-GC-SAC", "her": "MSR-HER", "ppo": "MSR-GC-PPO"}
 # --ablate name -> MSRConfig field; ε', λ, β are traced, N is static.
 ABLATIONS = {"epsilon": "epsilon", "strength": "strength", "lambda": "strength", "beta": "beta",
@@ -57,7 +59,7 @@ def _paper_rows(*values: float) -> dict:
     return dict(zip(("sac", "sac-msr", "her", "her-msr", "ppo", "ppo-msr"), values))
 
 
-# The paper's means (Tables 1, 7, 8, 9; SPEC §4), in table units (success in %).
+# The paper's means (Tables 1, 7, 8, 9), in table units (success in %).
 # It reports no D_KL or return gap we could quote, nor adjacent success outside Reach.
 PAPER = {
     "reach": {
@@ -82,16 +84,16 @@ class Args:
     """point, point_sparse, reach, push or vvc."""
     seeds: int = 5
     """Seeds per row (vmapped in one run; one run each on vvc)."""
-    budget: str = "paper"
+    preset: str = "paper"
     """paper: the paper's hyper-parameters and steps; fast: many parallel envs."""
     rows: Optional[str] = None
     """Comma-separated rows (default: ppo,ppo-msr,sac,sac-msr,her,her-msr)."""
     out: Optional[str] = None
-    """Output dir (default: benchmarks/results/reproduce-<task>-<budget>-<device>/)."""
+    """Output dir (default: benchmarks/results/reproduce-<task>-<preset>-<device>/)."""
     total_steps: Optional[int] = None
-    """Env steps per seed for every row (default: the budget's)."""
+    """Env steps per seed for every row (default: the preset's)."""
     chunk_steps: Optional[int] = None
-    """Env steps per jitted chunk (default: the budget's)."""
+    """Env steps per jitted chunk (default: the preset's)."""
     seed: int = 0
     """First seed; the rows use seeds seed .. seed + seeds - 1."""
     eval_episodes: int = 1000
@@ -207,7 +209,7 @@ def render_markdown(table: dict) -> str:
     cols = table["columns"]
     head = ["row", *[c["label"] for c in cols], "steps / seed", "wall time (s)"]
     lines = [f"# {table['title']}", "",
-             f"Device: {table['device']} · budget: {table['budget']} · seeds: {table['num_seeds']} · "
+             f"Device: {table['device']} · preset: {table['preset']} · seeds: {table['num_seeds']} · "
              f"total wall time: {table['total_wall_time_s']:.1f} s", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in table["rows"]:
@@ -221,7 +223,7 @@ def render_markdown(table: dict) -> str:
 
 
 def write_table(out: Path, table: dict) -> None:
-    from msr_jax.run import to_jsonable
+    from msr_jax.experiment import to_jsonable
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.json").write_text(json.dumps(to_jsonable(table), indent=2, ensure_ascii=False) + "\n")
@@ -233,18 +235,17 @@ def write_table(out: Path, table: dict) -> None:
 
 @dataclass
 class RunPlan:
-    """One call of `msr_jax.run.run`: the train.py arguments and what they build."""
+    """One call of `msr_jax.run.run`: the experiment, its env, and what makes a finished run reusable."""
 
-    args: Any  # train.Args
-    cfg: Any
+    exp: Any  # msr_jax.experiment.Experiment
     env: Any
-    spec: dict  # what makes a finished run reusable (compared on a rerun)
+    spec: dict  # compared on a rerun
     msr_hp: Optional[dict] = None  # per-run traced MSR hyper-parameters (sweeps)
     seed_index: Optional[tuple[int, ...]] = None
 
     @property
     def run_dir(self) -> Path:
-        return Path(self.args.run_dir)
+        return Path(self.exp.run.run_dir)
 
 
 @dataclass
@@ -277,12 +278,10 @@ def parse_rows(text: Optional[str]) -> list[str]:
 
 def validate(a: Args) -> None:
     """Everything checkable without building a config; one-line ValueErrors."""
-    from envs import TASKS
-
     if a.task not in TASKS:
         raise ValueError(f"task: unknown task {a.task!r}; choose one of {', '.join(TASKS)}")
-    if a.budget not in BUDGETS:
-        raise ValueError(f"budget: must be one of {', '.join(BUDGETS)}, got {a.budget!r}")
+    if a.preset not in PRESETS:
+        raise ValueError(f"preset: must be one of {', '.join(PRESETS)}, got {a.preset!r}")
     if a.seeds < 1:
         raise ValueError(f"seeds: must be >= 1, got {a.seeds}")
     if a.seed < 0:
@@ -316,33 +315,30 @@ def default_out(a: Args) -> Path:
     from msr_jax.run import device_tag
 
     if a.ablate is None:
-        name = f"reproduce-{a.task}-{a.budget}-{device_tag()}"
+        name = f"reproduce-{a.task}-{a.preset}-{device_tag()}"
     else:
-        name = f"ablate-{a.task}-{a.algo}-{ABLATIONS[a.ablate.lower()]}-{a.budget}-{device_tag()}"
+        name = f"ablate-{a.task}-{a.algo}-{ABLATIONS[a.ablate.lower()]}-{a.preset}-{device_tag()}"
     return Path("benchmarks/results") / name
 
 
-def _train_args(a: Args, run_dir: Path, algo: str, msr: bool, seed: int, num_seeds: int, **msr_options):
-    import train
+def _run_plan(a: Args, run_dir: Path, algo: str, msr: dict | None, seed: int, num_seeds: int, spec: dict,
+              msr_hp=None, seed_index=None) -> RunPlan:
+    """`msr`: None (off) or the MSRConfig fields of an MSR run (`{}`: the paper's defaults)."""
+    from envs import make_env
+    from msr_jax.experiment import Experiment, RunConfig
+    from msr_jax.msr import MSRConfig
 
-    return train.Args(
-        algo=algo, task=a.task, backend=a.backend, msr=msr, preset=a.budget, seed=seed, num_seeds=num_seeds,
-        total_steps=a.total_steps, run_dir=str(run_dir), eval_episodes=a.eval_episodes,
-        continuity_goals=a.continuity_goals, checkpoint_every=a.checkpoint_every, keep_checkpoints=1,
-        set=() if a.chunk_steps is None else (f"chunk_steps={a.chunk_steps}",), progress=a.progress,
-        **msr_options,
-    )
-
-
-def _run_plan(a: Args, run_dir: Path, algo: str, msr: bool, seed: int, num_seeds: int, spec: dict,
-              msr_hp=None, seed_index=None, **msr_options) -> RunPlan:
-    import train
-
-    args = _train_args(a, run_dir, algo, msr, seed, num_seeds, **msr_options)
-    cfg, env = train.build(args)  # validates; builds nothing that compiles
-    spec = {**spec, "task": a.task, "backend": a.backend, "budget": a.budget, "seed": seed, "num_seeds": num_seeds,
+    run = RunConfig(seed=seed, num_seeds=num_seeds, run_dir=str(run_dir), eval_episodes=a.eval_episodes,
+                    continuity_goals=a.continuity_goals, checkpoint_every=a.checkpoint_every, keep_checkpoints=1,
+                    progress=a.progress)
+    exp = Experiment.from_preset(algo, a.task, a.preset, backend=a.backend, run=run,
+                                 msr=MSRConfig(enabled=msr is not None, **(msr or {})))
+    steps = {k: v for k, v in (("total_steps", a.total_steps), ("chunk_steps", a.chunk_steps)) if v is not None}
+    exp = exp.with_algo(**steps) if steps else exp
+    env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs)  # starts no simulator
+    spec = {**spec, "task": a.task, "backend": a.backend, "preset": a.preset, "seed": seed, "num_seeds": num_seeds,
             "eval_episodes": a.eval_episodes, "continuity_goals": a.continuity_goals}
-    return RunPlan(args, cfg, env, spec, msr_hp, seed_index)
+    return RunPlan(exp, env, spec, msr_hp, seed_index)
 
 
 def _seed_runs(a: Args, base: Path, vmappable: bool, make) -> list[tuple[RunPlan, list[int]]]:
@@ -352,25 +348,14 @@ def _seed_runs(a: Args, base: Path, vmappable: bool, make) -> list[tuple[RunPlan
     return [(make(base / f"seed-{a.seed + k}", a.seed + k, 1), [0]) for k in range(a.seeds)]
 
 
-def _task_env(a: Args):
-    """The task's env, to read its spec and whether seeds vmap (no simulator starts)."""
-    from envs import make_env
-
-    return make_env(a.task, backend=a.backend)
-
-
-def _vmappable(env) -> bool:
-    return getattr(env, "vmappable", True)  # vvc: simulators in host processes, one seed per run
-
-
 def plan_rows(a: Args, out: Path) -> Plan:
     plan = Plan(title=f"The paper's table on `{a.task}`", paper=PAPER.get(a.task, {}))
-    vmappable = _vmappable(_task_env(a))
+    vmappable = task_info(a.task).vmappable  # vvc: simulators in host processes, one seed per run
     for key in parse_rows(a.rows):
         algo, msr, name = ROWS[key]
 
         def make(run_dir, seed, n, algo=algo, msr=msr, key=key):
-            return _run_plan(a, run_dir, algo, msr, seed, n, {"row": key})
+            return _run_plan(a, run_dir, algo, {} if msr else None, seed, n, {"row": key})
 
         row = RowPlan(key, name, [])
         for run_plan, idx in _seed_runs(a, out / "runs" / key, vmappable, make):
@@ -381,7 +366,7 @@ def plan_rows(a: Args, out: Path) -> Plan:
         "Mean ± std over seeds (population std over the seeds with a finite value, as in summary.json); "
         "success columns in %. In parentheses: the paper's mean (Tables 1, 7, 8, 9); — where it gives none.",
         "D_KL(π_{g+ε}, π_g), return gap J(π_{g+ε}) − J(π_g) and adjacent success over the 11 × 11 grids "
-        "around achievable goals (SPEC §4); J and success % over the evaluation episodes.",
+        "around achievable goals; J and success % over the evaluation episodes.",
         WALL_NOTE,
     ]
     return plan
@@ -407,17 +392,13 @@ def plan_ablation(a: Args, out: Path) -> Plan:
     from msr_jax.agents.common import msr_hparams
     from msr_jax.msr import MSRConfig
 
+    from envs import make_env
+
     param = ABLATIONS[a.ablate.lower()]
     values = list(a.values)
-    env = _task_env(a)
-    spec, vmappable = env.spec, _vmappable(env)
+    spec, vmappable = make_env(a.task, backend=a.backend).spec, task_info(a.task).vmappable
     changes = [_ablation_value(a, param, v, spec) for v in values]
     plan = Plan(title=f"MSR ablation of {SYMBOLS[param]} ({param}): {ALGO_NAMES[a.algo]} on `{a.task}`")
-    msr_args = {"epsilon": "msr_epsilon", "num_perturbations": "msr_num_perturbations",
-                "strength": "msr_strength", "beta": "msr_beta"}
-
-    def options(change):
-        return {msr_args[k]: v for k, v in change.items()}
 
     if param in TRACED and vmappable:
         # ONE run of len(values) × seeds: run r = v·seeds + s has value v and seed s.
@@ -426,7 +407,7 @@ def plan_ablation(a: Args, out: Path) -> Plan:
         seed_index = tuple(s for _ in values for s in range(a.seeds))
         run_spec = {"ablate": param, "values": values, "per_delta": a.per_delta, "seed_index": list(seed_index),
                     "msr_hp": {k: v.tolist() for k, v in hp.items()}}
-        run = _run_plan(a, out / "runs" / param, a.algo, True, a.seed, len(values) * a.seeds, run_spec,
+        run = _run_plan(a, out / "runs" / param, a.algo, {}, a.seed, len(values) * a.seeds, run_spec,
                         msr_hp=hp, seed_index=seed_index)
         plan.runs.append(run)
         for i, v in enumerate(values):
@@ -437,7 +418,7 @@ def plan_ablation(a: Args, out: Path) -> Plan:
         for v, change in zip(values, changes):
             def make(run_dir, seed, n, change=change, v=v):
                 run_spec = {"ablate": param, "value": v, "per_delta": a.per_delta}
-                return _run_plan(a, run_dir, a.algo, True, seed, n, run_spec, **options(change))
+                return _run_plan(a, run_dir, a.algo, change, seed, n, run_spec)
 
             row = RowPlan(f"{param}={v:g}", _value_label(a, param, v), [])
             for run_plan, idx in _seed_runs(a, out / "runs" / f"{param}={v:g}", vmappable, make):
@@ -461,7 +442,7 @@ def plan_ablation(a: Args, out: Path) -> Plan:
 def run_status(run: RunPlan, force: bool) -> str:
     """'done' (summary.json written), 'partial' (has a checkpoint) or 'new'; refuses a
     dir whose run had other settings unless `force`."""
-    from msr_jax.run import to_jsonable
+    from msr_jax.experiment import from_json, to_jsonable
 
     path = run.run_dir
     ckpts = path / "checkpoints"
@@ -472,8 +453,8 @@ def run_status(run: RunPlan, force: bool) -> str:
     try:
         saved = json.loads((path / "config.json").read_text())
         same = (saved.get("reproduce") == json.loads(json.dumps(to_jsonable(run.spec)))
-                and saved.get("algo_config") == json.loads(json.dumps(to_jsonable(run.cfg))))
-    except (OSError, ValueError):
+                and to_jsonable(from_json(saved).algo) == to_jsonable(run.exp.algo))
+    except (OSError, ValueError, KeyError, TypeError):
         same = False
     if not same:
         raise ValueError(f"{path} holds a run with other settings; pass --force to retrain it or choose another --out")
@@ -486,23 +467,16 @@ def _summary(run: RunPlan) -> dict:
 
 def train_run(run: RunPlan, status: str, force: bool) -> None:
     from msr_jax.agents import make_train
+    from msr_jax.experiment import to_json
     from msr_jax.run import run as run_loop
 
     resume = status == "partial" and not force
-    agent = make_train(run.cfg, run.env)
+    exp = run.exp.with_run(overwrite=not resume)
     try:
-        run_loop(
-            agent, run.env,
-            config={"args": run.args, "algo_config": run.cfg, "reproduce": run.spec},
-            run_dir=run.run_dir, seed=run.args.seed, num_seeds=run.args.num_seeds,
-            eval_episodes=run.args.eval_episodes, overwrite=not resume, progress=run.args.progress,
-            checkpoint_every=run.args.checkpoint_every, keep_checkpoints=run.args.keep_checkpoints,
-            resume=resume, continuity_goals=run.args.continuity_goals,
-            msr_hp=run.msr_hp, seed_index=run.seed_index,
-        )
+        run_loop(make_train(exp.algo, run.env), run.env, exp.run, config=to_json(exp, reproduce=run.spec),
+                 resume=resume, msr_hp=run.msr_hp, seed_index=run.seed_index)
     finally:
-        if hasattr(run.env, "close"):
-            run.env.close()
+        run.env.close()
 
 
 def row_result(row: RowPlan, plan: Plan, errors: dict[int, str]) -> RowResult:
@@ -541,7 +515,7 @@ def _table(a: Args, plan: Plan, results: list[RowResult], columns, device: str, 
             if s.exists():
                 walls[ri] = json.loads(s.read_text())["wall_time_s"]
     meta = {"kind": "ablation" if a.ablate else "reproduce", "title": plan.title, "task": a.task,
-            "budget": a.budget, "device": device, "devices": devices, "num_seeds": a.seeds,
+            "preset": a.preset, "device": device, "devices": devices, "num_seeds": a.seeds,
             "seeds": list(range(a.seed, a.seed + a.seeds)), "total_wall_time_s": float(sum(walls.values())),
             "command": " ".join(["python -m msr_jax.reproduce", *argv]),
             "notes": plan.notes}
@@ -572,7 +546,7 @@ def main(argv=None) -> dict:
     mults = plan.runs[0].env.spec.grid_multipliers
     columns = columns_for(mults) + (TRAINING_COLUMNS if a.ablate else ())
     device, devices = device_tag(), machine_info()["devices"]
-    console.print(f"[bold]{plan.title}[/bold]: {len(plan.rows)} rows × {a.seeds} seeds, budget {a.budget}, "
+    console.print(f"[bold]{plan.title}[/bold]: {len(plan.rows)} rows × {a.seeds} seeds, preset {a.preset}, "
                   f"{device}; results in {out}/")
     results, errors, handled = [], {}, set()
     for i, row in enumerate(plan.rows):

@@ -15,7 +15,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import math
 import os
 import platform
 import signal
@@ -29,6 +28,7 @@ import numpy as np
 from flax import serialization
 
 from msr_jax.evaluate import evaluate_full, evaluate_policy
+from msr_jax.experiment import RunConfig, to_jsonable
 
 # Chunk metrics shown in the progress bar and kept with seed spread in the CSV;
 # they are NaN (not an error) in a chunk where no episode finished.
@@ -58,20 +58,6 @@ def prepare_run_dir(run_dir: str | os.PathLike, overwrite: bool = False) -> Path
         shutil.rmtree(path / "checkpoints", ignore_errors=True)
     path.mkdir(parents=True, exist_ok=True)
     return path
-
-
-def to_jsonable(obj):
-    if dataclasses.is_dataclass(obj):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(x) for x in obj]
-    if isinstance(obj, dict):
-        return {k: to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def machine_info() -> dict:
@@ -233,28 +219,26 @@ class _CsvLog:
         self.file.close()
 
 
-def run(
-    agent,
-    env,
-    *,
-    config: dict,
-    run_dir: str | os.PathLike,
-    seed: int = 0,
-    num_seeds: int = 1,
-    eval_episodes: int = 1000,
-    overwrite: bool = False,
-    progress: bool = True,
-    checkpoint_every: int = 10,
-    keep_checkpoints: int = 3,
-    resume: bool = False,
-    continuity_goals: int = 100,
-    eval_every: int = 0,
-    log=print,
-    msr_hp: dict | None = None,
-    seed_index=None,
-    time_budget_s: float | None = None,
-) -> dict:
-    """Train `num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`.
+@dataclasses.dataclass
+class Trained:
+    """What the training loop hands to the evaluation and the summary."""
+
+    state: object
+    start: int  # chunk the loop started at (0, or where it resumed)
+    done: int  # chunks completed
+    last: dict | None  # the last chunk's metrics (per seed)
+    out_of_time: bool
+    train_time_s: float
+    compile_time_s: float
+    rates: list  # steps/s of the chunks after the first
+    traces: int  # compilations of the chunk
+
+
+def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool = False, msr_hp=None,
+        seed_index=None, log=print) -> dict:
+    """Train `cfg.num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`, in
+    `cfg.run_dir`, then evaluate them and write the summary; `config` is what
+    config.json records. `resume` continues from the latest checkpoint there.
 
     For sweeps: `msr_hp` gives each of the `num_seeds` runs its own traced MSR
     hyper-parameters (`msr_hparams` leaves with a leading run axis), and
@@ -262,158 +246,185 @@ def run(
     seed start from the same key and are evaluated on the same goals, so they
     differ only by their hyper-parameters.
 
-    `time_budget_s`: stop training after the first chunk that ends past this
-    many seconds of training (compilation included), checkpoint, and evaluate
-    as if the run had ended; `--resume` continues it towards `total_steps`.
+    `cfg.time_budget`: stop training after the first chunk that ends past that
+    many minutes of training (compilation included), checkpoint, and evaluate
+    as if the run had ended; a resume continues it towards `total_steps`.
     """
-    if checkpoint_every < 1:
-        raise ValueError(f"checkpoint_every: must be >= 1, got {checkpoint_every}")
-    if time_budget_s is not None and time_budget_s <= 0:
-        raise ValueError(f"time_budget: must be > 0, got {time_budget_s}")
-    if continuity_goals < 0 or eval_every < 0:
-        raise ValueError("continuity_goals and eval_every: must be >= 0")
+    if cfg.run_dir is None:
+        raise ValueError("run: needs cfg.run_dir")
+    if not env.vmappable and cfg.num_seeds != 1:
+        raise ValueError("num_seeds: a host-simulated env trains one seed per run")
+    t_start = time.perf_counter()
     if resume:
-        path = Path(run_dir)
+        path = Path(cfg.run_dir)
     else:
-        path = prepare_run_dir(run_dir, overwrite)
-        (path / "config.json").write_text(json.dumps(to_jsonable(config), indent=2))
+        path = prepare_run_dir(cfg.run_dir, cfg.overwrite)
+        (path / "config.json").write_text(json.dumps(to_jsonable(config or {}), indent=2))
+    run_keys = _run_keys(cfg.num_seeds, seed_index)
+    trained = train_loop(agent, env, cfg, path, run_keys, msr_hp=msr_hp, resume=resume, log=log)
+    t_eval = time.perf_counter()
+    results, grids = final_evaluation(agent, env, cfg, run_keys, trained.state)
+    summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
+                        wall_time_s=time.perf_counter() - t_start)
+    write_results(path, agent, trained.state, summary, grids)
+    log(
+        f"success {summary['success_rate']:.3f} ± {summary['success_rate_std']:.3f}  "
+        f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}  "
+        f"({summary['steps']:,} steps × {cfg.num_seeds} seeds in {summary['wall_time_s']:.0f}s, "
+        f"{summary['steps_per_second']:,.0f} steps/s)\nresults in {path}/"
+    )
+    return {"summary": summary, "state": trained.state}
 
+
+def _evaluator(agent, env, episodes: int, goals: int, grids: bool = False):
+    """The jitted evaluation of every seed's policy: (params, keys) -> results."""
+    mults = env.spec.grid_multipliers
+    multiplier = mults[0] if len(mults) == 1 else tuple(mults)
+
+    def one(params, key):
+        if goals == 0:  # success rate and J only
+            return evaluate_policy(env, agent.act, params, key, episodes)
+        return evaluate_full(env, agent.act, agent.policy_dist, params, key, num_episodes=episodes,
+                             num_goals=goals, multiplier=multiplier, with_grids=grids)
+
+    return jax.jit(seed_map(one, env.vmappable))
+
+
+PERIODIC = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate")
+
+
+def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, *, msr_hp=None, resume=False, log=print) -> Trained:
+    """The chunks, each followed by the finiteness check, the CSV rows, the progress bar,
+    a checkpoint when due, and the signal and time-budget checks."""
     from msr_jax.checkpoint import Checkpointer  # orbax is heavy: load it only to train
 
-    vmappable = getattr(env, "vmappable", True)
-    if not vmappable and num_seeds != 1:
-        raise ValueError("num_seeds: a host-simulated env trains one seed per run")
-    run_keys = _run_keys(num_seeds, seed_index)
-    keys = run_keys(seed)
-    chunk_fn = TraceCounter(seed_map(agent.train_chunk, vmappable))
+    chunk_fn = TraceCounter(seed_map(agent.train_chunk, env.vmappable))
     chunk = jax.jit(chunk_fn, donate_argnums=0)
-    t_start = time.perf_counter()
-    init_args = (keys,) if msr_hp is None else (keys, msr_hp)
-    state = jax.jit(seed_map(agent.init, vmappable))(*init_args)
-    ckpt = Checkpointer(path, keep_checkpoints)
+    keys = run_keys(cfg.seed)
+    state = jax.jit(seed_map(agent.init, env.vmappable))(*((keys,) if msr_hp is None else (keys, msr_hp)))
+    ckpt = Checkpointer(path, cfg.keep_checkpoints)
     start = 0
     if resume:
         state, start = ckpt.restore(state)
         log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
-            + ("" if vmappable else "; episodes restart (host simulator state is not checkpointed)"))
-
-    mults = env.spec.grid_multipliers
-    multiplier = mults[0] if len(mults) == 1 else tuple(mults)
-
-    def evaluator(episodes: int, goals: int, grids: bool = False):
-        def one(params, key):
-            if goals == 0:  # success rate and J only
-                return evaluate_policy(env, agent.act, params, key, episodes)
-            return evaluate_full(env, agent.act, agent.policy_dist, params, key, num_episodes=episodes,
-                                 num_goals=goals, multiplier=multiplier, with_grids=grids)
-
-        return jax.jit(seed_map(one, vmappable))
-
+            + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
-    periodic = evaluator(min(eval_episodes, 100), min(continuity_goals, 20)) if eval_every else None
-
-    metrics_log = _CsvLog(path / "metrics.csv", start)
-    timing_log = _CsvLog(path / "timing.csv", start)
-    total = agent.num_chunks * agent.steps_per_chunk
-    rates, compile_time, last = [], 0.0, None
+    periodic = (_evaluator(agent, env, min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20))
+                if cfg.eval_every else None)
+    metrics_log, timing_log = _CsvLog(path / "metrics.csv", start), _CsvLog(path / "timing.csv", start)
+    out = Trained(state, start, start, None, False, 0.0, 0.0, [], 0)
+    budget = cfg.time_budget_s
     try:
-        with _progress(progress) as bar, _stop_on_signals() as stop:
-            task = bar.add_task("training", total=total, completed=start * agent.steps_per_chunk,
-                                rate="-", ret="-", succ="-")
+        with _progress(cfg.progress) as bar, _stop_on_signals() as stop:
+            task = bar.add_task("training", total=agent.num_chunks * agent.steps_per_chunk,
+                                completed=start * agent.steps_per_chunk, rate="-", ret="-", succ="-")
             t_train = time.perf_counter()
-            done, out_of_time = start, False
             for i in range(start, agent.num_chunks):
                 t0 = time.perf_counter()
-                state, metrics = chunk(state)
-                bad = [k for k, v in jax.device_get(_nonfinite(state, metrics)).items() if v]
-                metrics = jax.device_get(metrics)
+                out.state, metrics = chunk(out.state)
+                metrics = _checked(out.state, metrics, i, ckpt)
                 dt = time.perf_counter() - t0
-                if bad:
-                    last = ckpt.latest()
-                    raise TrainingDiverged(
-                        f"chunk {i}: non-finite {', '.join(bad)}; stopped. Last good checkpoint: "
-                        + (f"chunk {last} in {ckpt.directory}" if last is not None else "none yet")
-                    )
+                rate = agent.steps_per_chunk * cfg.num_seeds / dt
                 if i == start:
-                    compile_time = dt  # the first call compiles; rates use later chunks
+                    out.compile_time_s = dt  # the first call compiles; rates use later chunks
                 else:
-                    rates.append(agent.steps_per_chunk * num_seeds / dt)
+                    out.rates.append(rate)
                 row = {"chunk": i, **_seed_stats(metrics)}
                 if periodic is not None:
-                    due = (i + 1) % eval_every == 0 or i + 1 == agent.num_chunks
-                    keys_i = run_keys(seed + 20_000 + i)
-                    ev = jax.device_get(periodic(agent.params_of(state), keys_i)) if due else None
-                    names = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate")
-                    for name in names:
-                        val = _seed_stats({name: ev[name]})[name] if ev is not None and name in ev else float("nan")
-                        row["eval_" + name] = val
+                    due = (i + 1) % cfg.eval_every == 0 or i + 1 == agent.num_chunks
+                    row.update(_periodic_row(periodic, agent, out.state, run_keys(cfg.seed + 20_000 + i), due))
                 metrics_log.write(row)
-                last = metrics
-                rate = agent.steps_per_chunk * num_seeds / dt
                 timing_log.write({"chunk": i, "wall_time_s": time.perf_counter() - t_train, "chunk_s": dt,
                                   "steps_per_second": rate})
                 bar.update(task, completed=(i + 1) * agent.steps_per_chunk, rate=f"{rate:,.0f}",
                            ret=f"{row['return_mean']:.2f}", succ=f"{row['success_rate']:.2f}")
-                done = i + 1
-                out_of_time = (time_budget_s is not None and done < agent.num_chunks
-                               and time.perf_counter() - t_train >= time_budget_s)
-                if done % checkpoint_every == 0 or done == agent.num_chunks or stop["signal"] or out_of_time:
-                    ckpt.save(done, state)
+                out.last, out.done = metrics, i + 1
+                out.out_of_time = (budget is not None and out.done < agent.num_chunks
+                                   and time.perf_counter() - t_train >= budget)
+                if out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or stop["signal"] \
+                        or out.out_of_time:
+                    ckpt.save(out.done, out.state)
                 if stop["signal"]:
-                    log(f"{stop['signal']}: checkpoint saved at chunk {done}/{agent.num_chunks}; "
+                    log(f"{stop['signal']}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
                         f"continue with: python train.py --resume {path}")
                     raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
-                if out_of_time:
-                    log(f"time budget of {time_budget_s:.0f}s reached after chunk {done}/{agent.num_chunks}; "
+                if out.out_of_time:
+                    log(f"time budget of {budget:.0f}s reached after chunk {out.done}/{agent.num_chunks}; "
                         f"evaluating now (python train.py --resume {path} trains on)")
                     break
-        train_time = time.perf_counter() - t_train
+        out.train_time_s = time.perf_counter() - t_train
     finally:
         metrics_log.close()
         timing_log.close()
         ckpt.close()
+    out.traces = chunk_fn.traces
+    return out
 
-    t_eval = time.perf_counter()
-    eval_keys = run_keys(seed + 10_000)
-    final = evaluator(eval_episodes, continuity_goals, grids=continuity_goals > 0)
-    results = jax.device_get(final(agent.params_of(state), eval_keys))
-    results, grids = results if continuity_goals > 0 else (results, None)
-    summary = {
-        "success_rate": float(np.mean(results["success_rate"])),
-        "success_rate_std": float(np.std(results["success_rate"])),
-        "return_mean": float(np.mean(results["return_mean"])),
-        "return_std": float(np.std(results["return_mean"])),
-    }
-    for k, v in results.items():  # continuity metrics: mean and std over seeds (NaN-aware)
-        if k not in summary and k not in ("success_rate", "return_mean"):
-            summary.update({f"{k}_std" if j else k: x for j, x in enumerate(nan_mean_std(v))})
+
+def _checked(state, metrics, i: int, ckpt) -> dict:
+    """The chunk's metrics on the host; TrainingDiverged if a loss or the state is not finite."""
+    bad = [k for k, v in jax.device_get(_nonfinite(state, metrics)).items() if v]
+    if bad:
+        last = ckpt.latest()
+        raise TrainingDiverged(
+            f"chunk {i}: non-finite {', '.join(bad)}; stopped. Last good checkpoint: "
+            + (f"chunk {last} in {ckpt.directory}" if last is not None else "none yet")
+        )
+    return jax.device_get(metrics)
+
+
+def _periodic_row(periodic, agent, state, keys, due: bool) -> dict:
+    """eval_* columns of metrics.csv: the periodic evaluation where due, NaN elsewhere."""
+    ev = jax.device_get(periodic(agent.params_of(state), keys)) if due else None
+    return {"eval_" + name: _seed_stats({name: ev[name]})[name] if ev is not None and name in ev else float("nan")
+            for name in PERIODIC}
+
+
+def final_evaluation(agent, env, cfg: RunConfig, run_keys, state):
+    """(results per seed, the adjacent grids or None) of the deterministic policies."""
+    grids = cfg.continuity_goals > 0
+    final = _evaluator(agent, env, cfg.eval_episodes, cfg.continuity_goals, grids=grids)
+    results = jax.device_get(final(agent.params_of(state), run_keys(cfg.seed + 10_000)))
+    return results if grids else (results, None)
+
+
+def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_time_s: float,
+              wall_time_s: float) -> dict:
+    """summary.json: every evaluation metric as mean and std over seeds (NaN-aware), the
+    values per seed, and what the run cost."""
+    summary = {}
+    for k, v in results.items():
+        mean, std = nan_mean_std(v)
+        summary[k] = mean
+        summary["return_std" if k == "return_mean" else f"{k}_std"] = std
+    total = agent.num_chunks * agent.steps_per_chunk
+    compile_time = trained.compile_time_s
     summary.update({
         "per_seed": {k: np.asarray(v).tolist() for k, v in results.items()},
         # The last chunk's training metrics of each seed (a sweep's runs are told apart here).
-        **({"final_chunk_per_seed": {k: np.asarray(v).tolist() for k, v in last.items()}} if last else {}),
-        "eval_time_s": time.perf_counter() - t_eval,
-        "eval_episodes": eval_episodes,
-        "num_seeds": num_seeds,
-        "steps": int(done * agent.steps_per_chunk),
+        **({"final_chunk_per_seed": {k: np.asarray(v).tolist() for k, v in trained.last.items()}}
+           if trained.last else {}),
+        "eval_time_s": eval_time_s,
+        "eval_episodes": cfg.eval_episodes,
+        "num_seeds": cfg.num_seeds,
+        "steps": int(trained.done * agent.steps_per_chunk),
         "planned_steps": int(total),
-        "stopped_by_time_budget": out_of_time,
-        "resumed_at_chunk": start,
-        "wall_time_s": time.perf_counter() - t_start,
-        "train_time_s": train_time,
+        "stopped_by_time_budget": trained.out_of_time,
+        "resumed_at_chunk": trained.start,
+        "wall_time_s": wall_time_s,
+        "train_time_s": trained.train_time_s,
         "compile_time_s": compile_time,
         # Without a second chunk, the first (compile included); NaN if no chunk ran (resumed at the end).
-        "steps_per_second": (float(np.median(rates)) if rates
-                             else total * num_seeds / compile_time if compile_time > 0 else float("nan")),
-        "chunk_traces": chunk_fn.traces,
+        "steps_per_second": (float(np.median(trained.rates)) if trained.rates
+                             else total * cfg.num_seeds / compile_time if compile_time > 0 else float("nan")),
+        "chunk_traces": trained.traces,
         "machine": machine_info(),
     })
+    return summary
+
+
+def write_results(path: Path, agent, state, summary: dict, grids) -> None:
+    """summary.json, the final actor parameters, the heatmaps and the training curves."""
     (path / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2))
     (path / "params.msgpack").write_bytes(serialization.to_bytes(jax.device_get(agent.params_of(state))))
     _plots(path, grids, summary)
-    log(
-        f"success {summary['success_rate']:.3f} ± {summary['success_rate_std']:.3f}  "
-        f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}  "
-        f"({summary['steps']:,} steps × {num_seeds} seeds in {summary['wall_time_s']:.0f}s, "
-        f"{summary['steps_per_second']:,.0f} steps/s)\nresults in {path}/"
-    )
-    return {"summary": summary, "state": state}

@@ -31,13 +31,13 @@ def _known_rows():
     return [her, failed]
 
 
-META = {"title": "The paper's table on `reach`", "device": "cpu-2core", "budget": "paper", "num_seeds": 2,
+META = {"title": "The paper's table on `reach`", "device": "cpu-2core", "preset": "paper", "num_seeds": 2,
         "total_wall_time_s": 12.34, "notes": ["note a"]}
 
 EXPECTED_MD = """\
 # The paper's table on `reach`
 
-Device: cpu-2core · budget: paper · seeds: 2 · total wall time: 12.3 s
+Device: cpu-2core · preset: paper · seeds: 2 · total wall time: 12.3 s
 
 | row | D_KL | return gap | J | adjacent success % | success % | steps / seed | wall time (s) |
 |---|---|---|---|---|---|---|---|
@@ -110,7 +110,7 @@ def test_a_sweeps_runs_are_regrouped_into_one_row_per_value(tmp_path):
         "per_seed": {"success_rate": [0.1, 0.2, 0.3, None]},
         "final_chunk_per_seed": {"msr_active": [1.0, 1.0, 0.0, 0.0]},
     }))
-    run = rp.RunPlan(SimpleNamespace(run_dir=str(tmp_path)), None, None, {})
+    run = rp.RunPlan(SimpleNamespace(run=SimpleNamespace(run_dir=str(tmp_path))), None, {})
     plan = rp.Plan("t", runs=[run], rows=[rp.RowPlan("beta=0", "β = 0", [(0, [0, 1])]),
                                           rp.RowPlan("beta=10", "β = 10", [(0, [2, 3])])])
     low, high = (rp.row_result(r, plan, {}) for r in plan.rows)
@@ -128,7 +128,7 @@ def test_a_sweeps_runs_are_regrouped_into_one_row_per_value(tmp_path):
         (["--task", "moon"], "unknown task 'moon'"),
         (["--rows", "ppo,dqn"], "unknown row 'dqn'"),
         (["--rows", "ppo,ppo"], "named twice"),
-        (["--budget", "slow"], "budget"),
+        (["--preset", "slow"], "preset"),
         (["--seeds", "0"], "seeds: must be >= 1"),
         (["--total-steps", "-5"], "total_steps"),
         (["--ablate", "gamma", "--values", "1"], "unknown hyper-parameter 'gamma'"),
@@ -155,14 +155,14 @@ def test_bad_input_fails_in_one_line_before_anything_runs(tmp_path, capsys, argv
 
 
 def _small(out, *extra):
-    return ["--task", "point", "--budget", "fast", "--seeds", "2", "--total-steps", "8192",
+    return ["--task", "point", "--preset", "fast", "--seeds", "2", "--total-steps", "8192",
             "--chunk-steps", "8192", "--eval-episodes", "50", "--continuity-goals", "100",
             "--out", str(out), "--no-progress", *extra]
 
 
 def test_a_run_dir_holding_other_settings_is_refused_and_a_checkpoint_means_resume(tmp_path, capsys):
     out = tmp_path / "out"
-    plan = rp.plan_rows(rp.Args(**{"task": "point", "budget": "fast", "rows": "ppo", "seeds": 2}), out)
+    plan = rp.plan_rows(rp.Args(**{"task": "point", "preset": "fast", "rows": "ppo", "seeds": 2}), out)
     assert rp.run_status(plan.runs[0], force=False) == "new"
     (plan.runs[0].run_dir / "checkpoints" / "3").mkdir(parents=True)
     (plan.runs[0].run_dir / "config.json").write_text(json.dumps({"reproduce": {"row": "sac"}}))
@@ -198,7 +198,7 @@ def test_two_rows_two_seeds_on_point_and_a_rerun_skips_them(tmp_path, compile_ca
     _cli(compile_cache, *_small(out, "--rows", "ppo,ppo-msr"))
     table = json.loads((out / "table.json").read_text())
     assert [r["row"] for r in table["rows"]] == ["ppo", "ppo-msr"]
-    assert table["task"] == "point" and table["budget"] == "fast" and table["device"].startswith("cpu")
+    assert table["task"] == "point" and table["preset"] == "fast" and table["device"].startswith("cpu")
     for row in table["rows"]:
         assert row["num_seeds"] == 2 and row["steps"] == 8192 and row["wall_time_s"] > 0 and row["error"] is None
         for key, m in row["metrics"].items():

@@ -4,6 +4,7 @@ signals, and clear errors for missing or corrupt checkpoints."""
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,13 +17,14 @@ import train
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {
-    "sac": ["--algo", "sac", "--total-steps", "8000", "--set", "chunk_steps=2000", "learning_starts=500"],
-    "her": ["--algo", "her", "--task", "point_sparse", "--total-steps", "8000", "--set", "chunk_steps=2000",
-            "learning_starts=500"],
-    "ppo": ["--algo", "ppo", "--total-steps", "32768", "--set", "chunk_steps=8192"],
+    "sac": ["--algo", "sac", "--total-steps", "8000", "--algo.chunk-steps", "2000", "--algo.learning-starts", "500"],
+    "her": ["--algo", "her", "--task", "point_sparse", "--total-steps", "8000", "--algo.chunk-steps", "2000",
+            "--algo.learning-starts", "500"],
+    "ppo": ["--algo", "ppo", "--total-steps", "32768", "--algo.chunk-steps", "8192"],
     # Panda Reach, HER: 4 envs, 4 chunks of 25 vector steps, small networks.
-    "her-reach": ["--algo", "her", "--task", "reach", "--num-envs", "4", "--total-steps", "400", "--set",
-                  "chunk_steps=100", "learning_starts=100", "batch_size=64", "hidden=32,32", "updates_per_step=1"],
+    "her-reach": ["--algo", "her", "--task", "reach", "--num-envs", "4", "--total-steps", "400",
+                  "--algo.chunk-steps", "100", "--algo.learning-starts", "100", "--algo.batch-size", "64",
+                  "--algo.hidden", "32", "32", "--algo.updates-per-step", "1"],
 }
 COMMON = ["--no-progress", "--eval-episodes", "50", "--continuity-goals", "0", "--checkpoint-every", "1"]
 
@@ -73,8 +75,8 @@ def test_same_config_and_seed_give_identical_metrics(tmp_path):
 
 def test_divergence_stops_with_the_chunk_and_quantity_and_keeps_good_checkpoint(tmp_path, capsys):
     # Chunk 0 is all random warm-up (learning_starts = chunk size); chunk 1 learns at lr 1e30.
-    argv = ["--algo", "sac", "--total-steps", "8000", "--set", "chunk_steps=2000", "learning_starts=2008",
-            "lr=1e30"]
+    argv = ["--algo", "sac", "--total-steps", "8000", "--algo.chunk-steps", "2000", "--algo.learning-starts", "2008",
+            "--algo.lr", "1e30"]
     with pytest.raises(SystemExit) as exit_info:
         _main(tmp_path / "r", *argv)
     assert exit_info.value.code == 1
@@ -138,3 +140,32 @@ def test_time_budget_stops_early_evaluates_and_resume_finishes_bit_identical(tmp
     assert not out["summary"]["stopped_by_time_budget"] and out["summary"]["steps"] == 32768
     full, cut = (tmp_path / d / "params.msgpack" for d in ("full", "cut"))
     assert full.read_bytes() == cut.read_bytes()
+
+
+def test_a_run_written_before_config_json_had_a_version_still_resumes(tmp_path):
+    # tests/data/v1-run: HER on point, stopped by its time budget after chunk 1 of 4, written by
+    # train.py when config.json held its flat flags ("args") beside the algorithm config.
+    from msr_jax import experiment
+
+    run = tmp_path / "v1"
+    shutil.copytree(ROOT / "tests" / "data" / "v1-run", run)
+    expected = (experiment.Experiment.from_preset("her", "point", "fast")
+                .with_algo(total_steps=4000, chunk_steps=1000, learning_starts=200, buffer_size=512, batch_size=64,
+                           hidden=(16, 16))
+                .with_run(run_dir="/tmp/v1run", eval_episodes=10, continuity_goals=0, time_budget=1e-6,
+                          checkpoint_every=1, progress=False))
+    assert experiment.load(run) == expected
+    first_row = (run / "metrics.csv").read_text().splitlines()[:2]
+    out = train.main(["--resume", str(run), "--no-progress", "--time-budget", "60"])
+    s = out["summary"]
+    assert s["resumed_at_chunk"] == 1 and s["steps"] == 4000 and not s["stopped_by_time_budget"]
+    rows = (run / "metrics.csv").read_text().splitlines()
+    assert rows[:2] == first_row and [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2", "3"]
+
+
+def test_resume_refuses_options_it_would_otherwise_ignore(tmp_path, capsys):
+    _main(tmp_path / "r", *SMALL["ppo"], "--time-budget", "1e-6")
+    with pytest.raises(SystemExit) as e:
+        train.main(["--resume", str(tmp_path / "r"), "--algo.lr", "0.1", "--eval-episodes", "7"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "--algo.lr" in err and "--eval-episodes" in err and err.count("\n") == 1

@@ -394,10 +394,9 @@ def test_train_py_runs_msr_rows_on_vvc_end_to_end(tmp_path, algo):
 
     import train
 
-    small = (["--total-steps", "256", "--set", "chunk_steps=128", "learning_starts=64", "batch_size=32",
-              "hidden=16,16"] if algo == "her" else
-             ["--total-steps", "256", "--set", "chunk_steps=128", "n_steps=32", "minibatch_size=32",
-              "hidden=16,16"])
+    small = ["--total-steps", "256", "--algo.chunk-steps", "128", "--algo.hidden", "16", "16"]
+    small += (["--algo.learning-starts", "64", "--algo.batch-size", "32"] if algo == "her" else
+              ["--algo.n-steps", "32", "--algo.minibatch-size", "32"])
     run = tmp_path / "run"
     out = train.main(["--algo", algo, "--task", "vvc", "--msr", "--num-envs", "4", *small, "--no-progress",
                       "--eval-episodes", "4", "--continuity-goals", "0", "--run-dir", str(run)])
@@ -407,7 +406,7 @@ def test_train_py_runs_msr_rows_on_vvc_end_to_end(tmp_path, algo):
     header = rows[0].split(",")
     assert len(rows) == 3 and float(dict(zip(header, rows[-1].split(",")))["msr_kl"]) >= 0.0
     # ε' = 0.1·δ per goal dimension, as the paper sets it for VVC, reached the loss.
-    assert json.loads((run / "config.json").read_text())["algo_config"]["msr"]["epsilon"] is None
+    assert json.loads((run / "config.json").read_text())["experiment"]["algo"]["msr"]["epsilon"] is None
     np.testing.assert_allclose(np.ravel(out["state"].msr_hp["epsilon"]), 0.1 * np.asarray(task.DELTA), rtol=1e-6)
 
 

@@ -1,0 +1,250 @@
+"""An experiment: what to train and how to run it, parsed once and passed down whole.
+
+`Experiment(task, backend, preset, algo, run)`: the task (a name of `envs.registry`),
+its physics backend, the algorithm's config (`SACConfig` for GC-SAC and HER,
+`PPOConfig` for GC-PPO; MSR nested as `algo.msr`) and the `RunConfig` (seeds,
+run dir, evaluation, checkpoints). Every dataclass validates itself, so a bad
+value fails in one line before anything compiles. `Experiment.from_preset`
+fills the algorithm's fields from `msr_jax.presets`; `build(exp) -> (agent, env)`.
+`train.py` lets tyro parse an `Experiment` directly; `reproduce` builds them.
+
+A run dir's `config.json` is `to_json(exp)` (with a version field); `load` reads
+it back, runs written before the version field included.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal, Optional, Union
+
+import tyro
+
+from envs.registry import BACKENDS, TASKS, check_backend, task_info
+from msr_jax import presets
+from msr_jax.agents.ppo import PPOConfig
+from msr_jax.agents.sac import SACConfig
+from msr_jax.msr import MSRConfig
+
+CONFIG_VERSION = 2
+ALGOS = ("sac", "her", "ppo")
+ALGO_NAMES = {"sac": "GC-SAC", "her": "HER", "ppo": "GC-PPO"}
+
+
+def _positive(owner: str, **values) -> None:
+    for name, v in values.items():
+        if not v >= 1:
+            raise ValueError(f"{owner}.{name}: must be >= 1, got {v}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How a run goes: seeds, where its results go, evaluation, checkpoints, progress."""
+
+    seed: int = 0
+    """Base seed; the run's seeds are keys split from it."""
+    num_seeds: int = 1
+    """Seeds trained together in one vmapped run (one compilation)."""
+    run_dir: Optional[str] = None
+    """Where results go (default: runs/<algo>-<task>[-msr]-<time>)."""
+    overwrite: bool = False
+    """Replace a run already in the run dir."""
+    eval_episodes: int = 1000
+    """Episodes (sampled goals) per seed for the final success rate and J(π)."""
+    continuity_goals: int = 100
+    """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success (0: skip)."""
+    eval_every: int = 0
+    """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
+    time_budget: Optional[float] = None
+    """Minutes of training after which the run stops, checkpoints and is evaluated (resumable)."""
+    checkpoint_every: int = 10
+    """Save the whole train state every this many chunks (and at the end)."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept (the newest)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self):
+        _positive("run", num_seeds=self.num_seeds, eval_episodes=self.eval_episodes,
+                  checkpoint_every=self.checkpoint_every, keep_checkpoints=self.keep_checkpoints)
+        for name in ("continuity_goals", "eval_every", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
+        if self.time_budget is not None and not (self.time_budget > 0 and math.isfinite(self.time_budget)):
+            raise ValueError(f"--time-budget: must be > 0 minutes, got {self.time_budget}")
+
+    @property
+    def time_budget_s(self) -> float | None:
+        return None if self.time_budget is None else 60.0 * self.time_budget
+
+
+AlgoConfig = Union[SACConfig, PPOConfig]
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """What to train: the task, its physics, the algorithm (MSR nested) and the run."""
+
+    task: Annotated[str, tyro.conf.arg(help=f"The task: {', '.join(TASKS)}.")] = "point"
+    backend: Literal["auto", "mjx", "mujoco"] = "auto"
+    """Physics of reach/push: MJX, C MuJoCo on host threads, or auto (mujoco on CPU, mjx otherwise)."""
+    preset: Literal["fast", "paper"] = "fast"
+    """Where the --algo.* defaults come from (see --help's top)."""
+    algo: AlgoConfig = SACConfig(her=True)
+    run: Annotated[RunConfig, tyro.conf.OmitArgPrefixes] = RunConfig()
+
+    def __post_init__(self):
+        info = task_info(self.task)
+        check_backend(self.task, self.backend)
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend: must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if not info.vmappable and self.run.num_seeds != 1:
+            raise ValueError(f"num_seeds: the {self.task} task runs in a host simulator pool and trains one "
+                             "seed per run")
+
+    @property
+    def algo_name(self) -> str:
+        """'sac', 'her' or 'ppo'."""
+        if isinstance(self.algo, PPOConfig):
+            return "ppo"
+        return "her" if self.algo.her else "sac"
+
+    @property
+    def name(self) -> str:
+        return f"{self.algo_name}-{self.task}{'-msr' if self.algo.msr.enabled else ''}"
+
+    @classmethod
+    def from_preset(cls, algo: str = "her", task: str = "point", preset: str = "fast", *, msr=False,
+                    backend: str = "auto", run: RunConfig = RunConfig(), platform: str | None = None) -> "Experiment":
+        """The preset's config of `algo` on `task`; `msr` is a bool or an `MSRConfig`;
+        `platform` (default: JAX's backend) picks the shape of the fast preset."""
+        if algo not in ALGOS:
+            raise ValueError(f"algo: must be one of {', '.join(ALGOS)}, got {algo!r}")
+        msr = msr if isinstance(msr, MSRConfig) else MSRConfig(enabled=bool(msr))
+        cfg = presets.preset(algo, task_info(task).family, task, preset, msr, platform=platform)
+        return cls(task=task, backend=backend, preset=preset, algo=cfg, run=run)
+
+    def with_algo(self, **changes) -> "Experiment":
+        return dataclasses.replace(self, algo=dataclasses.replace(self.algo, **changes))
+
+    def with_msr(self, **changes) -> "Experiment":
+        return self.with_algo(msr=dataclasses.replace(self.algo.msr, **changes))
+
+    def with_run(self, **changes) -> "Experiment":
+        return dataclasses.replace(self, run=dataclasses.replace(self.run, **changes))
+
+
+# What a resumed run may take from the command line; any other change is refused.
+RESUMABLE = ("run.progress", "run.time_budget")
+
+
+def _flag(path: str) -> str:
+    """The command-line flag of a dotted field path (run fields have no prefix)."""
+    return "--" + (path[4:] if path.startswith("run.") else path).replace("_", "-")
+
+
+def _differences(a, b, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        return [d for k in a.keys() | b.keys() for d in _differences(a.get(k), b.get(k), f"{prefix}{k}.")]
+    return [] if a == b else [prefix[:-1]]
+
+
+def resumed(saved: Experiment, given: Experiment) -> Experiment:
+    """The experiment a --resume continues: the saved one, with the options in
+    `RESUMABLE` as given; any other option that differs is refused in one line."""
+    refused = sorted(d for d in _differences(to_jsonable(saved), to_jsonable(given)) if d not in RESUMABLE)
+    if refused:
+        allowed = ", ".join(_flag(r) for r in RESUMABLE)
+        raise ValueError(f"--resume: {', '.join(_flag(r) for r in refused)} cannot change on resume "
+                         f"(the run keeps its own config; only {allowed} may be given)")
+    return given
+
+
+def build(exp: Experiment):
+    """(agent, env) of an experiment; nothing compiles yet."""
+    from envs import make_env
+    from msr_jax.agents import make_train
+
+    env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs)
+    return make_train(exp.algo, env), env
+
+
+# --------------------------------------------------------------------------- config.json
+
+
+def to_jsonable(obj):
+    """Dataclasses, tuples and numpy scalars as JSON values; non-finite floats as None."""
+    import numpy as np
+
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(x) for x in obj]
+    if isinstance(obj, dict):
+        return {k: to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def to_json(exp: Experiment, **extra) -> dict:
+    """What a run dir's config.json holds."""
+    return {"version": CONFIG_VERSION, "algo": exp.algo_name, "experiment": to_jsonable(exp),
+            **to_jsonable(extra)}
+
+
+def _dataclass_from(cls, data: dict):
+    """`cls` from its JSON dict: nested dataclasses rebuilt, lists back to tuples."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {', '.join(sorted(unknown))}")
+    kwargs = {}
+    for k, v in data.items():
+        hint = hints[k]
+        if dataclasses.is_dataclass(hint) and isinstance(v, dict):
+            v = _dataclass_from(hint, v)
+        elif isinstance(v, list):
+            v = tuple(v)
+        kwargs[k] = v
+    return cls(**kwargs)
+
+
+def _algo_from(name: str, data: dict):
+    return _dataclass_from(PPOConfig if name == "ppo" else SACConfig, data)
+
+
+def from_json(data: dict) -> Experiment:
+    """The Experiment of a config.json (any version written so far)."""
+    if "version" not in data:  # version 1: train.py's flat flags beside the algorithm config
+        args = data["args"]
+        run_fields = {f.name for f in dataclasses.fields(RunConfig)}
+        run = {k: v for k, v in args.items() if k in run_fields}
+        return Experiment(task=args["task"], backend=args.get("backend", "auto"), preset=args.get("preset", "fast"),
+                          algo=_algo_from(args["algo"], data["algo_config"]), run=RunConfig(**run))
+    if data["version"] != CONFIG_VERSION:
+        raise ValueError(f"config version {data['version']} is newer than this msr-jax ({CONFIG_VERSION})")
+    e = dict(data["experiment"])
+    return Experiment(task=e["task"], backend=e["backend"], preset=e["preset"],
+                      algo=_algo_from(data["algo"], e["algo"]), run=_dataclass_from(RunConfig, e["run"]))
+
+
+def load(run_dir: str | Path, for_resume: bool = False) -> Experiment:
+    """The Experiment a run dir was started with; ValueError in one line if there is
+    none (`for_resume`: nor a checkpoint to continue from)."""
+    path = Path(run_dir) / "config.json"
+    if not path.exists():
+        raise ValueError(f"--resume {run_dir}: no run there (missing {path})")
+    if for_resume and not (Path(run_dir) / "checkpoints").is_dir():
+        raise ValueError(f"--resume {run_dir}: the run has no checkpoints to continue from")
+    try:
+        return from_json(json.loads(path.read_text()))
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"--resume {run_dir}: unreadable config.json ({err})") from None
