@@ -166,14 +166,16 @@ def msr_loss(
     margin: str = "sample",
     perturbations: jax.Array | None = None,
     stop_gradient_clean: bool = False,
+    clean: tuple[jax.Array, jax.Array] | None = None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """MSR loss: hinge on KL(pi(.|s, g) || pi(.|s, g + eps)) over N goal perturbations.
 
     ``margin="sample"`` (default): ``strength * mean_ij max(KL_ij - beta, 0)``, Algorithm 1 and
     the authors' code; ``margin="batch"``: Eq. 6 as printed, ``strength * max(mean_ij KL_ij - beta, 0)``.
     ``policy_fn`` is called once, on (N+1)*M rows (the M clean rows first, then the N*M
-    perturbed ones, perturbation-major); no Python loop over N. Jit-, grad- and vmap-safe
-    (``key``, ``params``, ``beta``, ``strength`` and ``epsilon`` may be traced).
+    perturbed ones, perturbation-major), or on the N*M perturbed rows alone when the agent
+    passes its own clean outputs as ``clean``; no Python loop over N. Jit-, grad- and
+    vmap-safe (``key``, ``params``, ``beta``, ``strength`` and ``epsilon`` may be traced).
 
     Args:
       policy_fn: ``(params, obs, goal) -> (mean, log_std)`` of a diagonal Gaussian (pre-tanh for
@@ -188,6 +190,9 @@ def msr_loss(
       perturbations: optional ``[N, M, G]`` (broadcastable) offsets used instead of sampling.
       stop_gradient_clean: no gradient through the clean branch pi(.|s, g) (default: both
         branches, as the reference code).
+      clean: optional ``(mean, log_std)`` ``[M, A]`` of pi(.|s, g), already computed by the
+        caller (with its gradient): its RL loss and MSR then share one clean forward pass, and
+        with strength 0 the gradient is exactly that of the RL loss alone.
 
     Returns:
       ``(loss, info)``, ``info`` = ``kl_mean``, ``kl_max``, ``active_fraction`` (share of (i, j)
@@ -203,7 +208,11 @@ def msr_loss(
     goal, m, g_dim = _check_batch(obs, goal)
     eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
     perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal_low, goal_high, g_dim)
-    (mean_c, log_std_c), (mean_p, log_std_p) = _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
+    if clean is None:
+        (mean_c, log_std_c), (mean_p, log_std_p) = _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
+    else:
+        mean_c, log_std_c = _check_clean(clean, m)
+        mean_p, log_std_p = _perturbed(policy_fn, params, obs, perturbed_goal)
     clean = {"clean_mean": mean_c, "clean_log_std": log_std_c}  # with their gradient, for reuse
     if stop_gradient_clean:
         mean_c, log_std_c = jax.lax.stop_gradient(mean_c), jax.lax.stop_gradient(log_std_c)
@@ -279,6 +288,28 @@ def _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal):
                          f"shape {tuple(mean.shape)}")
     mean, log_std = (x.reshape((n + 1, m) + x.shape[1:]) for x in (mean, log_std))
     return (mean[0], log_std[0]), (mean[1:], log_std[1:])
+
+
+def _perturbed(policy_fn, params, obs, perturbed_goal):
+    """(mean, log_std) `[N, M, A]` at the perturbed goals, in one call over N*M rows."""
+    n, m, g_dim = perturbed_goal.shape
+
+    def tile(x):
+        x = jnp.asarray(x)
+        return jnp.broadcast_to(x[None], (n,) + x.shape).reshape((n * m,) + x.shape[1:])
+
+    mean, log_std = _to_mean_log_std(policy_fn(params, jax.tree.map(tile, obs), perturbed_goal.reshape(n * m, g_dim)))
+    if mean.ndim != 2 or mean.shape[0] != n * m:
+        raise ValueError(f"policy_fn must return mean and log_std of shape [rows, A] = [{n * m}, A], got "
+                         f"shape {tuple(mean.shape)}")
+    return tuple(x.reshape((n, m) + x.shape[1:]) for x in (mean, log_std))
+
+
+def _check_clean(clean, m: int):
+    mean, log_std = _to_mean_log_std(clean)
+    if mean.ndim != 2 or mean.shape[0] != m:
+        raise ValueError(f"clean must be (mean, log_std) of shape [M, A] = [{m}, A], got shape {tuple(mean.shape)}")
+    return mean, log_std
 
 
 def _hinge(kl, beta, strength, margin: str):

@@ -72,15 +72,19 @@ def _ppo(msr):
 
 @pytest.mark.parametrize("build", [_sac, _ppo], ids=["sac", "ppo"])
 def test_msr_at_zero_strength_trains_exactly_like_msr_off(build):
-    # With λ = 0 the MSR term has no gradient, and the agent's RL loss reads the clean policy
-    # outputs from MSR's forward pass: the updates must be those of MSR off.
+    # With λ = 0 MSR's gradient is left out of the actor's (what lets reproduce train a row and
+    # its MSR twin in one program). PPO's updates are those of MSR off to the bit; SAC's agree
+    # to float32 rounding, XLA fusing the larger program's arithmetic differently.
     on, off = build(MSRConfig(enabled=True, strength=0.0)), build(MSRConfig(enabled=False))
     s_on, m_on = jax.jit(on.train_chunk)(on.init(jax.random.PRNGKey(3)))
     s_off, m_off = jax.jit(off.train_chunk)(off.init(jax.random.PRNGKey(3)))
     assert float(m_on["msr_kl"]) > 0.0 and float(m_off["msr_kl"]) == 0.0  # MSR did run
     assert int(s_on.updates) > 0
-    for a, b in zip(jax.tree.leaves(on.params_of(s_on)), jax.tree.leaves(off.params_of(s_off))):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    for a, b in zip(jax.tree.leaves(s_on.replace(msr_hp=None)), jax.tree.leaves(s_off.replace(msr_hp=None))):
+        if build is _ppo:
+            np.testing.assert_array_equal(a, b)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
 
 
 def test_msr_at_positive_strength_changes_the_actor_update():

@@ -77,35 +77,35 @@ def validate_msr_epsilon(msr: MSRConfig, goal_dim: int) -> None:
         )
 
 
-def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
-    """(L_MSR, its diagnostics, clean (mean, log_std) or None).
+MSR_OFF = {"msr_loss": 0.0, "msr_kl": 0.0, "msr_active": 0.0}
 
-    With MSR on, the clean policy outputs come from MSR's own (N+1)·M-row forward pass,
-    so the agent's RL loss reuses them rather than running the actor again; with MSR off
-    the loss and diagnostics are zeros and the clean outputs None.
-    """
-    if not msr.enabled:
-        z = jnp.float32(0.0)
-        return z, {"msr_loss": z, "msr_kl": z, "msr_active": z}, None
+
+def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
+    """(L_MSR, its diagnostics) of the actor `params` on the batch (obs, goal)."""
     low = jnp.asarray(spec.goal_low, jnp.float32) if msr.clip_to_goal_box else None
     high = jnp.asarray(spec.goal_high, jnp.float32) if msr.clip_to_goal_box else None
     loss, info = msr_loss(
-        policy_fn,
-        params,
-        obs,
-        goal,
-        key,
-        epsilon=hp["epsilon"],
-        beta=hp["beta"],
-        num_perturbations=msr.num_perturbations,
-        strength=hp["strength"],
-        goal_low=low,
-        goal_high=high,
-        margin=msr.margin,
-        stop_gradient_clean=msr.stop_gradient_clean,
+        policy_fn, params, obs, goal, key,
+        epsilon=hp["epsilon"], beta=hp["beta"], num_perturbations=msr.num_perturbations, strength=hp["strength"],
+        goal_low=low, goal_high=high, margin=msr.margin, stop_gradient_clean=msr.stop_gradient_clean,
     )
-    metrics = {"msr_loss": loss, "msr_kl": info["kl_mean"], "msr_active": info["active_fraction"]}
-    return loss, metrics, (info["clean_mean"], info["clean_log_std"])
+    return loss, {"msr_loss": loss, "msr_kl": info["kl_mean"], "msr_active": info["active_fraction"]}
+
+
+def add_msr_grad(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key, grads):
+    """(the actor's RL-loss gradient `grads` + ∇L_MSR, MSR's diagnostics).
+
+    ∇L_MSR is its own backward pass, added only where λ > 0: where λ = 0 (the MSR-off
+    half of a twin run, which trains a row and its MSR twin in one program) `grads`
+    come back unchanged. The program around them differs from a run without MSR, so
+    XLA may fuse and round the rest differently: PPO's updates stay bit-identical on
+    CPU, SAC's agree to float32 rounding (tests/test_agents.py)."""
+    if not msr.enabled:
+        return grads, {k: jnp.float32(v) for k, v in MSR_OFF.items()}
+    (_, info), g = jax.value_and_grad(
+        lambda p: msr_term(msr, hp, spec, policy_fn, p, obs, goal, key), has_aux=True)(params)
+    on = hp["strength"] > 0
+    return jax.tree.map(lambda a, b: jnp.where(on, a + b, a), grads, g), info
 
 
 def chunk_layout(total_steps: int, num_envs: int, chunk_steps: int) -> tuple[int, int]:

@@ -23,8 +23,8 @@ from msr_jax.agents.common import (
     EpisodeStats,
     check_positive,
     chunk_layout,
+    add_msr_grad,
     msr_hparams,
-    msr_term,
     validate_msr_epsilon,
 )
 from msr_jax.distributions import gaussian_entropy, gaussian_log_prob
@@ -170,11 +170,11 @@ def collect(ppo: PPO, ts: TrainState, _):
     return ts, Rollout(s.obs, s.desired_goal, action, log_prob, value, reward, nxt.done)
 
 
-def loss_fn(ppo: PPO, params, mb: Rollout, adv, ret, msr_hp, key):
-    """Clipped surrogate + value loss − entropy bonus + L_MSR of one minibatch."""
+def loss_fn(ppo: PPO, params, mb: Rollout, adv, ret):
+    """Clipped surrogate + value loss − entropy bonus of one minibatch (L_MSR is added to
+    its gradient by `minibatch_grads`)."""
     cfg = ppo.cfg
-    reg, info, clean = msr_term(cfg.msr, msr_hp, ppo.env.spec, ppo.policy_dist, params["actor"], mb.obs, mb.goal, key)
-    mean, log_std = clean if clean is not None else ppo.policy_dist(params["actor"], mb.obs, mb.goal)
+    mean, log_std = ppo.policy_dist(params["actor"], mb.obs, mb.goal)
     log_prob = gaussian_log_prob(mb.action, mean, log_std)
     ratio = jnp.exp(log_prob - mb.log_prob)
     if cfg.normalize_advantage:
@@ -183,9 +183,17 @@ def loss_fn(ppo: PPO, params, mb: Rollout, adv, ret, msr_hp, key):
     value = ppo.critic.apply(params["critic"], mb.obs, mb.goal)
     v_loss = 0.5 * ((value - ret) ** 2).mean()
     entropy = gaussian_entropy(log_std).mean()
-    total = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy + reg
+    total = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
     return total, {"pg_loss": pg, "v_loss": v_loss, "entropy": entropy,
-                   "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean(), **info}
+                   "approx_kl": ((ratio - 1) - jnp.log(ratio)).mean()}
+
+
+def minibatch_grads(ppo: PPO, params, mb: Rollout, adv, ret, msr_hp, key):
+    """∇(PPO loss + L_MSR) of one minibatch, and the diagnostics."""
+    (_, info), grads = jax.value_and_grad(partial(loss_fn, ppo), has_aux=True)(params, mb, adv, ret)
+    actor, msr_info = add_msr_grad(ppo.cfg.msr, msr_hp, ppo.env.spec, ppo.policy_dist, params["actor"], mb.obs,
+                                   mb.goal, key, grads["actor"])
+    return {**grads, "actor": actor}, {**info, **msr_info}
 
 
 def epoch(ppo: PPO, msr_hp, flat, carry, key):
@@ -198,8 +206,7 @@ def epoch(ppo: PPO, msr_hp, flat, carry, key):
     def minibatch(carry, xs):
         params, opt_state = carry
         (mb, mb_adv, mb_ret), key = xs
-        (_, info), grads = jax.value_and_grad(partial(loss_fn, ppo), has_aux=True)(
-            params, mb, mb_adv, mb_ret, msr_hp, key)
+        grads, info = minibatch_grads(ppo, params, mb, mb_adv, mb_ret, msr_hp, key)
         updates, opt_state = ppo.tx.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), info
 

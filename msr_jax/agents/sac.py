@@ -26,8 +26,8 @@ from msr_jax.agents.common import (
     EpisodeStats,
     check_positive,
     chunk_layout,
+    add_msr_grad,
     msr_hparams,
-    msr_term,
     validate_msr_epsilon,
 )
 from msr_jax.distributions import tanh_gaussian_sample
@@ -181,16 +181,15 @@ def actor_update(sac: SAC, ts: TrainState, b: replay.Transition, q_params, alpha
     """One step on L_RL + L_MSR (MSR on the same, possibly relabelled, goals):
     (actor_params, actor_opt, L_RL, log π of the sampled actions, MSR diagnostics)."""
 
-    def loss_fn(ap):
-        spec = sac.env.spec
-        reg, info, clean = msr_term(sac.cfg.msr, ts.msr_hp, spec, sac.policy_dist, ap, b.obs, b.desired_goal, k_msr)
-        m, ls = clean if clean is not None else sac.policy_dist(ap, b.obs, b.desired_goal)
+    def rl_loss(ap):
+        m, ls = sac.policy_dist(ap, b.obs, b.desired_goal)
         a, logp = tanh_gaussian_sample(k_pi, m, ls)
         q = sac.critic.apply(q_params, b.obs, b.desired_goal, a).min(axis=0)
-        rl = (alpha * logp - q).mean()
-        return rl + reg, (rl, logp, info)
+        return (alpha * logp - q).mean(), logp
 
-    (_, (rl, logp, info)), grads = jax.value_and_grad(loss_fn, has_aux=True)(ts.actor_params)
+    (rl, logp), grads = jax.value_and_grad(rl_loss, has_aux=True)(ts.actor_params)
+    grads, info = add_msr_grad(sac.cfg.msr, ts.msr_hp, sac.env.spec, sac.policy_dist, ts.actor_params, b.obs,
+                               b.desired_goal, k_msr, grads)
     upd, actor_opt = sac.tx.update(grads, ts.actor_opt, ts.actor_params)
     return optax.apply_updates(ts.actor_params, upd), actor_opt, rl, logp, info
 
