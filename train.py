@@ -4,9 +4,10 @@
     python train.py --algo ppo --task point --msr --num-seeds 4
     python train.py --algo sac --preset paper --algo.batch-size 512 --algo.lr 1e-3
 
---algo, --task and --preset choose the defaults of every --algo.* option (the
-preset's hyper-parameters, msr_jax/presets.py); options given on the command
-line change them. Everything goes to --run-dir: config.json, metrics.csv (one
+--algo, --task, --preset and --shape choose the defaults of every --algo.* option
+(the preset's hyper-parameters, msr_jax/presets.py; the fast preset is shaped for
+a CPU or for an accelerator, from JAX's backend unless --shape says); options
+given on the command line change them. Everything goes to --run-dir: config.json, metrics.csv (one
 row per chunk), summary.json (success rate, J, continuity, speed), params.msgpack.
 """
 
@@ -47,9 +48,9 @@ class Train:
 
 
 def _defaults(argv) -> Train:
-    """What --algo, --task, --preset, --backend, --msr and --resume make the defaults of the rest."""
+    """What --algo, --task, --preset, --shape, --backend, --msr and --resume make the defaults of the rest."""
     p = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    for flag in ("--algo", "--task", "--preset", "--backend", "--resume"):
+    for flag in ("--algo", "--task", "--preset", "--shape", "--backend", "--resume"):
         p.add_argument(flag)
     p.add_argument("--msr", action="store_true")
     a, _ = p.parse_known_args(argv)
@@ -57,7 +58,7 @@ def _defaults(argv) -> Train:
         exp = ex.load(a.resume, for_resume=True)
         return Train(algorithm=exp.algo_name, resume=a.resume, exp=exp.with_run(run_dir=a.resume, overwrite=False, progress=True))
     exp = ex.Experiment.from_preset(a.algo or "her", a.task or "point", a.preset or "fast", msr=a.msr,
-                                    backend=a.backend or "auto")
+                                    backend=a.backend or "auto", shape=a.shape or "auto")
     return Train(algorithm=exp.algo_name, msr=a.msr, exp=exp)
 
 
@@ -75,11 +76,13 @@ def parse(argv) -> tuple[ex.Experiment, bool]:
 
 def main(argv=None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
+    from msr_jax import compile_cache
     from msr_jax.checkpoint import CheckpointError
     from msr_jax.run import TrainingDiverged, prepare_run_dir, run
 
     try:
         exp, resume = parse(argv)
+        compile_cache.enable(exp.run.compile_cache)
         if exp.run.run_dir is None:
             exp = exp.with_run(run_dir=f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         agent, env = ex.build(exp)

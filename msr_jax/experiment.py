@@ -67,6 +67,11 @@ class RunConfig:
     """Checkpoints kept (the newest)."""
     progress: bool = True
     """Show a progress bar."""
+    target_success: Optional[float] = None
+    """Stop once the periodic evaluation's success rate (mean over seeds) reaches this (needs --eval-every)."""
+    compile_cache: bool = True
+    """Keep compiled programs in JAX's persistent cache (JAX_COMPILATION_CACHE_DIR, else
+    ~/.cache/msr-jax/xla), so a second run of the same shapes starts in seconds."""
 
     def __post_init__(self):
         _positive("run", num_seeds=self.num_seeds, eval_episodes=self.eval_episodes,
@@ -76,6 +81,11 @@ class RunConfig:
                 raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
         if self.time_budget is not None and not (self.time_budget > 0 and math.isfinite(self.time_budget)):
             raise ValueError(f"--time-budget: must be > 0 minutes, got {self.time_budget}")
+        if self.target_success is not None:
+            if not 0.0 < self.target_success <= 1.0:
+                raise ValueError(f"--target-success: must be in (0, 1], got {self.target_success}")
+            if self.eval_every == 0:
+                raise ValueError("--target-success: needs the periodic evaluation (--eval-every N)")
 
     @property
     def time_budget_s(self) -> float | None:
@@ -93,7 +103,11 @@ class Experiment:
     backend: Literal["auto", "mjx", "mujoco"] = "auto"
     """Physics of reach/push: MJX, C MuJoCo on host threads, or auto (mujoco on CPU, mjx otherwise)."""
     preset: Literal["fast", "paper"] = "fast"
-    """Where the --algo.* defaults come from (see --help's top)."""
+    """Where the --algo.* defaults come from: paper (the paper's tables) or fast (many parallel envs)."""
+    shape: Literal["auto", "cpu", "accelerator"] = "auto"
+    """The fast preset's shape: cpu (16 Panda SAC/HER envs, 2 updates per vector step; 1024 PPO envs) or
+    accelerator (512 SAC/HER envs, 8 updates of batch 2048; 4096 PPO envs); auto picks it from JAX's
+    backend when the defaults are built, and config.json records the choice."""
     algo: AlgoConfig = SACConfig(her=True)
     run: Annotated[RunConfig, tyro.conf.OmitArgPrefixes] = RunConfig()
 
@@ -119,14 +133,16 @@ class Experiment:
 
     @classmethod
     def from_preset(cls, algo: str = "her", task: str = "point", preset: str = "fast", *, msr=False,
-                    backend: str = "auto", run: RunConfig = RunConfig(), platform: str | None = None) -> "Experiment":
+                    backend: str = "auto", run: RunConfig = RunConfig(), shape: str = "auto",
+                    platform: str | None = None) -> "Experiment":
         """The preset's config of `algo` on `task`; `msr` is a bool or an `MSRConfig`;
-        `platform` (default: JAX's backend) picks the shape of the fast preset."""
+        `shape` "auto" takes the kind of `platform` (default: JAX's backend)."""
         if algo not in ALGOS:
             raise ValueError(f"algo: must be one of {', '.join(ALGOS)}, got {algo!r}")
         msr = msr if isinstance(msr, MSRConfig) else MSRConfig(enabled=bool(msr))
-        cfg = presets.preset(algo, task_info(task).family, task, preset, msr, platform=platform)
-        return cls(task=task, backend=backend, preset=preset, algo=cfg, run=run)
+        shape = presets.shape_for(shape, platform)
+        cfg = presets.preset(algo, task_info(task).family, task, preset, msr, shape=shape)
+        return cls(task=task, backend=backend, preset=preset, shape=shape, algo=cfg, run=run)
 
     def with_algo(self, **changes) -> "Experiment":
         return dataclasses.replace(self, algo=dataclasses.replace(self.algo, **changes))
@@ -139,7 +155,7 @@ class Experiment:
 
 
 # What a resumed run may take from the command line; any other change is refused.
-RESUMABLE = ("run.progress", "run.time_budget")
+RESUMABLE = ("run.progress", "run.time_budget", "run.compile_cache")
 
 
 def _flag(path: str) -> str:
@@ -228,11 +244,11 @@ def from_json(data: dict) -> Experiment:
         run_fields = {f.name for f in dataclasses.fields(RunConfig)}
         run = {k: v for k, v in args.items() if k in run_fields}
         return Experiment(task=args["task"], backend=args.get("backend", "auto"), preset=args.get("preset", "fast"),
-                          algo=_algo_from(args["algo"], data["algo_config"]), run=RunConfig(**run))
+                          shape="cpu", algo=_algo_from(args["algo"], data["algo_config"]), run=RunConfig(**run))
     if data["version"] != CONFIG_VERSION:
         raise ValueError(f"config version {data['version']} is newer than this msr-jax ({CONFIG_VERSION})")
     e = dict(data["experiment"])
-    return Experiment(task=e["task"], backend=e["backend"], preset=e["preset"],
+    return Experiment(task=e["task"], backend=e["backend"], preset=e["preset"], shape=e.get("shape", "cpu"),
                       algo=_algo_from(data["algo"], e["algo"]), run=_dataclass_from(RunConfig, e["run"]))
 
 

@@ -4,7 +4,11 @@
 learning_starts 10240, τ 0.005, target entropy −3, tanh activations; PPO GAE
 0.95, clip 0.2, vf 0.5, ent 0, grad-norm 0.5, linear lr decay). One env, one
 gradient step per env step for SAC/HER, as the paper's SB3 runs.
-`fast`: the same algorithms with many parallel envs, for wall-clock speed.
+`fast`: the same algorithms with many parallel envs, for wall-clock speed, in one
+of two shapes: `cpu` (a few cores: 16 Panda envs and 2 updates per vector step for
+SAC/HER, 1024 PPO envs) or `accelerator` (thousands of PPO envs, hundreds of
+SAC/HER envs with a matching update-to-data ratio and batch; `ACCELERATOR`). The
+shape follows JAX's backend unless asked for (`shape_for`).
 """
 
 from __future__ import annotations
@@ -16,6 +20,32 @@ from msr_jax.agents.sac import SACConfig
 from msr_jax.msr import MSRConfig
 
 PRESETS = ("fast", "paper")
+SHAPES = ("auto", "cpu", "accelerator")
+
+# The fast preset's accelerator shape per (algo kind, family): what changes from the CPU
+# shape. Point and VVC keep theirs (point is tiny; VVC is bound by its host simulator pool).
+ACCELERATOR = {
+    ("ppo", "panda"): dict(num_envs=4096, n_steps=32, minibatch_size=16_384, chunk_steps=4096 * 32 * 8),
+    ("sac", "panda"): dict(num_envs=512, updates_per_step=8, batch_size=2048, learning_starts=10_240,
+                           chunk_steps=512 * 200),
+}
+# Env steps per seed of the accelerator shape, per (algo, task).
+ACCELERATOR_STEPS = {("ppo", "reach"): 10_000_000, ("ppo", "push"): 20_000_000, ("sac", "reach"): 1_500_000,
+                     ("her", "reach"): 1_500_000, ("sac", "push"): 10_000_000, ("her", "push"): 10_000_000}
+
+
+def shape_for(shape: str = "auto", platform: str | None = None) -> str:
+    """"cpu" or "accelerator": `shape`, or for "auto" the kind of JAX's backend `platform`
+    (default: the running one)."""
+    if shape not in SHAPES:
+        raise ValueError(f"shape: must be one of {', '.join(SHAPES)}, got {shape!r}")
+    if shape != "auto":
+        return shape
+    if platform is None:
+        import jax
+
+        platform = jax.default_backend()
+    return "cpu" if platform == "cpu" else "accelerator"
 
 
 def _ppo(family: str, name: str) -> PPOConfig:
@@ -60,11 +90,18 @@ def _sac(family: str, task: str, name: str, her: bool) -> SACConfig:
 
 
 def preset(algo: str, family: str, task: str, name: str = "fast", msr: MSRConfig = MSRConfig(),
-           platform: str | None = None):
+           shape: str = "cpu"):
     """The config of `algo` ("sac", "her", "ppo") on `task` (of preset `family`:
-    "point", "panda", "vvc") under preset `name`, with `msr` nested. `platform`
-    is JAX's backend name ("cpu", "gpu", "tpu"; default: the running one)."""
+    "point", "panda", "vvc") under preset `name` in `shape` ("cpu" or "accelerator",
+    see `shape_for`; the paper preset has one shape), with `msr` nested."""
     if name not in PRESETS:
         raise ValueError(f"preset: must be one of {', '.join(PRESETS)}, got {name!r}")
+    if shape not in SHAPES[1:]:
+        raise ValueError(f"shape: must be cpu or accelerator, got {shape!r}")
     cfg = _ppo(family, name) if algo == "ppo" else _sac(family, task, name, her=algo == "her")
+    kind = "ppo" if algo == "ppo" else "sac"
+    if name == "fast" and shape == "accelerator" and (kind, family) in ACCELERATOR:
+        cfg = dataclasses.replace(cfg, **ACCELERATOR[kind, family])
+        if (algo, task) in ACCELERATOR_STEPS:
+            cfg = dataclasses.replace(cfg, total_steps=ACCELERATOR_STEPS[algo, task])
     return dataclasses.replace(cfg, msr=msr)

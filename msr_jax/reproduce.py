@@ -111,6 +111,11 @@ class Args:
     """Ablation of epsilon: the values are multiples of δ (the paper's 0.1 0.5 1)."""
     backend: str = "auto"
     """Physics of reach/push: mjx, mujoco (C MuJoCo on host threads) or auto (mujoco on CPU, else mjx)."""
+    twins: bool = True
+    """Train a row and its MSR twin (e.g. her and her-msr) in ONE compiled program: the seeds
+    twice over, vmapped, with λ = 0 for the row and the paper's λ for the twin."""
+    compile_cache: bool = True
+    """Keep compiled programs in JAX's persistent cache (see train.py --help)."""
     checkpoint_every: int = 10
     progress: bool = True
 
@@ -240,8 +245,9 @@ class RunPlan:
     exp: Any  # msr_jax.experiment.Experiment
     env: Any
     spec: dict  # compared on a rerun
-    msr_hp: Optional[dict] = None  # per-run traced MSR hyper-parameters (sweeps)
+    msr_hp: Optional[dict] = None  # per-run traced MSR hyper-parameters (sweeps, twins)
     seed_index: Optional[tuple[int, ...]] = None
+    heatmap_seeds: tuple[int, ...] = (0,)  # runs whose adjacent grids are drawn
 
     @property
     def run_dir(self) -> Path:
@@ -348,16 +354,51 @@ def _seed_runs(a: Args, base: Path, vmappable: bool, make) -> list[tuple[RunPlan
     return [(make(base / f"seed-{a.seed + k}", a.seed + k, 1), [0]) for k in range(a.seeds)]
 
 
+TWINS = {"ppo": "ppo-msr", "sac": "sac-msr", "her": "her-msr"}
+
+
+def _twin_plan(a: Args, run_dir: Path, key: str) -> RunPlan:
+    """ONE run of a row and its MSR twin: run r < seeds is the row's seed r (λ = 0), run
+    seeds + r the twin's seed r (the paper's λ), from the same keys."""
+    import jax
+
+    from envs import make_env
+    from msr_jax.agents.common import msr_hparams
+    from msr_jax.msr import MSRConfig
+
+    spec = make_env(a.task, backend=a.backend).spec
+    hps = [msr_hparams(MSRConfig(enabled=True, strength=s), spec) for s in (0.0, MSRConfig().strength)]
+    hp = jax.tree.map(lambda *x: np.repeat(np.stack([np.asarray(y) for y in x]), a.seeds, axis=0), *hps)
+    seed_index = tuple(range(a.seeds)) * 2
+    run_spec = {"rows": [key, TWINS[key]], "twin": True, "seed_index": list(seed_index),
+                "msr_hp": {k: v.tolist() for k, v in hp.items()}}
+    run = _run_plan(a, run_dir, ROWS[key][0], {}, a.seed, 2 * a.seeds, run_spec, msr_hp=hp, seed_index=seed_index)
+    run.heatmap_seeds = (0, a.seeds)
+    return run
+
+
 def plan_rows(a: Args, out: Path) -> Plan:
     plan = Plan(title=f"The paper's table on `{a.task}`", paper=PAPER.get(a.task, {}))
     vmappable = task_info(a.task).vmappable  # vvc: simulators in host processes, one seed per run
-    for key in parse_rows(a.rows):
+    keys = parse_rows(a.rows)
+    twin_of = {}  # row -> (run index, its run entries)
+    for key in keys:
+        twin = TWINS.get(key)
+        if a.twins and vmappable and twin in keys:
+            plan.runs.append(_twin_plan(a, out / "runs" / f"{key}+{twin}", key))
+            ri = len(plan.runs) - 1
+            twin_of[key], twin_of[twin] = (ri, list(range(a.seeds))), (ri, list(range(a.seeds, 2 * a.seeds)))
+    for key in keys:
         algo, msr, name = ROWS[key]
+        row = RowPlan(key, name, [])
+        if key in twin_of:
+            row.sources.append(twin_of[key])
+            plan.rows.append(row)
+            continue
 
         def make(run_dir, seed, n, algo=algo, msr=msr, key=key):
             return _run_plan(a, run_dir, algo, {} if msr else None, seed, n, {"row": key})
 
-        row = RowPlan(key, name, [])
         for run_plan, idx in _seed_runs(a, out / "runs" / key, vmappable, make):
             plan.runs.append(run_plan)
             row.sources.append((len(plan.runs) - 1, idx))
@@ -369,6 +410,10 @@ def plan_rows(a: Args, out: Path) -> Plan:
         "around achievable goals; J and success % over the evaluation episodes.",
         WALL_NOTE,
     ]
+    if twin_of:
+        plan.notes.append("A row and its MSR twin trained in one compiled, vmapped program (λ = 0 beside the "
+                          "paper's λ, the same seeds); both rows show that program's wall time, counted once in "
+                          "the total.")
     return plan
 
 
@@ -474,7 +519,7 @@ def train_run(run: RunPlan, status: str, force: bool) -> None:
     exp = run.exp.with_run(overwrite=not resume)
     try:
         run_loop(make_train(exp.algo, run.env), run.env, exp.run, config=to_json(exp, reproduce=run.spec),
-                 resume=resume, msr_hp=run.msr_hp, seed_index=run.seed_index)
+                 resume=resume, msr_hp=run.msr_hp, seed_index=run.seed_index, heatmap_seeds=run.heatmap_seeds)
     finally:
         run.env.close()
 
@@ -499,11 +544,17 @@ def row_result(row: RowPlan, plan: Plan, errors: dict[int, str]) -> RowResult:
 
 
 def copy_heatmaps(out: Path, row: RowPlan, plan: Plan) -> None:
-    """Seed 0's Fig. 1 grids of the row (drawn by the run loop) as heatmaps/<row>[_x<m>].png."""
-    first = plan.runs[row.sources[0][0]].run_dir
-    for png in sorted(first.glob("heatmap*.png")):
-        (out / "heatmaps").mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(png, out / "heatmaps" / png.name.replace("heatmap", row.key, 1))
+    """The Fig. 1 grids of the row's first seed (drawn by the run loop) as heatmaps/<row>[_x<m>].png."""
+    from msr_jax.run import heatmap_name
+
+    ri, idx = row.sources[0]
+    run = plan.runs[ri]
+    mults = run.env.spec.grid_multipliers
+    for m in mults:
+        png = run.run_dir / heatmap_name(idx[0], m, len(mults), run.heatmap_seeds)
+        if png.exists():
+            (out / "heatmaps").mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(png, out / "heatmaps" / f"{row.key}{'' if len(mults) == 1 else f'_x{m:g}'}.png")
 
 
 def _table(a: Args, plan: Plan, results: list[RowResult], columns, device: str, devices: list,
@@ -538,6 +589,10 @@ def main(argv=None) -> dict:
         raise SystemExit(2)
 
     from rich.console import Console
+
+    from msr_jax import compile_cache
+
+    compile_cache.enable(a.compile_cache)
 
     from msr_jax.checkpoint import CheckpointError
     from msr_jax.run import TrainingDiverged, device_tag, machine_info

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from msr_jax.evaluate import evaluate_full, evaluate_policy
+from msr_jax.evaluator import Evaluator, seed_map
 from msr_jax.experiment import RunConfig, to_jsonable
 
 # Chunk metrics shown in the progress bar and kept with seed spread in the CSV;
@@ -102,19 +102,6 @@ def _seed_stats(metrics: dict) -> dict:
     return row
 
 
-def seed_map(fn, vmappable: bool = True):
-    """`fn` over a leading seed axis: vmapped, or (for host-simulated envs,
-    which train one seed per run) applied to the single seed."""
-    if vmappable:
-        return jax.vmap(fn)
-
-    def one(*args):
-        out = fn(*jax.tree.map(lambda x: x[0], args))
-        return jax.tree.map(lambda x: x[None], out)
-
-    return one
-
-
 def _run_keys(num_seeds: int, seed_index=None):
     """`base -> [num_seeds] keys`: one per seed, or the keys of the seeds in `seed_index`."""
     if seed_index is None:
@@ -146,16 +133,22 @@ def nan_mean_std(v) -> tuple[float, float]:
     return float(np.nanmean(v)), float(np.nanstd(v))
 
 
-def _plots(path: Path, grids, summary: dict) -> None:
-    """Heatmaps of the first seed's adjacent grids and the training curves."""
+def heatmap_name(seed: int, multiplier: float, multipliers: int, seeds: tuple = (0,)) -> str:
+    """heatmap[_s<seed>][_x<m>].png: the seed where several are drawn, the multiplier where a task has several."""
+    return ("heatmap" + ("" if seeds == (0,) else f"_s{seed}") + ("" if multipliers == 1 else f"_x{multiplier:g}")
+            + ".png")
+
+
+def _plots(path: Path, grids, seeds: tuple = (0,)) -> None:
+    """Heatmaps of the adjacent grids of `seeds` (run indices) and the training curves."""
     from msr_jax import plots
 
-    if grids is not None:
-        for m, g in grids.items():
-            first = jax.tree.map(lambda x: np.asarray(x)[0], g)
-            if int(first["num_achievable"]) > 0:
-                name = "heatmap.png" if len(grids) == 1 else f"heatmap_x{m:g}.png"
-                plots.heatmaps(first, first["axes"], path / name, title=f"adjacent goals, ε = {m:g}·δ (seed 0)")
+    for m, g in (grids or {}).items():
+        for seed in seeds:
+            one = jax.tree.map(lambda x: np.asarray(x)[seed], g)
+            if int(one["num_achievable"]) > 0:
+                plots.heatmaps(one, one["axes"], path / heatmap_name(seed, m, len(grids), seeds),
+                               title=f"adjacent goals, ε = {m:g}·δ (seed {seed})")
     try:
         plots.training_curves(path / "metrics.csv", path / "curves.png")
     except ValueError:
@@ -210,7 +203,8 @@ class _CsvLog:
     def write(self, row: dict) -> None:
         if self.writer is None:
             self.fieldnames = self.fieldnames or list(row)
-            self.writer = csv.DictWriter(self.file, fieldnames=self.fieldnames)
+            # A resumed run keeps its header: a column added since it started is left out.
+            self.writer = csv.DictWriter(self.file, fieldnames=self.fieldnames, extrasaction="ignore")
             self.writer.writeheader()
         self.writer.writerow(row)
         self.file.flush()
@@ -226,16 +220,18 @@ class Trained:
     state: object
     start: int  # chunk the loop started at (0, or where it resumed)
     done: int  # chunks completed
-    last: dict | None  # the last chunk's metrics (per seed)
-    out_of_time: bool
-    train_time_s: float
-    compile_time_s: float
-    rates: list  # steps/s of the chunks after the first
-    traces: int  # compilations of the chunk
+    last: dict | None = None  # the last chunk's metrics (per seed)
+    out_of_time: bool = False
+    reached_target: bool = False
+    setup_time_s: float = 0.0  # from the run's start to the first chunk (init, restore)
+    train_time_s: float = 0.0
+    compile_time_s: float = 0.0
+    rates: list = dataclasses.field(default_factory=list)  # steps/s of the chunks after the first
+    traces: int = 0  # compilations of the chunk
 
 
 def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool = False, msr_hp=None,
-        seed_index=None, log=print) -> dict:
+        seed_index=None, heatmap_seeds: tuple = (0,), log=print) -> dict:
     """Train `cfg.num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`, in
     `cfg.run_dir`, then evaluate them and write the summary; `config` is what
     config.json records. `resume` continues from the latest checkpoint there.
@@ -244,7 +240,8 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     hyper-parameters (`msr_hparams` leaves with a leading run axis), and
     `seed_index` the seed each run uses (default 0, 1, ...); runs sharing a
     seed start from the same key and are evaluated on the same goals, so they
-    differ only by their hyper-parameters.
+    differ only by their hyper-parameters. `heatmap_seeds`: the runs whose adjacent
+    grids are drawn.
 
     `cfg.time_budget`: stop training after the first chunk that ends past that
     many minutes of training (compilation included), checkpoint, and evaluate
@@ -261,12 +258,19 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         path = prepare_run_dir(cfg.run_dir, cfg.overwrite)
         (path / "config.json").write_text(json.dumps(to_jsonable(config or {}), indent=2))
     run_keys = _run_keys(cfg.num_seeds, seed_index)
-    trained = train_loop(agent, env, cfg, path, run_keys, msr_hp=msr_hp, resume=resume, log=log)
+    final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
+                      num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers)
+    try:
+        trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume, log=log,
+                             t_start=t_start)
+    finally:
+        final.wait()
     t_eval = time.perf_counter()
-    results, grids = final_evaluation(agent, env, cfg, run_keys, trained.state)
+    results, grids = jax.device_get(final(agent.params_of(trained.state), run_keys(cfg.seed + 10_000)))
     summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                         wall_time_s=time.perf_counter() - t_start)
-    write_results(path, agent, trained.state, summary, grids)
+    summary["eval_timings"] = dict(final.timings)
+    write_results(path, agent, trained.state, summary, grids, heatmap_seeds)
     log(
         f"success {summary['success_rate']:.3f} ± {summary['success_rate_std']:.3f}  "
         f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}  "
@@ -276,28 +280,17 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     return {"summary": summary, "state": trained.state}
 
 
-def _evaluator(agent, env, episodes: int, goals: int, grids: bool = False):
-    """The jitted evaluation of every seed's policy: (params, keys) -> results."""
-    mults = env.spec.grid_multipliers
-    multiplier = mults[0] if len(mults) == 1 else tuple(mults)
-
-    def one(params, key):
-        if goals == 0:  # success rate and J only
-            return evaluate_policy(env, agent.act, params, key, episodes)
-        return evaluate_full(env, agent.act, agent.policy_dist, params, key, num_episodes=episodes,
-                             num_goals=goals, multiplier=multiplier, with_grids=grids)
-
-    return jax.jit(seed_map(one, env.vmappable))
-
-
 PERIODIC = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate")
 
 
-def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, *, msr_hp=None, resume=False, log=print) -> Trained:
+def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
+               resume=False, log=print, t_start: float | None = None) -> Trained:
     """The chunks, each followed by the finiteness check, the CSV rows, the progress bar,
-    a checkpoint when due, and the signal and time-budget checks."""
+    a checkpoint when due, and the signal, time-budget and target checks. Once the
+    first chunk has run, `final` compiles in the background."""
     from msr_jax.checkpoint import Checkpointer  # orbax is heavy: load it only to train
 
+    t_start = time.perf_counter() if t_start is None else t_start
     chunk_fn = TraceCounter(seed_map(agent.train_chunk, env.vmappable))
     chunk = jax.jit(chunk_fn, donate_argnums=0)
     keys = run_keys(cfg.seed)
@@ -309,56 +302,79 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, *, msr_hp=None,
         log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
             + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
-    periodic = (_evaluator(agent, env, min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20))
-                if cfg.eval_every else None)
-    metrics_log, timing_log = _CsvLog(path / "metrics.csv", start), _CsvLog(path / "timing.csv", start)
-    out = Trained(state, start, start, None, False, 0.0, 0.0, [], 0)
-    budget = cfg.time_budget_s
+    periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
+    logs = (_CsvLog(path / "metrics.csv", start), _CsvLog(path / "timing.csv", start))
+    out = Trained(state, start, start)
     try:
         with _progress(cfg.progress) as bar, _stop_on_signals() as stop:
             task = bar.add_task("training", total=agent.num_chunks * agent.steps_per_chunk,
                                 completed=start * agent.steps_per_chunk, rate="-", ret="-", succ="-")
             t_train = time.perf_counter()
+            out.setup_time_s = t_train - t_start
             for i in range(start, agent.num_chunks):
                 t0 = time.perf_counter()
                 out.state, metrics = chunk(out.state)
                 metrics = _checked(out.state, metrics, i, ckpt)
                 dt = time.perf_counter() - t0
-                rate = agent.steps_per_chunk * cfg.num_seeds / dt
-                if i == start:
-                    out.compile_time_s = dt  # the first call compiles; rates use later chunks
-                else:
-                    out.rates.append(rate)
-                row = {"chunk": i, **_seed_stats(metrics)}
-                if periodic is not None:
-                    due = (i + 1) % cfg.eval_every == 0 or i + 1 == agent.num_chunks
-                    row.update(_periodic_row(periodic, agent, out.state, run_keys(cfg.seed + 20_000 + i), due))
-                metrics_log.write(row)
-                timing_log.write({"chunk": i, "wall_time_s": time.perf_counter() - t_train, "chunk_s": dt,
-                                  "steps_per_second": rate})
-                bar.update(task, completed=(i + 1) * agent.steps_per_chunk, rate=f"{rate:,.0f}",
+                if i == start and i + 1 < agent.num_chunks:
+                    final.compile_in_background(agent.params_of(out.state))
+                row = _log_chunk(agent, cfg, out, logs, periodic, run_keys, i, metrics, dt, t_start)
+                bar.update(task, completed=(i + 1) * agent.steps_per_chunk, rate=f"{row['rate']:,.0f}",
                            ret=f"{row['return_mean']:.2f}", succ=f"{row['success_rate']:.2f}")
-                out.last, out.done = metrics, i + 1
-                out.out_of_time = (budget is not None and out.done < agent.num_chunks
-                                   and time.perf_counter() - t_train >= budget)
-                if out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or stop["signal"] \
-                        or out.out_of_time:
-                    ckpt.save(out.done, out.state)
-                if stop["signal"]:
-                    log(f"{stop['signal']}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
-                        f"continue with: python train.py --resume {path}")
-                    raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
-                if out.out_of_time:
-                    log(f"time budget of {budget:.0f}s reached after chunk {out.done}/{agent.num_chunks}; "
-                        f"evaluating now (python train.py --resume {path} trains on)")
+                if _stop_after_chunk(agent, cfg, out, row, ckpt, stop, time.perf_counter() - t_train, path, log):
                     break
         out.train_time_s = time.perf_counter() - t_train
     finally:
-        metrics_log.close()
-        timing_log.close()
+        for f in logs:
+            f.close()
         ckpt.close()
     out.traces = chunk_fn.traces
     return out
+
+
+def _log_chunk(agent, cfg: RunConfig, out: Trained, logs, periodic, run_keys, i: int, metrics, dt: float,
+               t_start: float) -> dict:
+    """Record chunk i: its rate, the periodic evaluation where due, one row of metrics.csv
+    and one of timing.csv; returns the row (with its rate)."""
+    rate = agent.steps_per_chunk * cfg.num_seeds / dt
+    if i == out.start:
+        out.compile_time_s = dt  # the first call compiles; rates use later chunks
+    else:
+        out.rates.append(rate)
+    row = {"chunk": i, **_seed_stats(metrics)}
+    t_eval = time.perf_counter()
+    if periodic is not None:
+        due = (i + 1) % cfg.eval_every == 0 or i + 1 == agent.num_chunks
+        row.update(_periodic_row(periodic, agent, out.state, run_keys(cfg.seed + 20_000 + i), due))
+    eval_s = time.perf_counter() - t_eval
+    logs[0].write(row)
+    logs[1].write({"chunk": i, "wall_time_s": time.perf_counter() - t_start, "chunk_s": dt, "eval_s": eval_s,
+                   "steps_per_second": rate})
+    out.last, out.done = metrics, i + 1
+    return {**row, "rate": rate}
+
+
+def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, stop, trained_s: float, path,
+                      log) -> bool:
+    """Checkpoint when due; True to stop (time budget or target reached); SystemExit on a signal."""
+    out.out_of_time = (cfg.time_budget_s is not None and out.done < agent.num_chunks
+                       and trained_s >= cfg.time_budget_s)
+    out.reached_target = (cfg.target_success is not None and out.done < agent.num_chunks
+                          and row.get("eval_success_rate", float("nan")) >= cfg.target_success)
+    if (out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or stop["signal"] or out.out_of_time
+            or out.reached_target):
+        ckpt.save(out.done, out.state)
+    if stop["signal"]:
+        log(f"{stop['signal']}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
+            f"continue with: python train.py --resume {path}")
+        raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
+    if out.out_of_time:
+        log(f"time budget of {cfg.time_budget_s:.0f}s reached after chunk {out.done}/{agent.num_chunks}; "
+            f"evaluating now (python train.py --resume {path} trains on)")
+    if out.reached_target:
+        log(f"success {row['eval_success_rate']:.3f} >= {cfg.target_success} after chunk "
+            f"{out.done}/{agent.num_chunks}; evaluating now")
+    return out.out_of_time or out.reached_target
 
 
 def _checked(state, metrics, i: int, ckpt) -> dict:
@@ -373,19 +389,11 @@ def _checked(state, metrics, i: int, ckpt) -> dict:
     return jax.device_get(metrics)
 
 
-def _periodic_row(periodic, agent, state, keys, due: bool) -> dict:
+def _periodic_row(periodic: Evaluator, agent, state, keys, due: bool) -> dict:
     """eval_* columns of metrics.csv: the periodic evaluation where due, NaN elsewhere."""
-    ev = jax.device_get(periodic(agent.params_of(state), keys)) if due else None
+    ev = jax.device_get(periodic(agent.params_of(state), keys)[0]) if due else None
     return {"eval_" + name: _seed_stats({name: ev[name]})[name] if ev is not None and name in ev else float("nan")
             for name in PERIODIC}
-
-
-def final_evaluation(agent, env, cfg: RunConfig, run_keys, state):
-    """(results per seed, the adjacent grids or None) of the deterministic policies."""
-    grids = cfg.continuity_goals > 0
-    final = _evaluator(agent, env, cfg.eval_episodes, cfg.continuity_goals, grids=grids)
-    results = jax.device_get(final(agent.params_of(state), run_keys(cfg.seed + 10_000)))
-    return results if grids else (results, None)
 
 
 def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_time_s: float,
@@ -410,8 +418,10 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
         "steps": int(trained.done * agent.steps_per_chunk),
         "planned_steps": int(total),
         "stopped_by_time_budget": trained.out_of_time,
+        "stopped_at_target_success": trained.reached_target,
         "resumed_at_chunk": trained.start,
         "wall_time_s": wall_time_s,
+        "setup_time_s": trained.setup_time_s,
         "train_time_s": trained.train_time_s,
         "compile_time_s": compile_time,
         # Without a second chunk, the first (compile included); NaN if no chunk ran (resumed at the end).
@@ -423,8 +433,8 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
     return summary
 
 
-def write_results(path: Path, agent, state, summary: dict, grids) -> None:
+def write_results(path: Path, agent, state, summary: dict, grids, heatmap_seeds: tuple = (0,)) -> None:
     """summary.json, the final actor parameters, the heatmaps and the training curves."""
     (path / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2))
     (path / "params.msgpack").write_bytes(serialization.to_bytes(jax.device_get(agent.params_of(state))))
-    _plots(path, grids, summary)
+    _plots(path, grids, heatmap_seeds)

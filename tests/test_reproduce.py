@@ -9,9 +9,14 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import jax
+import numpy as np
 import pytest
+from flax import serialization
 
 from msr_jax import reproduce as rp
+from msr_jax.experiment import Experiment, build
+from msr_jax.run import run
 
 ROOT = Path(__file__).resolve().parents[1]
 NAN = float("nan")
@@ -193,7 +198,7 @@ def _cli(cache, *argv):
 
 
 @pytest.mark.slow
-def test_two_rows_two_seeds_on_point_and_a_rerun_skips_them(tmp_path, compile_cache, capsys):
+def test_a_row_and_its_msr_twin_train_in_one_program_and_a_rerun_skips_it(tmp_path, compile_cache, capsys):
     out = tmp_path / "out"
     _cli(compile_cache, *_small(out, "--rows", "ppo,ppo-msr"))
     table = json.loads((out / "table.json").read_text())
@@ -204,17 +209,30 @@ def test_two_rows_two_seeds_on_point_and_a_rerun_skips_them(tmp_path, compile_ca
         for key, m in row["metrics"].items():
             assert len(m["per_seed"]) == 2 and m["paper"] is None  # the paper has no `point`
             assert m["mean"] is not None and math.isfinite(m["mean"]) and m["std"] >= 0, (row["row"], key, m)
-        assert (out / "runs" / row["row"] / "summary.json").exists()
         assert (out / "heatmaps" / f"{row['row']}.png").stat().st_size > 0
-    assert table["total_wall_time_s"] == pytest.approx(sum(r["wall_time_s"] for r in table["rows"]))
+    twin = out / "runs" / "ppo+ppo-msr"
+    summary = json.loads((twin / "summary.json").read_text())
+    assert summary["num_seeds"] == 4 and summary["chunk_traces"] == 1  # both rows, one compiled program
+    assert table["total_wall_time_s"] == pytest.approx(summary["wall_time_s"])  # the shared run counts once
     md = (out / "table.md").read_text()
     assert "| GC-PPO |" in md and "| MSR-GC-PPO |" in md and "(paper —)" in md
 
-    summaries = {r: (out / "runs" / r / "summary.json").stat().st_mtime_ns for r in ("ppo", "ppo-msr")}
+    # The twin's MSR-off half is the plain row: GC-PPO without MSR on the same seeds, bit for bit.
+    # (Vmapped alike: the number of runs vmapped side by side changes XLA's rounding by itself.)
+    plain = tmp_path / "plain"
+    exp = (Experiment.from_preset("ppo", "point", "fast").with_algo(total_steps=8192, chunk_steps=8192)
+           .with_run(run_dir=str(plain), num_seeds=4, eval_episodes=50, continuity_goals=0, progress=False))
+    agent, env = build(exp)
+    run(agent, env, exp.run, seed_index=(0, 1, 0, 1))
+    ours = serialization.msgpack_restore((twin / "params.msgpack").read_bytes())
+    ref = serialization.msgpack_restore((plain / "params.msgpack").read_bytes())
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
+        np.testing.assert_array_equal(np.asarray(a)[:2], np.asarray(b)[:2])
+
+    mtime = (twin / "summary.json").stat().st_mtime_ns
     again = rp.main(_small(out, "--rows", "ppo,ppo-msr"))
-    printed = capsys.readouterr().out
-    assert printed.count("finished earlier, skipped") == 2
-    assert {r: (out / "runs" / r / "summary.json").stat().st_mtime_ns for r in summaries} == summaries
+    assert capsys.readouterr().out.count("finished earlier, skipped") == 1
+    assert (twin / "summary.json").stat().st_mtime_ns == mtime
     assert [r["metrics"] for r in again["rows"]] == [r["metrics"] for r in table["rows"]]
 
 

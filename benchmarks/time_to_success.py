@@ -1,0 +1,101 @@
+"""Wall time from start to the first evaluation at >= a success threshold, per row of the paper.
+
+    python benchmarks/time_to_success.py --task reach                 # the six rows, fast preset
+    python benchmarks/time_to_success.py --task point --rows her,ppo --threshold 0.9
+
+Each row trains as `train.py` would (the preset of this machine), with the periodic
+evaluation after every chunk (`--eval-every 1`, its 100 episodes, no continuity grid)
+and the run stopping at the first evaluation that reaches the threshold
+(`--target-success`). From the run's timing.csv: the wall time to that evaluation,
+split into compilation (the first chunk's call; its training is counted as training
+where the chunk's steps/s says so), training and evaluation. A row that never gets
+there reports its totals and `reached: false`. Writes
+benchmarks/results/time_to_success-<task>-<device>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import envs  # noqa: E402,F401  (XLA:CPU flags before jax starts)
+import jax  # noqa: E402
+
+from msr_jax import compile_cache  # noqa: E402
+from msr_jax.experiment import Experiment, build, to_json  # noqa: E402
+from msr_jax.reproduce import ROWS, parse_rows  # noqa: E402
+from msr_jax.run import device_tag, machine_info, run  # noqa: E402
+
+
+def one_row(task: str, key: str, threshold: float, preset: str, total_steps: int | None, run_dir: Path) -> dict:
+    algo, msr, name = ROWS[key]
+    exp = Experiment.from_preset(algo, task, preset, msr=msr)
+    if total_steps is not None:
+        exp = exp.with_algo(total_steps=total_steps)
+    exp = exp.with_run(run_dir=str(run_dir), eval_every=1, eval_episodes=100, continuity_goals=0,
+                       target_success=threshold, checkpoint_every=10_000, progress=False)
+    agent, env = build(exp)
+    t0 = time.perf_counter()
+    try:
+        out = run(agent, env, exp.run, config=to_json(exp))
+    finally:
+        env.close()
+    wall = time.perf_counter() - t0
+    with open(run_dir / "timing.csv") as f:
+        timing = list(csv.DictReader(f))
+    with open(run_dir / "metrics.csv") as f:
+        metrics = list(csv.DictReader(f))
+    hit = next((i for i, r in enumerate(metrics) if float(r["eval_success_rate"]) >= threshold), None)
+    upto = timing[: (hit + 1) if hit is not None else len(timing)]
+    s = out["summary"]
+    return {
+        "row": key, "name": name, "reached": hit is not None, "threshold": threshold,
+        "seconds_to_threshold": float(upto[-1]["wall_time_s"]) if hit is not None else None,
+        "steps_to_threshold": int(float(metrics[hit]["env_steps"])) if hit is not None else None,
+        "success_at_stop": float(metrics[len(upto) - 1]["eval_success_rate"]),
+        "setup_s": s["setup_time_s"], "compile_s": s["compile_time_s"],
+        "train_s": sum(float(r["chunk_s"]) for r in upto) - s["compile_time_s"],
+        "eval_s": sum(float(r["eval_s"]) for r in upto),
+        "wall_s": wall, "chunks": len(upto), "steps_per_second": s["steps_per_second"],
+        "config": json.loads(json.dumps(to_json(exp)))["experiment"]["algo"],
+    }
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="reach")
+    p.add_argument("--rows", default=None, help="comma-separated rows (default: all six)")
+    p.add_argument("--threshold", type=float, default=0.9)
+    p.add_argument("--preset", default="fast")
+    p.add_argument("--total-steps", type=int, default=None, help="cap per row (default: the preset's)")
+    p.add_argument("--out", default="benchmarks/results")
+    p.add_argument("--tag", default=None, help="file-name tag (default: the device)")
+    args = p.parse_args(argv)
+    compile_cache.enable(False)  # time what a first run costs
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for key in parse_rows(args.rows):
+            rows.append(one_row(args.task, key, args.threshold, args.preset, args.total_steps, Path(tmp) / key))
+            r = rows[-1]
+            print(f"{r['name']}: {'reached' if r['reached'] else 'NOT reached'} {args.threshold:.0%} "
+                  f"in {r['seconds_to_threshold'] or r['wall_s']:.1f} s (compile {r['compile_s']:.1f}, "
+                  f"train {r['train_s']:.1f}, eval {r['eval_s']:.1f}; {r['steps_to_threshold']} steps)", flush=True)
+    tag = args.tag or device_tag()
+    out = Path(args.out) / f"time_to_success-{args.task}-{tag}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    result = {"benchmark": "time_to_success", "task": args.task, "preset": args.preset, "device": tag,
+              "backend": jax.default_backend(), "machine": machine_info(), "command": " ".join(sys.argv),
+              "rows": rows}
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

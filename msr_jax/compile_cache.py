@@ -1,0 +1,36 @@
+"""JAX's persistent compilation cache, on by default for train.py and reproduce.
+
+A second run of the same shapes then loads its executables instead of compiling
+them (executables holding host callbacks, i.e. the C MuJoCo backend and the VVC
+pool, are never cached by JAX). `JAX_COMPILATION_CACHE_DIR`, when set, wins.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def default_dir() -> Path:
+    """`$XDG_CACHE_HOME/msr-jax/xla`, or `~/.cache/msr-jax/xla`."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "msr-jax" / "xla"
+
+
+def enable(on: bool = True) -> str | None:
+    """Turn the cache on (or, with `on=False`, off) for this process; returns its dir."""
+    import jax
+
+    if not on:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(default_dir())
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # an unwritable home: run without the cache rather than fail
+    jax.config.update("jax_compilation_cache_dir", path)
+    # Cache what takes a second or more to compile (the chunk, the evaluation), not every helper.
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path

@@ -1,0 +1,289 @@
+"""The paper's evaluation as the run loop drives it: the same episodes, goals and
+numbers as `evaluate.evaluate_full`, in a fraction of its compile and run time.
+
+`evaluate_full` is one jitted program holding four rollouts (sampled goals,
+the achievable-goal search, the trajectories on achievable goals, their
+adjacent grids), each a separate instance of the env's step to compile (MJX's
+is large), run at small batches inside `while_loop` and `lax.map`. Here ONE
+compiled rollout of a fixed batch of episodes serves all of them; a short host
+loop feeds it keys and goals and stops the achievable-goal search as soon as
+every seed has its goals. The small pieces (the per-cell KL, the summaries)
+are their own programs. `compile(params)` builds every program ahead of time;
+`run.py` does it in a background thread while training runs, so the final
+evaluation only executes.
+
+Everything is vmapped over a leading seed axis where the env allows
+(`GoalEnv.vmappable`), and the batch is the env's own where it has a fixed one
+(`GoalEnv.num_envs`).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import threading
+import time
+from functools import partial
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from msr_jax import evaluate as ev
+
+
+def seed_map(fn, vmappable: bool = True):
+    """`fn` over a leading seed axis: vmapped, or (for host-simulated envs, which
+    train one seed per run) applied to the single seed."""
+    if vmappable:
+        return jax.vmap(fn)
+
+    def one(*args):
+        out = fn(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return one
+
+
+def default_batch(platform: str | None = None) -> int:
+    """Episodes per rollout call: enough to fill an accelerator, small enough for a CPU."""
+    return 1024 if (platform or jax.default_backend()) == "cpu" else 4096
+
+
+class Evaluator:
+    """`Evaluator(env, act, policy_dist, ...)(params, keys) -> (results, grids)`.
+
+    `params` and `keys` lead with the seed axis; `results` maps each metric of
+    `evaluate_full` (or of `evaluate_policy` when `num_goals` is 0) to its value per
+    seed; `grids[m]` holds the adjacent grids of multiplier m (None without goals).
+    `timings` gives the seconds of the last call, per part.
+    """
+
+    def __init__(self, env, act: Callable, policy_dist: Callable, *, num_episodes: int, num_goals: int,
+                 multipliers: Sequence[float] = (1.0,), size: int = 11, goal_batch: int = 10,
+                 max_tries: int | None = None, batch: int | None = None, dims=None,
+                 kl_direction: str = "perturbed||clean"):
+        self.env, self.act, self.policy_dist = env, act, policy_dist
+        self.num_episodes, self.num_goals = int(num_episodes), int(num_goals)
+        self.multipliers, self.size, self.goal_batch = tuple(multipliers), int(size), int(goal_batch)
+        self.max_tries = 10 * self.num_goals if max_tries is None else int(max_tries)
+        self.batch = env.num_envs or int(batch or default_batch())
+        self.dims = tuple(env.spec.grid_dims if dims is None else dims)
+        self.kl_direction = kl_direction
+        self.timings: dict = {}
+        self._compiled: dict = {}
+        self._thread: threading.Thread | None = None
+        self._programs: dict = {}
+        self._rollout = self._program("rollout", self._rollout_one)
+
+    def resized(self, num_episodes: int, num_goals: int) -> "Evaluator":
+        """The same evaluation with fewer episodes and goals, sharing the compiled programs
+        (the periodic evaluation during training)."""
+        other = copy.copy(self)
+        other.num_episodes, other.num_goals, other.max_tries = int(num_episodes), int(num_goals), 10 * int(num_goals)
+        other.timings = {}
+        return other
+
+    # -- the programs (per seed; seed_map adds the seed axis)
+
+    def _program(self, name, fn, *static):
+        """The jitted, seed-mapped `fn` with `static` arguments bound, built once per `static`."""
+        key = (name, *static)
+        if key not in self._programs:
+            self._programs[key] = jax.jit(seed_map(partial(fn, *static) if static else fn, self.env.vmappable))
+        return self._programs[key]
+
+    def _rollout_one(self, params, keys, goals, given):
+        """Episodes from `env.reset(keys)`, on `goals` where `given` (else the reset's own)."""
+        env = self.env
+        state = env.reset(keys)
+        goals = jnp.where(given[:, None], jnp.asarray(goals, state.desired_goal.dtype), state.desired_goal)
+        success = jnp.where(given, env.is_success(state.achieved_goal, goals), state.success)
+        ep = ev._scan_episodes(env, self.act, params, state.replace(desired_goal=goals, success=success), True)
+        ep["goal"] = goals
+        return ep
+
+    def _keys_one(self, key):
+        """(episode keys [E], achievable-goal candidate keys [R·n], placeholder keys [n]), as
+        `evaluate_full` (or, without goals, `evaluate_policy`) splits them from `key`."""
+        if self.num_goals == 0:
+            return jax.random.split(key, self.num_episodes), jax.random.split(key, 0), jax.random.split(key, 0)
+        k_eval, k_goal = jax.random.split(key)
+        n = self.num_goals
+        rounds = max(1, math.ceil(self.max_tries / n))
+        k_buf, k = jax.random.split(k_goal)
+
+        def round_keys(k, _):
+            k, sub = jax.random.split(k)
+            return k, jax.random.split(sub, n)
+
+        _, cand = jax.lax.scan(round_keys, k, None, length=rounds)
+        return jax.random.split(k_eval, self.num_episodes), cand.reshape((rounds * n,) + cand.shape[2:]), jax.random.split(k_buf, n)
+
+    def _grid_one(self, multiplier, goals):
+        return jax.vmap(lambda g: ev.adjacent_grid(g, self.env.spec, multiplier, self.size, self.dims)[0])(goals)
+
+    def _kl_one(self, n_chunks, params, obs, alive, goals, grid):
+        """`cell_kl` in chunks of `goal_batch` goals, as `continuity_metrics` runs it."""
+        gb = self.goal_batch
+        T, n = obs.shape[0], goals.shape[0]
+        idx = jnp.minimum(jnp.arange(n_chunks * gb), n - 1).reshape(n_chunks, gb)
+        xs = (jnp.moveaxis(obs[:, idx], 1, 0), jnp.moveaxis(alive[:, idx], 1, 0), goals[idx], grid[idx])
+        kl = jax.lax.map(lambda x: ev.cell_kl(self.policy_dist, params, *x, self.kl_direction), xs)
+        return kl.reshape(n_chunks * gb, -1)[:n]
+
+    def _summary_one(self, multiplier, kl, gap, succ, valid):
+        axes = ev.grid_axes(self.env.spec, multiplier, self.size, self.dims)
+        return ev.grid_summary(kl, gap, succ, valid, axes, self.size)
+
+    # -- running them
+
+    def _episodes(self, params, keys, goals=None):
+        """All episodes of `keys` `[S, N]` (and `goals` `[S, N, G]`) in calls of `batch`,
+        padded with the last episode; the outputs' episode axis is N again."""
+        S, N = keys.shape[:2]
+        B = self.batch
+        if goals is None:
+            goals, given = jnp.zeros((S, N, self.env.goal_dim), jnp.float32), jnp.zeros((S, N), bool)
+        else:
+            given = jnp.ones((S, N), bool)
+        parts = []
+        for lo in range(0, N, B):
+            idx = np.minimum(np.arange(lo, lo + B), N - 1)
+            args = (params, keys[:, idx], goals[:, idx], given[:, idx])
+            parts.append(self._call("rollout", self._rollout, args))
+        ep = {}
+        for k in parts[0]:
+            axis = 2 if k in ("obs", "alive") else 1  # [S, T, B, ...] or [S, B, ...]
+            ep[k] = jax.lax.slice_in_dim(jnp.concatenate([p[k] for p in parts], axis=axis), 0, N, axis=axis)
+        return ep
+
+    def _call(self, name, fn, args):
+        compiled = self._compiled.get(name)
+        return compiled(*args) if compiled is not None else fn(*args)
+
+    def _achievable(self, params, cand, placeholders):
+        """Host search of the first `num_goals` successful candidates of every seed, in
+        rounds of `num_goals` as `evaluate.achievable_goals` (whose numbers it gives)."""
+        S, total = cand.shape[:2]
+        n, B = self.num_goals, self.batch
+        found = [[] for _ in range(S)]
+        goal_buf = np.zeros((S, n, self.env.goal_dim), np.float32)
+        key_buf = np.array(jax.device_get(jax.random.key_data(placeholders)) if _typed(placeholders)
+                           else jax.device_get(placeholders))
+        cand_host = np.array(jax.device_get(jax.random.key_data(cand)) if _typed(cand) else jax.device_get(cand))
+        tries = np.full(S, total, np.int64)
+        for lo in range(0, total, B):
+            ep = self._episodes(params, cand[:, lo:lo + B])
+            succ, goals = jax.device_get((ep["success"], ep["goal"]))
+            for s in range(S):
+                for j in np.flatnonzero(succ[s]):
+                    if len(found[s]) < n:
+                        found[s].append(lo + j)
+                        goal_buf[s, len(found[s]) - 1] = goals[s, j]
+                        key_buf[s, len(found[s]) - 1] = cand_host[s, lo + j]
+                        if len(found[s]) == n:
+                            tries[s] = (((lo + j) // n) + 1) * n
+            if all(len(f) == n for f in found):
+                break
+        count = np.array([len(f) for f in found], np.int32)
+        keys = jax.random.wrap_key_data(key_buf) if _typed(placeholders) else jnp.asarray(key_buf)
+        return jnp.asarray(goal_buf), keys, count, tries
+
+    def __call__(self, params, keys):
+        t0 = time.perf_counter()
+        sizes = f"keys-{self.num_episodes}-{self.num_goals}-{self.max_tries}"
+        ep_keys, cand, placeholders = self._program(sizes, self._keys_one)(keys)
+        out = dict(self._program("episode_summary", ev._episode_summary)(self._episodes(params, ep_keys)))
+        self.timings = {"episodes_s": time.perf_counter() - t0}
+        if self.num_goals == 0:
+            return out, None
+        t0 = time.perf_counter()
+        goals, reset_keys, count, tries = self._achievable(params, cand, placeholders)
+        out["achievable_tries"] = jnp.asarray(tries, jnp.float32)
+        self.timings["achievable_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        grids = self._continuity(params, goals, reset_keys, count, out)
+        self.timings["continuity_s"] = time.perf_counter() - t0
+        out = {k: jnp.asarray(v, jnp.float32) for k, v in out.items()}
+        return out, grids
+
+    def _continuity(self, params, goals, reset_keys, count, out) -> dict:
+        """The adjacent grids of every multiplier around the achievable goals; their
+        scalars go into `out` (suffixed per multiplier where there are several)."""
+        S, n = goals.shape[:2]
+        run = max(int(count.max()), 1)  # goals past every seed's count are not run (weight 0)
+        base = self._episodes(params, reset_keys[:, :run], goals[:, :run])
+        mask = jnp.arange(n)[None, :] < jnp.asarray(count)[:, None]
+        valid = mask & _pad(base["success"], n, False)
+        obs, alive = _pad(base["obs"], n, 0.0, axis=2), _pad(base["alive"], n, False, axis=2)
+        chunks = -(-n // max(1, min(self.goal_batch, n)))
+        grids = {}
+        for m in self.multipliers:
+            grid = self._program("grid", self._grid_one, m)(goals)  # [S, n, C, G]
+            C = grid.shape[2]
+            pert = self._episodes(params, jnp.repeat(reset_keys[:, :run], C, axis=1),
+                                  grid[:, :run].reshape(S, run * C, -1))
+            kl = self._program("kl", self._kl_one, chunks)(params, obs, alive, goals, grid)
+            gap = _pad(pert["return"].reshape(S, run, C) - base["return"][:, :, None], n, 0.0)
+            succ = _pad(pert["success"].reshape(S, run, C).astype(jnp.float32), n, 0.0)
+            cm = self._program("summary", self._summary_one, m)(kl, gap, succ, valid)
+            grids[m] = cm
+            sfx = "" if len(self.multipliers) == 1 else f"_x{m:g}"
+            for k in ("num_achievable", "kl_adjacent", "return_gap", "adjacent_success_rate"):
+                out[k + sfx] = cm[k]
+        return grids
+
+    # -- ahead-of-time compilation
+
+    def _shapes(self, params):
+        """The rollout's argument shapes for seed-stacked `params` (arrays or shapes)."""
+        S = jax.tree.leaves(params)[0].shape[0]
+        B, G = self.batch, self.env.goal_dim
+        key = jax.random.split(jax.random.PRNGKey(0), S)
+        keys = jax.eval_shape(lambda k: jax.vmap(lambda x: jax.random.split(x, B))(k), key)
+        return (jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params), keys,
+                jax.ShapeDtypeStruct((S, B, G), jnp.float32), jax.ShapeDtypeStruct((S, B), bool))
+
+    def compile(self, params) -> None:
+        """Compile the rollout (the one large program) for `params`' shapes; later calls
+        only execute it."""
+        self._compiled["rollout"] = self._rollout.lower(*self._shapes(params)).compile()
+
+    def compile_in_background(self, params) -> threading.Thread:
+        """`compile` in a daemon thread (XLA compiles on the host while the accelerator
+        trains); a failure there only means the first call compiles."""
+        shapes = self._shapes(params)  # now: the arrays may be donated to the next chunk
+
+        def work():
+            try:
+                self._compiled["rollout"] = self._rollout.lower(*shapes).compile()
+            except Exception:  # noqa: BLE001 - the foreground call compiles instead
+                self._compiled.pop("rollout", None)
+
+        self._thread = threading.Thread(target=work, name="evaluator-compile", daemon=True)
+        self._thread.start()
+        return self._thread
+
+    def wait(self) -> None:
+        """Until a background compilation is done (a process must not exit inside one)."""
+        if self._thread is not None:
+            self._thread.join()
+
+
+def _typed(keys) -> bool:
+    return jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
+
+
+def _pad(x, n: int, value, axis: int = 1):
+    """`x` padded with `value` to length `n` along `axis`."""
+    missing = n - x.shape[axis]
+    if missing <= 0:
+        return x
+    shape = list(x.shape)
+    shape[axis] = missing
+    return jnp.concatenate([x, jnp.full(shape, value, x.dtype)], axis=axis)
+
+
+__all__ = ["Evaluator", "default_batch", "seed_map"]

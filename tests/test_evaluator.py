@@ -1,0 +1,122 @@
+"""The run loop's evaluation (`msr_jax.evaluator`) gives the numbers of the pure
+`evaluate.evaluate_full` / `evaluate_policy`: the same episodes, goals and metrics."""
+
+import envs  # noqa: F401  (XLA:CPU flags first)
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from envs import Wrapper, make_env
+from msr_jax import evaluate as ev
+from msr_jax.agents import make_train
+from msr_jax.evaluator import Evaluator
+from msr_jax.experiment import Experiment
+
+# Counts are equal exactly; the continuous metrics to float32 rounding: the rollouts run at
+# other batch sizes than in evaluate_full, and XLA's matmuls round differently per batch size.
+EXACT = ("success_rate", "num_achievable", "achievable_tries", "episode_length")
+
+
+class FixedBatch(Wrapper):
+    num_envs = property(lambda self: 16)
+
+    def reset(self, keys):
+        assert keys.shape[0] == 16
+        return self.env.reset(keys)
+
+
+def _agent(task, seeds=2, algo="her"):
+    exp = Experiment.from_preset(algo, task, "fast").with_algo(hidden=(16, 16))
+    env = make_env(task)
+    agent = make_train(exp.algo, env)
+    state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.PRNGKey(1), seeds))
+    return env, agent, agent.params_of(state)
+
+
+def _compare(ref, got):
+    assert set(ref) == set(got)
+    for k in ref:
+        a, b = np.asarray(ref[k]), np.asarray(got[k])
+        if k in EXACT or k.startswith("num_achievable"):
+            np.testing.assert_array_equal(a, b, err_msg=k)
+        else:
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, equal_nan=True, err_msg=k)
+
+
+def _reference(env, agent, params, keys, E, N, mults):
+    m = mults[0] if len(mults) == 1 else tuple(mults)
+    f = jax.jit(jax.vmap(lambda p, k: ev.evaluate_full(env, agent.act, agent.policy_dist, p, k, num_episodes=E,
+                                                       num_goals=N, multiplier=m, with_grids=True)))
+    return jax.device_get(f(params, keys))
+
+
+@pytest.mark.parametrize("batch", [64, 1024])
+def test_evaluator_gives_evaluate_fulls_numbers_on_point(batch):
+    env, agent, params = _agent("point")
+    keys = jax.random.split(jax.random.PRNGKey(7), 2)
+    # A fresh policy reaches few goals: the search runs every round, counts differ per seed.
+    ref, ref_grids = _reference(env, agent, params, keys, 200, 12, (1.0,))
+    got, grids = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, num_episodes=200, num_goals=12,
+                                          batch=batch)(params, keys))
+    _compare(ref, got)
+    for k in ("kl", "return_gap", "success"):
+        np.testing.assert_allclose(ref_grids[1.0]["grids"][k], grids[1.0]["grids"][k], rtol=1e-5, atol=1e-6,
+                                   equal_nan=True)
+    np.testing.assert_array_equal(ref_grids[1.0]["valid"], grids[1.0]["valid"])
+
+
+def test_a_perfect_policy_finds_its_goals_in_the_first_round_on_a_fixed_batch_env():
+    base = make_env("point")
+    env = FixedBatch(base)
+
+    def act(params, obs, goal):
+        return jnp.clip((goal - obs[..., :2]) / 0.1, -1.0, 1.0)
+
+    def dist(params, obs, goal):
+        m = act(params, obs, goal)
+        return m, jnp.zeros_like(m)
+
+    params = jnp.zeros((1, 1))  # one seed; the policy ignores it
+    keys = jax.random.split(jax.random.PRNGKey(3), 1)
+    f = jax.jit(jax.vmap(lambda p, k: ev.evaluate_full(base, act, dist, p, k, num_episodes=40, num_goals=20,
+                                                       multiplier=(0.1, 1.0), size=5, with_grids=False)))
+    ref = jax.device_get(f(params, keys))
+    got, _ = jax.device_get(Evaluator(env, act, dist, num_episodes=40, num_goals=20, multipliers=(0.1, 1.0),
+                                      size=5)(params, keys))
+    _compare(ref, got)
+    assert got["achievable_tries"][0] == 20 and got["num_achievable_x1"][0] == 20
+
+
+def test_without_goals_it_is_evaluate_policy():
+    env, agent, params = _agent("point")
+    keys = jax.random.split(jax.random.PRNGKey(4), 2)
+    ref = jax.device_get(jax.jit(jax.vmap(lambda p, k: ev.evaluate_policy(env, agent.act, p, k, 150)))(params, keys))
+    evaluator = Evaluator(env, agent.act, agent.policy_dist, num_episodes=150, num_goals=0, batch=64)
+    got, grids = jax.device_get(evaluator(params, keys))
+    assert grids is None
+    for k in ref:
+        np.testing.assert_array_equal(ref[k], got[k], err_msg=k)
+
+
+def test_a_resized_evaluator_shares_the_compiled_rollout():
+    env, agent, params = _agent("point", seeds=1)
+    keys = jax.random.split(jax.random.PRNGKey(5), 1)
+    big = Evaluator(env, agent.act, agent.policy_dist, num_episodes=64, num_goals=4, batch=64)
+    big.compile(params)
+    small = big.resized(32, 2)
+    out, _ = small(params, keys)
+    assert small._compiled["rollout"] is big._compiled["rollout"]
+    assert float(out["num_achievable"][0]) <= 2 and set(small.timings) == {"episodes_s", "achievable_s",
+                                                                             "continuity_s"}
+
+
+@pytest.mark.slow
+def test_evaluator_gives_evaluate_fulls_numbers_on_reach_with_host_physics():
+    env, agent, params = _agent("reach", seeds=1)
+    keys = jax.random.split(jax.random.PRNGKey(2), 1)
+    ref, _ = _reference(env, agent, params, keys, 64, 4, (1.0,))
+    got, _ = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, num_episodes=64, num_goals=4,
+                                      batch=128)(params, keys))
+    _compare(ref, got)
