@@ -64,7 +64,7 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     result = {
         "benchmark": "training-run", "row": args.row, "note": args.note,
-        "command_args": config["args"], "algo_config": config["algo_config"],
+        "experiment": config.get("experiment", config.get("args")), "algo": config.get("algo"),
         "machine": summary.pop("machine", None), "summary": summary,
         f"first_eval_at_or_above_{round(100 * args.threshold)}pct": first_at_or_above(points, args.threshold),
         "curve": points,

@@ -79,21 +79,20 @@ def main(argv=None):
     p.add_argument("--tag", default=None, help="file-name tag (default: the device)")
     args = p.parse_args(argv)
     compile_cache.enable(False)  # time what a first run costs
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for key in parse_rows(args.rows):
-            rows.append(one_row(args.task, key, args.threshold, args.preset, args.total_steps, Path(tmp) / key))
-            r = rows[-1]
-            print(f"{r['name']}: {'reached' if r['reached'] else 'NOT reached'} {args.threshold:.0%} "
-                  f"in {r['seconds_to_threshold'] or r['wall_s']:.1f} s (compile {r['compile_s']:.1f}, "
-                  f"train {r['train_s']:.1f}, eval {r['eval_s']:.1f}; {r['steps_to_threshold']} steps)", flush=True)
     tag = args.tag or device_tag()
     out = Path(args.out) / f"time_to_success-{args.task}-{tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "time_to_success", "task": args.task, "preset": args.preset, "device": tag,
               "backend": jax.default_backend(), "machine": machine_info(), "command": " ".join(sys.argv),
-              "rows": rows}
-    out.write_text(json.dumps(result, indent=2) + "\n")
+              "rows": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for key in parse_rows(args.rows):
+            r = one_row(args.task, key, args.threshold, args.preset, args.total_steps, Path(tmp) / key)
+            result["rows"].append(r)
+            out.write_text(json.dumps(result, indent=2) + "\n")  # after every row: a cut-off run keeps them
+            print(f"{r['name']}: {'reached' if r['reached'] else 'NOT reached'} {args.threshold:.0%} "
+                  f"in {r['seconds_to_threshold'] or r['wall_s']:.1f} s (compile {r['compile_s']:.1f}, "
+                  f"train {r['train_s']:.1f}, eval {r['eval_s']:.1f}; {r['steps_to_threshold']} steps)", flush=True)
     print(f"wrote {out}")
 
 

@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import signal
+import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -78,6 +79,34 @@ def device_tag() -> str:
 
     kind = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else f"cpu-{os.cpu_count()}core"
     return re.sub(r"[^A-Za-z0-9]+", "-", kind).strip("-").lower()
+
+
+class Compiling:
+    """`jitted.lower(*abstract).compile()` in a background thread; `result()` waits for the
+    executable (raising what the compilation raised), `seconds` is how long it took."""
+
+    def __init__(self, jitted, *abstract):
+        self.seconds, self._out, self._err = 0.0, None, None
+
+        def work():
+            t0 = time.perf_counter()
+            try:
+                self._out = jitted.lower(*abstract).compile()
+            except BaseException as err:  # noqa: BLE001 - re-raised in the caller's thread
+                self._err = err
+            self.seconds = time.perf_counter() - t0
+
+        self._thread = threading.Thread(target=work, name="chunk-compile", daemon=True)
+        self._thread.start()
+
+    def wait(self) -> None:
+        self._thread.join()
+
+    def result(self):
+        self.wait()
+        if self._err is not None:
+            raise self._err
+        return self._out
 
 
 class TraceCounter:
@@ -286,21 +315,22 @@ PERIODIC = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate
 def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
                resume=False, log=print, t_start: float | None = None) -> Trained:
     """The chunks, each followed by the finiteness check, the CSV rows, the progress bar,
-    a checkpoint when due, and the signal, time-budget and target checks. Once the
-    first chunk has run, `final` compiles in the background."""
-    from msr_jax.checkpoint import Checkpointer  # orbax is heavy: load it only to train
-
+    a checkpoint when due, and the signal, time-budget and target checks. The chunk and
+    `final` compile in background threads from the start, beside the init (XLA compiles
+    on the host's cores while the main thread initialises)."""
     t_start = time.perf_counter() if t_start is None else t_start
     chunk_fn = TraceCounter(seed_map(agent.train_chunk, env.vmappable))
-    chunk = jax.jit(chunk_fn, donate_argnums=0)
+    init = jax.jit(seed_map(agent.init, env.vmappable))
     keys = run_keys(cfg.seed)
-    state = jax.jit(seed_map(agent.init, env.vmappable))(*((keys,) if msr_hp is None else (keys, msr_hp)))
-    ckpt = Checkpointer(path, cfg.keep_checkpoints)
-    start = 0
-    if resume:
-        state, start = ckpt.restore(state)
-        log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
-            + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
+    init_args = (keys,) if msr_hp is None else (keys, msr_hp)
+    abstract = jax.eval_shape(init, *init_args)
+    chunk = Compiling(jax.jit(chunk_fn, donate_argnums=0), abstract)
+    final.compile_in_background(agent.params_of(abstract))
+    try:
+        state, start, ckpt = _initial_state(agent, env, cfg, path, init(*init_args), resume, log)
+    except BaseException:
+        chunk.wait()  # a process must not exit inside a compilation
+        raise
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
     periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
     logs = (_CsvLog(path / "metrics.csv", start), _CsvLog(path / "timing.csv", start))
@@ -309,15 +339,15 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
         with _progress(cfg.progress) as bar, _stop_on_signals() as stop:
             task = bar.add_task("training", total=agent.num_chunks * agent.steps_per_chunk,
                                 completed=start * agent.steps_per_chunk, rate="-", ret="-", succ="-")
+            compiled = chunk.result()
+            out.compile_time_s = chunk.seconds
             t_train = time.perf_counter()
             out.setup_time_s = t_train - t_start
             for i in range(start, agent.num_chunks):
                 t0 = time.perf_counter()
-                out.state, metrics = chunk(out.state)
+                out.state, metrics = compiled(out.state)
                 metrics = _checked(out.state, metrics, i, ckpt)
                 dt = time.perf_counter() - t0
-                if i == start and i + 1 < agent.num_chunks:
-                    final.compile_in_background(agent.params_of(out.state))
                 row = _log_chunk(agent, cfg, out, logs, periodic, run_keys, i, metrics, dt, t_start)
                 bar.update(task, completed=(i + 1) * agent.steps_per_chunk, rate=f"{row['rate']:,.0f}",
                            ret=f"{row['return_mean']:.2f}", succ=f"{row['success_rate']:.2f}")
@@ -325,6 +355,7 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
                     break
         out.train_time_s = time.perf_counter() - t_train
     finally:
+        chunk.wait()
         for f in logs:
             f.close()
         ckpt.close()
@@ -332,15 +363,25 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     return out
 
 
+def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, log):
+    """(the state to start from, its chunk, the checkpointer): `state`, or the latest checkpoint."""
+    from msr_jax.checkpoint import Checkpointer  # orbax is heavy: load it only to train
+
+    ckpt = Checkpointer(path, cfg.keep_checkpoints)
+    if not resume:
+        return state, 0, ckpt
+    state, start = ckpt.restore(state)
+    log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
+        + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
+    return state, start, ckpt
+
+
 def _log_chunk(agent, cfg: RunConfig, out: Trained, logs, periodic, run_keys, i: int, metrics, dt: float,
                t_start: float) -> dict:
     """Record chunk i: its rate, the periodic evaluation where due, one row of metrics.csv
     and one of timing.csv; returns the row (with its rate)."""
     rate = agent.steps_per_chunk * cfg.num_seeds / dt
-    if i == out.start:
-        out.compile_time_s = dt  # the first call compiles; rates use later chunks
-    else:
-        out.rates.append(rate)
+    out.rates.append(rate)
     row = {"chunk": i, **_seed_stats(metrics)}
     t_eval = time.perf_counter()
     if periodic is not None:
@@ -424,9 +465,8 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
         "setup_time_s": trained.setup_time_s,
         "train_time_s": trained.train_time_s,
         "compile_time_s": compile_time,
-        # Without a second chunk, the first (compile included); NaN if no chunk ran (resumed at the end).
-        "steps_per_second": (float(np.median(trained.rates)) if trained.rates
-                             else total * cfg.num_seeds / compile_time if compile_time > 0 else float("nan")),
+        # Median over the chunks trained in this process (compilation is apart); NaN if none ran.
+        "steps_per_second": float(np.median(trained.rates)) if trained.rates else float("nan"),
         "chunk_traces": trained.traces,
         "machine": machine_info(),
     })

@@ -1,0 +1,77 @@
+"""What a new user waits for: `python train.py` runs as typed, timed from the process start
+to its exit (summary.json written), with the run's own split of that time.
+
+    python benchmarks/default_runs.py --task reach --runs "ppo" "her" "her --msr"
+
+Each entry of --runs is the rest of a `train.py --algo ...` command line (the preset's
+defaults otherwise: this machine's shape, 1000 evaluation episodes, 100 continuity
+goals). The persistent compile cache is off unless --cache, so the numbers are a
+first run's. Writes benchmarks/results/default_runs-<task>-<device>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def one(task: str, rest: str, run_dir: Path, cache: bool, timeout: float) -> dict:
+    cmd = [sys.executable, str(ROOT / "train.py"), "--algo", *shlex.split(rest), "--task", task, "--no-progress",
+           "--run-dir", str(run_dir)] + ([] if cache else ["--no-compile-cache"])
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    wall = time.perf_counter() - t0
+    print(p.stdout[-2000:], p.stderr[-2000:], sep="\n", flush=True)
+    out = {"command": "python train.py --algo " + rest + f" --task {task}", "returncode": p.returncode,
+           "wall_s": wall}
+    if p.returncode != 0 or not (run_dir / "summary.json").exists():
+        return {**out, "error": p.stderr.strip().splitlines()[-1:] or ["no summary.json"]}
+    s = json.loads((run_dir / "summary.json").read_text())
+    exp = json.loads((run_dir / "config.json").read_text())["experiment"]
+    keys = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate", "num_achievable", "steps",
+            "steps_per_second", "setup_time_s", "compile_time_s", "train_time_s", "eval_time_s", "eval_timings",
+            "wall_time_s")
+    return {**out, **{k: s.get(k) for k in keys}, "shape": exp["shape"], "algo": exp["algo"],
+            "machine": s["machine"]}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="reach")
+    p.add_argument("--runs", nargs="+", default=["ppo", "her", "her --msr"])
+    p.add_argument("--cache", action="store_true", help="keep the persistent compile cache on")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds per run")
+    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    p.add_argument("--tag", default=None)
+    args = p.parse_args(argv)
+    import envs  # noqa: F401
+    from msr_jax.run import device_tag
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, rest in enumerate(args.runs):
+            rows.append(one(args.task, rest, Path(tmp) / f"run{i}", args.cache, args.timeout))
+            r = rows[-1]
+            print(f"{r['command']}: {r['wall_s']:.1f} s, success {r.get('success_rate')}", flush=True)
+    tag = args.tag or device_tag()
+    path = Path(args.out) / f"default_runs-{args.task}-{tag}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"benchmark": "default_runs", "task": args.task, "device": tag,
+                                "compile_cache": args.cache, "command": " ".join(sys.argv), "runs": rows},
+                               indent=2) + "\n")
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    main()
