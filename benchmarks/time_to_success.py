@@ -7,8 +7,8 @@ Each row trains as `train.py` would (the preset of this machine), with the perio
 evaluation after every chunk (`--eval-every 1`, its 100 episodes, no continuity grid)
 and the run stopping at the first evaluation that reaches the threshold
 (`--target-success`). From the run's timing.csv: the wall time to that evaluation,
-split into compilation (the first chunk's call; its training is counted as training
-where the chunk's steps/s says so), training and evaluation. A row that never gets
+split into setup (init, and the wait for the chunk's compilation, which runs beside
+it: `compile_s` of it), training and evaluation. A row that never gets
 there reports its totals and `reached: false`. Writes
 benchmarks/results/time_to_success-<task>-<device>.json.
 """
@@ -61,7 +61,7 @@ def one_row(task: str, key: str, threshold: float, preset: str, total_steps: int
         "steps_to_threshold": int(float(metrics[hit]["env_steps"])) if hit is not None else None,
         "success_at_stop": float(metrics[len(upto) - 1]["eval_success_rate"]),
         "setup_s": s["setup_time_s"], "compile_s": s["compile_time_s"],
-        "train_s": sum(float(r["chunk_s"]) for r in upto) - s["compile_time_s"],
+        "train_s": sum(float(r["chunk_s"]) for r in upto),
         "eval_s": sum(float(r["eval_s"]) for r in upto),
         "wall_s": wall, "chunks": len(upto), "steps_per_second": s["steps_per_second"],
         "config": json.loads(json.dumps(to_json(exp)))["experiment"]["algo"],
