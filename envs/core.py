@@ -109,6 +109,22 @@ class GoalEnv:
     def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
         raise NotImplementedError
 
+    def termination_info(self, state: State):
+        """What a replay row keeps of why its transition ended, for `relabel` (None: nothing)."""
+        return None
+
+    def relabel(self, achieved_goal, old_goal, new_goal, reward, terminated, success, info):
+        """(reward, terminated, success) of a stored transition had its goal been `new_goal`.
+
+        The default suits tasks whose only goal-dependent termination is success (point,
+        Panda): reward and success from the task's functions; a termination without success
+        is goal-independent (a crash) and keeps its reward. Tasks with other goal-dependent
+        ends override it (VVC)."""
+        new_success = self.is_success(achieved_goal, new_goal)
+        failed = terminated & ~success
+        reward = jnp.where(failed, reward, self.compute_reward(achieved_goal, new_goal))
+        return reward, (failed | new_success) if self.terminate_on_success else failed, new_success
+
     def close(self) -> None:
         """Release host resources (worker processes); nothing to do for pure-JAX envs."""
 
@@ -141,6 +157,12 @@ class Wrapper(GoalEnv):
 
     def is_success(self, achieved_goal, desired_goal):
         return self.env.is_success(achieved_goal, desired_goal)
+
+    def termination_info(self, state):
+        return self.env.termination_info(state)
+
+    def relabel(self, *args):
+        return self.env.relabel(*args)
 
     def close(self) -> None:
         self.env.close()

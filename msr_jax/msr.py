@@ -185,8 +185,9 @@ def msr_loss(
       key: PRNG key for the perturbations (unused when ``perturbations`` is given).
       epsilon: scalar or ``[G]`` half-width eps' in goal units (required unless ``perturbations``).
       beta: the margin; strength: lambda; num_perturbations: N, a positive Python int.
-      goal_low, goal_high: optional goal box the perturbed goals are clipped to. Clipping a
-        goal that lies outside the box (a relabelled one) can move it by more than eps'.
+      goal_low, goal_high: optional goal box the perturbed goals are clipped to, widened per
+        sample to take in its own goal: a goal outside the box (a relabelled one) is never
+        moved further than its perturbation.
       perturbations: optional ``[N, M, G]`` (broadcastable) offsets used instead of sampling.
       stop_gradient_clean: no gradient through the clean branch pi(.|s, g) (default: both
         branches, as the reference code).
@@ -207,7 +208,7 @@ def msr_loss(
     _check_nonneg("epsilon", epsilon)
     goal, m, g_dim = _check_batch(obs, goal)
     eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
-    perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal_low, goal_high, g_dim)
+    perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, goal_low, goal_high, g_dim)
     if clean is None:
         (mean_c, log_std_c), (mean_p, log_std_p) = _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
     else:
@@ -264,11 +265,13 @@ def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int)
                          f"[N, M, G] = [{n}, {m}, {g_dim}]") from exc
 
 
-def _clip(goals, low, high, g_dim: int):
+def _clip(goals, goal, low, high, g_dim: int):
+    """`goals` (the perturbed `goal`) clipped to the box widened to take in `goal` itself,
+    so a goal outside the box (a relabelled one) never moves further than its perturbation."""
     if low is not None:
-        goals = jnp.maximum(goals, _as_goal_vector("goal_low", low, g_dim))
+        goals = jnp.maximum(goals, jnp.minimum(_as_goal_vector("goal_low", low, g_dim), goal))
     if high is not None:
-        goals = jnp.minimum(goals, _as_goal_vector("goal_high", high, g_dim))
+        goals = jnp.minimum(goals, jnp.maximum(_as_goal_vector("goal_high", high, g_dim), goal))
     return goals
 
 
@@ -329,8 +332,9 @@ class MSRConfig:
 
     ``epsilon=None`` means "use the task's default eps'" (the agents resolve it).
     ``margin="sample"`` is the per-sample hinge of Algorithm 1 / the authors' code;
-    ``"batch"`` is Eq. 6. ``clip_to_goal_box`` clips perturbed goals to the task's goal box
-    (a relabelled goal outside the box can then move by more than eps').
+    ``"batch"`` is Eq. 6. ``clip_to_goal_box`` clips perturbed goals to the task's goal box,
+    widened per sample to take in its own goal (a relabelled goal outside the box is never
+    moved further than its perturbation).
     """
 
     enabled: bool = False

@@ -7,6 +7,7 @@ from typing import Sequence
 
 import flax.linen as nn
 import jax.numpy as jnp
+import numpy as np
 
 ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
 
@@ -18,12 +19,25 @@ def _activation(name: str):
 
 
 def goal_inputs(obs, goal, goal_box=None):
-    """Network input: obs next to the goal, the goal mapped from its box to
-    [-1, 1] so that goals in m/s or degrees are as easy to learn as metres.
-    MSR perturbs the raw goal in its own units before this scaling."""
-    if goal_box is not None:
-        low, high = (jnp.asarray(b, jnp.float32) for b in goal_box)
-        goal = 2.0 * (goal - low) / jnp.maximum(high - low, 1e-8) - 1.0
+    """Network input: obs next to the goal, each goal dimension mapped from its box
+    to [-1, 1] so that goals in m/s or degrees are as easy to learn as metres. A
+    dimension the box fixes (Push's z: low = high) enters as its offset from that
+    value, in goal units (a relabelled goal's real z is a millimetre off, which
+    must not become a huge input), and an unbounded one as it is. MSR perturbs
+    the raw goal in its own units before this scaling."""
+    if goal_box is None:
+        return jnp.concatenate([obs, goal], axis=-1)
+    low, high = (np.asarray(b, np.float32) for b in goal_box)
+    finite = np.isfinite(low) & np.isfinite(high)
+    width = np.where(finite, high - low, np.float32(0.0))
+    span = width > 1e-6 * np.maximum(1.0, np.abs(np.where(finite, low, 0.0)))
+    lo = jnp.asarray(np.where(finite, low, 0.0), jnp.float32)
+    if span.all():  # every dimension spans an interval: the plain map
+        goal = 2.0 * (goal - lo) / jnp.asarray(width, jnp.float32) - 1.0
+    else:
+        scaled = 2.0 * (goal - lo) / jnp.asarray(np.where(span, width, 1.0), jnp.float32) - 1.0
+        offset = goal - lo
+        goal = jnp.where(jnp.asarray(span), scaled, offset)
     return jnp.concatenate([obs, goal], axis=-1)
 
 

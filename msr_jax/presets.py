@@ -50,7 +50,7 @@ def shape_for(shape: str = "auto", platform: str | None = None) -> str:
 
 def _ppo(family: str, name: str) -> PPOConfig:
     if family == "vvc":
-        cfg = PPOConfig(hidden=(128, 128), gamma=0.995, minibatch_size=4096, n_steps=512,
+        cfg = PPOConfig(hidden=(128, 128), gamma=0.995, minibatch_size=4096, n_steps=512, anneal_lr=True,
                         epochs=5, num_envs=64, total_steps=200_000_000, chunk_steps=64 * 512 * 4)
     else:
         cfg = PPOConfig(hidden=(256, 256), gamma=0.95, minibatch_size=512, n_steps=512, epochs=5,

@@ -28,6 +28,7 @@ class Transition:
     next_achieved_goal: jax.Array
     success: jax.Array  # bool: is_success(next_achieved_goal, desired_goal)
     episode_end: jax.Array  # bool: terminated or truncated
+    info: jax.Array | None = None  # why the transition ended, where the task's relabel needs it
 
 
 @struct.dataclass
@@ -101,27 +102,28 @@ def sample_her(
     *,
     horizon: int,
     relabel_ratio: float,
-    compute_reward: Callable,
-    is_success: Callable,
-    terminate_on_success: bool,
+    relabel: Callable,
 ) -> Transition:
     """Uniform transitions, a `relabel_ratio` share of them given a goal
     achieved later in their own episode ("future", k = 4 ↔ ratio 0.8).
 
-    Reward and success are recomputed with the task's own functions on the new
-    goal; so is termination: a relabelled step terminates if it succeeds (for
-    tasks that end on success) or if it ended for a goal-independent reason.
+    A relabelled row's reward, termination and success are the task's own for the
+    new goal: `relabel(achieved, old_goal, new_goal, reward, terminated, success,
+    info)` (`GoalEnv.relabel`); the other rows come back as stored.
     """
     k_idx, k_mask, k_off = jax.random.split(key, 3)
     t, e, age = sample_indices(buffer, k_idx, batch_size)
     batch = _gather(buffer.data, t, e)
     offset = future_offsets(buffer, t, e, age, k_off, horizon)
     future_goal = buffer.data.next_achieved_goal[(t + offset) % buffer.capacity, e]
-    relabel = jax.random.uniform(k_mask, (batch_size,)) < relabel_ratio
+    relabelled = jax.random.uniform(k_mask, (batch_size,)) < relabel_ratio
 
-    goal = jnp.where(relabel[:, None], future_goal, batch.desired_goal)
-    success = is_success(batch.next_achieved_goal, goal)
-    failed = batch.terminated & ~batch.success  # goal-independent termination (a crash)
-    reward = jnp.where(failed, batch.reward, compute_reward(batch.next_achieved_goal, goal))
-    terminated = failed | success if terminate_on_success else failed
-    return batch.replace(desired_goal=goal, reward=reward, success=success, terminated=terminated)
+    goal = jnp.where(relabelled[:, None], future_goal, batch.desired_goal)
+    reward, terminated, success = relabel(batch.next_achieved_goal, batch.desired_goal, goal, batch.reward,
+                                          batch.terminated, batch.success, batch.info)
+    return batch.replace(
+        desired_goal=goal,
+        reward=jnp.where(relabelled, reward, batch.reward),
+        terminated=jnp.where(relabelled, terminated, batch.terminated),
+        success=jnp.where(relabelled, success, batch.success),
+    )

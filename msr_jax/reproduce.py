@@ -101,6 +101,9 @@ class Args:
     """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success."""
     force: bool = False
     """Retrain runs already finished (or holding other settings) instead of skipping them."""
+    merge: bool = False
+    """Keep the rows of --out's earlier table.json that this command does not train (their device
+    and command stay beside them); the rows it trains replace theirs."""
     ablate: Optional[str] = None
     """Sweep one MSR hyper-parameter instead: epsilon, strength (lambda), beta or num_perturbations (N)."""
     values: tuple[float, ...] = ()
@@ -207,6 +210,26 @@ def _cell(entry: dict, fmt: str) -> str:
     if "paper" not in entry:
         return ours
     return f"{ours} (paper {'—' if entry['paper'] is None else format(entry['paper'], fmt)})"
+
+
+def merge_tables(earlier: dict, table: dict) -> dict:
+    """`table` with the rows of `earlier` it does not have, each row with the device and the
+    command that made it; the total wall time counts every run once."""
+    for r in earlier["rows"]:
+        r.setdefault("device", earlier["device"])
+        r.setdefault("command", earlier["command"])
+    for r in table["rows"]:
+        r.update(device=table["device"], command=table["command"])
+    new = {r["row"]: r for r in table["rows"]}
+    rows = [new.pop(r["row"], r) for r in earlier["rows"]] + list(new.values())
+    walls = {tuple(r["run_dirs"]): r["wall_time_s"] for r in rows}  # a twin's two rows share a run
+    devices = sorted({r["device"] for r in rows})
+    notes = [n for n in table["notes"] if not n.startswith("Merged:")]
+    notes.append("Merged: " + "; ".join(
+        f"{', '.join(r['row'] for r in rows if r['command'] == c)} from `{c}` on "
+        f"{next(r['device'] for r in rows if r['command'] == c)}" for c in dict.fromkeys(r["command"] for r in rows)))
+    return {**table, "rows": rows, "device": " + ".join(devices), "total_wall_time_s": float(sum(walls.values())),
+            "notes": notes, "merged": True}
 
 
 def render_markdown(table: dict) -> str:
@@ -576,6 +599,20 @@ def _table(a: Args, plan: Plan, results: list[RowResult], columns, device: str, 
     return build_table(results, columns, plan.paper, meta)
 
 
+def _earlier_table(a: Args, out: Path) -> dict:
+    path = out / "table.json"
+    if not path.exists():
+        raise ValueError(f"merge: no earlier table in {path}")
+    earlier = json.loads(path.read_text())
+    if (earlier.get("task"), earlier.get("preset"), earlier.get("num_seeds")) != (a.task, a.preset, a.seeds):
+        raise ValueError(f"merge: {path} is of another task, preset or seed count")
+    return earlier
+
+
+def _merged(earlier, table: dict) -> dict:
+    return table if earlier is None else merge_tables(json.loads(json.dumps(earlier)), table)
+
+
 def main(argv=None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     a = tyro.cli(Args, args=argv, prog="python -m msr_jax.reproduce")
@@ -584,6 +621,7 @@ def main(argv=None) -> dict:
         out = Path(a.out) if a.out else default_out(a)
         plan = plan_ablation(a, out) if a.ablate else plan_rows(a, out)
         statuses = [run_status(r, a.force) for r in plan.runs]
+        earlier = _earlier_table(a, out) if a.merge else None
     except (ValueError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2)
@@ -628,8 +666,8 @@ def main(argv=None) -> dict:
         results.append(row_result(row, plan, errors))
         if not a.ablate:
             copy_heatmaps(out, row, plan)
-        write_table(out, _table(a, plan, results, columns, device, devices, argv))
-    table = _table(a, plan, results, columns, device, devices, argv)
+        write_table(out, _merged(earlier, _table(a, plan, results, columns, device, devices, argv)))
+    table = _merged(earlier, _table(a, plan, results, columns, device, devices, argv))
     write_table(out, table)
     print(render_markdown(table), end="")
     if errors:

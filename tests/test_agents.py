@@ -118,3 +118,40 @@ def test_sac_temperature_falls_while_the_policy_is_more_random_than_its_target()
     ts, _ = jax.jit(agent.train_chunk)(agent.init(jax.random.PRNGKey(0)))
     assert int(ts.updates) > 0
     assert float(ts.log_alpha) < 0.0
+
+
+def test_ppo_loss_is_the_clipped_surrogate_plus_vf_coef_times_the_value_mse():
+    # SB3's scaling (the paper's code): total = pg + vf_coef · mean((V − R)²) − ent_coef · H.
+    from functools import partial
+
+    from msr_jax.agents import ppo
+
+    agent = _ppo(MSRConfig(enabled=False))
+    assert agent.init.func is ppo.init
+    p = agent.init.args[0]  # the PPO the agent's pieces close over
+    ts = agent.init(jax.random.PRNGKey(0))
+    obs, goal = ts.env_state.obs, ts.env_state.desired_goal
+    mean, log_std = p.policy_dist(ts.params["actor"], obs, goal)
+    value = p.critic.apply(ts.params["critic"], obs, goal)
+    mb = ppo.Rollout(obs, goal, mean, jnp.zeros(4), value, jnp.zeros(4), jnp.zeros(4, bool))
+    ret = value + jnp.array([1.0, -2.0, 0.5, 0.0])
+    adv = jnp.array([1.0, -1.0, 2.0, 0.5])
+    total, info = partial(ppo.loss_fn, p)(ts.params, mb, adv, ret)
+    assert float(info["v_loss"]) == pytest.approx((1 + 4 + 0.25 + 0) / 4, rel=1e-5)
+    # The actions are the means, so ratio = exp(log π(mean) − 0) and the surrogate is by hand:
+    from msr_jax.distributions import gaussian_entropy, gaussian_log_prob
+
+    ratio = jnp.exp(gaussian_log_prob(mean, mean, log_std))
+    a = (adv - adv.mean()) / (adv.std() + 1e-8)
+    pg = -jnp.minimum(ratio * a, jnp.clip(ratio, 0.8, 1.2) * a).mean()
+    expect = pg + 0.5 * info["v_loss"] - 0.0 * gaussian_entropy(log_std).mean()
+    assert float(total) == pytest.approx(float(expect), rel=1e-5)
+
+
+def test_ppo_anneals_its_learning_rate_only_where_the_paper_did():
+    from msr_jax.experiment import Experiment
+
+    assert not Experiment.from_preset("ppo", "reach", "paper").algo.anneal_lr
+    assert not Experiment.from_preset("ppo", "point", "fast").algo.anneal_lr
+    assert Experiment.from_preset("ppo", "vvc", "paper").algo.anneal_lr
+    assert Experiment.from_preset("ppo", "vvc", "fast").algo.anneal_lr

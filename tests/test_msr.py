@@ -349,19 +349,22 @@ def test_traced_negative_hyperparameters_do_not_raise():
 
 
 def test_clipping_to_goal_box():
-    obs = jnp.zeros((2, 3))
-    goal = jnp.array([[0.95, 0.5], [1.5, 0.5]])  # second goal lies outside the box [0, 1]^2
-    pert = jnp.array([[[0.2, 0.0], [0.0, 0.0]]])  # N = 1
+    obs = jnp.zeros((3, 3))
+    # The second and third goals lie outside the box [0, 1]^2 (relabelled ones, say).
+    goal = jnp.array([[0.95, 0.5], [1.5, 0.5], [1.5, 0.5]])
+    pert = jnp.array([[[0.2, 0.0], [0.2, 0.0], [-0.2, 0.0]]])  # N = 1
     kw = dict(perturbations=pert, beta=0.0)
-    # Unclipped: KL = [2 * 0.2^2, 0] -> mean 0.04
+    # Unclipped: KL = 2 * 0.2^2 each
     loss_u, info_u = msr_loss(linear_policy, lin_params(), obs, goal, None, **kw)
     np.testing.assert_allclose(info_u["kl_max"], 0.08, rtol=1e-5)
-    np.testing.assert_allclose(loss_u, 0.04, rtol=1e-5)
-    # Clipped to [0, 1]: first goal moves only 0.05; second (out of box) moves 0.5 > eps.
+    np.testing.assert_allclose(loss_u, 0.08, rtol=1e-5)
+    # Clipped to [0, 1], the box widened to take in each goal itself: the first goal moves only
+    # 0.05; the second would leave further and stays; the third moves by its own 0.2. No goal
+    # moves by more than its perturbation.
     loss_c, info_c = msr_loss(linear_policy, lin_params(), obs, goal, None, goal_low=0.0, goal_high=1.0, **kw)
-    kl_c = np.array([2 * 0.05**2, 2 * 0.5**2])
+    kl_c = np.array([2 * 0.05**2, 0.0, 2 * 0.2**2])
     np.testing.assert_allclose(loss_c, kl_c.mean(), rtol=1e-4)
-    np.testing.assert_allclose(info_c["kl_max"], 0.5, rtol=1e-5)
+    np.testing.assert_allclose(info_c["kl_max"], 0.08, rtol=1e-5)
     # Only an upper bound, per dimension ([G] arrays).
     loss_h, _ = msr_loss(linear_policy, lin_params(), obs, goal, None, goal_high=jnp.array([1.0, 1.0]), **kw)
     np.testing.assert_allclose(loss_h, kl_c.mean(), rtol=1e-4)
@@ -375,7 +378,7 @@ def test_clipping_to_goal_box():
         seen.append(g)
         return linear_policy(params, o, g)
 
-    msr_loss(spy, lin_params(), obs, jnp.array([[0.99, 0.01], [0.5, 0.5]]), jax.random.PRNGKey(0),
+    msr_loss(spy, lin_params(), obs[:2], jnp.array([[0.99, 0.01], [0.5, 0.5]]), jax.random.PRNGKey(0),
              epsilon=0.3, goal_low=0.0, goal_high=1.0, num_perturbations=8)
     pg = np.asarray(seen[-1])
     assert pg.shape == ((8 + 1) * 2, G) and pg.min() >= 0.0 and pg.max() <= 1.0

@@ -1,4 +1,4 @@
-"""Panda Reach and Push on MJX (envs.panda): the model facts of SPEC §3.1, the
+"""Panda Reach and Push on MJX (envs.panda): the model facts of docs/tasks.md, the
 servo, the goal-env semantics, and numerical health.
 
 Compiling an MJX rollout takes ~20-40 s on CPU, so each task has one jitted
@@ -94,7 +94,7 @@ def push():
 
 
 def dh_fk(q):
-    """Grasp-point position from SPEC §3.1's modified-DH table, independent of the MJCF."""
+    """Grasp-point position from the modified-DH table of docs/tasks.md, independent of the MJCF."""
 
     def rx(a):
         c, s = math.cos(a), math.sin(a)

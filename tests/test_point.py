@@ -70,3 +70,36 @@ def test_invalid_point_config_is_rejected(bad):
 def test_unknown_task_is_rejected():
     with pytest.raises(ValueError, match="unknown task"):
         make_env("nope")
+
+
+# --------------------------------------------------------------------------- goal inputs
+
+
+def test_goal_inputs_map_each_box_dimension_to_minus_one_one_and_a_fixed_one_to_its_offset():
+    from msr_jax.networks import goal_inputs
+
+    box = ((-0.25, -0.25, 0.02), (0.25, 0.25, 0.02))  # Push: z fixed by the task
+    goal = jnp.array([[0.25, -0.25, 0.02], [0.0, 0.125, 0.0199], [0.0, 0.0, 0.021]])
+    x = goal_inputs(jnp.zeros((3, 1)), goal, box)[:, 1:]
+    np.testing.assert_allclose(x[:, :2], [[1.0, -1.0], [0.0, 0.5], [0.0, 0.0]], atol=1e-6)
+    # A relabelled goal a millimetre off the fixed z stays a millimetre off, not 1e5 box widths.
+    np.testing.assert_allclose(x[:, 2], [0.0, -0.0001, 0.001], atol=1e-7)
+    # Unbounded dimensions pass through as they are.
+    free = goal_inputs(jnp.zeros((3, 1)), goal, ((-jnp.inf,) * 3, (jnp.inf,) * 3))[:, 1:]
+    np.testing.assert_array_equal(free, goal)
+
+
+def test_a_push_actor_is_smooth_in_the_goals_fixed_dimension():
+    # Before: z scaled by 1/(high − low) ~ 1/1e-8 made a fresh actor's output jump between
+    # z = 0.02 and 0.0199964 (0.0005 → 0.33) and MSR's KL with it.
+    import jax
+
+    from msr_jax.networks import SquashedGaussianActor
+
+    box = ((-0.25, -0.25, 0.02), (0.25, 0.25, 0.02))
+    actor = SquashedGaussianActor(7, (64, 64), goal_box=box)
+    obs = jnp.zeros((2, 18))
+    goals = jnp.array([[0.1, 0.1, 0.02], [0.1, 0.1, 0.0199964]])
+    params = actor.init(jax.random.PRNGKey(0), obs, goals)
+    mean, _ = actor.apply(params, obs, goals)
+    assert float(jnp.abs(mean[0] - mean[1]).max()) < 1e-4

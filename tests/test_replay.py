@@ -73,7 +73,7 @@ def test_her_relabels_with_ratio_and_recomputes_reward_and_termination():
     buf = _filled(E=2, steps=30, capacity=40, ends=(9, 19, 29))
     batch = replay.sample_her(
         buf, jax.random.PRNGKey(5), 5000, horizon=50, relabel_ratio=0.8,
-        compute_reward=env.compute_reward, is_success=env.is_success, terminate_on_success=True,
+        relabel=env.relabel,
     )
     relabelled = np.asarray(batch.desired_goal[:, 0]) != -5.0  # original goals are (−5, −5)
     frac = relabelled.mean()
@@ -101,7 +101,60 @@ def test_her_keeps_goal_independent_terminations():
     buf = replay.add(buf, crash)
     batch = replay.sample_her(
         buf, jax.random.PRNGKey(0), 64, horizon=5, relabel_ratio=1.0,
-        compute_reward=env.compute_reward, is_success=env.is_success, terminate_on_success=True,
+        relabel=env.relabel,
     )
     assert np.asarray(batch.terminated).all()
     np.testing.assert_array_equal(np.asarray(batch.reward), -7.0)
+
+
+def _vvc_rows(codes, rewards, achieved, goal):
+    """One env, one stored VVC transition per code (all in one 8-step-long episode)."""
+    from envs.vvc import task
+
+    E = 1
+    buf = replay.init(_vvc_row(E, 0, task.NONE, 0.0, achieved, goal), len(codes) + 1)
+    for i, (c, r) in enumerate(zip(codes, rewards)):
+        buf = replay.add(buf, _vvc_row(E, i, c, r, achieved, goal, end=c != task.NONE))
+    return buf
+
+
+def _vvc_row(E, i, code, reward, achieved, goal, end=False):
+    from envs.vvc import task
+
+    return replay.Transition(
+        obs=jnp.full((E, 8), float(i)), desired_goal=jnp.tile(jnp.asarray(goal, jnp.float32), (E, 1)),
+        action=jnp.zeros((E, 3)), reward=jnp.full(E, reward), terminated=jnp.full(E, end and code != task.TIMEOUT),
+        next_obs=jnp.zeros((E, 8)), next_achieved_goal=jnp.tile(jnp.asarray(achieved, jnp.float32), (E, 1)),
+        success=jnp.full(E, code == task.SUCCESS), episode_end=jnp.full(E, end), info=jnp.full(E, code, jnp.int32),
+    )
+
+
+def test_her_on_vvc_redoes_goal_dependent_ends_and_keeps_the_others_with_their_reward():
+    from envs.vvc import task
+    from envs.vvc.pool import VVCConfig, VVCEnv
+
+    env = VVCEnv(VVCConfig(num_envs=1))  # the goal functions only: no simulator starts
+    achieved, goal = (200.0, 5.0, 10.0), (160.0, -20.0, 40.0)  # far apart: no success on the old goal
+    dense = float(task.compute_reward(jnp.asarray(achieved), jnp.asarray(goal)))
+    penalty = float(task.termination_penalty(env.rules, jnp.int32(120)))  # −(1 − γ^280)/(1 − γ) ≈ −150
+    for code, bonus in ((task.MOVE_AWAY, penalty), (task.TIMEOUT, -1.0), (task.CRASH, penalty)):
+        buf = _vvc_rows([code], [dense + bonus], achieved, goal)
+        # Relabelled to its own achieved goal (every future goal of this one-step episode):
+        got = replay.sample_her(buf, jax.random.PRNGKey(0), 16, horizon=8, relabel_ratio=1.0, relabel=env.relabel)
+        r, term, succ = (np.asarray(x) for x in (got.reward, got.terminated, got.success))
+        assert succ.all() and term.all(), task.TERMINATION_NAMES[code]  # success fires first
+        np.testing.assert_allclose(r, 0.0, atol=1e-4)  # dense ~0 at the goal (float32) + the success reward 0
+        # The same rows on their own goal come back as stored (a timeout keeps its −1).
+        kept = replay.sample_her(buf, jax.random.PRNGKey(0), 16, horizon=8, relabel_ratio=0.0, relabel=env.relabel)
+        np.testing.assert_array_equal(np.asarray(kept.reward), np.float32(dense + bonus))
+        assert np.asarray(kept.terminated).all() == (code != task.TIMEOUT)
+    # On another goal that is not reached: moving away (measured against the old goal) no longer
+    # ends the row; a timeout keeps its −1; a crash its penalty and its termination.
+    other = jnp.asarray([[240.0, 20.0, -50.0]])
+    new_dense = float(task.compute_reward(jnp.asarray(achieved), other[0]))
+    for code, bonus, ends in ((task.MOVE_AWAY, 0.0, False), (task.TIMEOUT, -1.0, False), (task.CRASH, penalty, True)):
+        r, term, succ = env.relabel(jnp.asarray([achieved]), jnp.asarray([goal]), other, jnp.asarray([dense + bonus
+                                    if code != task.MOVE_AWAY else dense + penalty]), jnp.asarray([True]),
+                                    jnp.asarray([False]), jnp.asarray([code], jnp.int32))
+        np.testing.assert_allclose(np.asarray(r), new_dense + bonus, rtol=1e-5)
+        assert bool(term[0]) == ends and not bool(succ[0])

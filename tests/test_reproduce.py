@@ -254,3 +254,19 @@ def test_an_ablation_of_beta_trains_every_value_in_one_vmapped_run(tmp_path, com
     config = json.loads((out / "runs" / "beta" / "config.json").read_text())["reproduce"]
     assert config["seed_index"] == [0, 0] and config["msr_hp"]["beta"] == [0.0, 10.0]
     assert (out / "table.md").read_text().count("| β = ") == 2
+
+
+def test_a_merged_table_keeps_the_earlier_rows_it_does_not_retrain_and_says_where_each_came_from():
+    earlier = rp.build_table(_known_rows(), rp.columns_for((1.0,)), rp.PAPER["reach"],
+                             {**META, "command": "python -m msr_jax.reproduce --task reach", "device": "gpu-a"})
+    redo = rp.RowResult("her", "HER", {"success_rate": [0.5, 0.5]}, 10, 3.0, ["out/runs/her-new"])
+    twin = rp.RowResult("her-msr", "MSR-HER", {"success_rate": [1.0, 1.0]}, 10, 3.0, ["out/runs/her-new"])
+    table = rp.build_table([redo, twin], rp.columns_for((1.0,)), rp.PAPER["reach"],
+                           {**META, "command": "python -m msr_jax.reproduce --rows her,her-msr", "device": "gpu-b"})
+    merged = rp.merge_tables(earlier, table)
+    assert [r["row"] for r in merged["rows"]] == ["her", "ppo-msr", "her-msr"]  # earlier order, then additions
+    assert merged["rows"][0]["metrics"]["success_rate"]["mean"] == 50.0 and merged["rows"][0]["device"] == "gpu-b"
+    assert merged["rows"][1]["device"] == "gpu-a" and merged["device"] == "gpu-a + gpu-b"
+    assert merged["total_wall_time_s"] == pytest.approx(0.0 + 3.0)  # the failed row's 0 s, the shared run once
+    assert merged["notes"][-1] == ("Merged: her, her-msr from `python -m msr_jax.reproduce --rows her,her-msr` on "
+                                   "gpu-b; ppo-msr from `python -m msr_jax.reproduce --task reach` on gpu-a")

@@ -44,22 +44,25 @@ def test_trimmed_start(sim):
     assert abs(raw[V] - 200.0) < 0.01 and abs(raw[H] - 5000.0) < 0.01
     assert abs(raw[MU]) < 1e-3 and abs(raw[CHI]) < 1e-3 and abs(raw[PHI]) < 1e-3 and abs(raw[2]) < 1e-3
     assert r["ok"] and not r["crashed"]
-    assert 0.2 < sim.throttle_trim < 0.5  # ~0.366 (SPEC)
+    # The trim JSBSim 1.3.3 finds for the F-16 at 5000 m, 200 m/s (docs/tasks.md).
+    assert sim.throttle_trim == pytest.approx(0.366, abs=0.002)
+    assert sim.trim_commands["fcs/pitch-trim-cmd-norm"] == pytest.approx(-0.072, abs=0.002)
 
 
 def test_neutral_commands_hold_v_mu_chi_for_10_s(sim):
     start = sim.reset(0)["raw"]
     traj = fly(sim, NEUTRAL, 100)
     assert np.abs(traj[:, V] - start[V]).max() < 0.2
-    assert np.abs(traj[:, MU] - start[MU]).max() < 0.1
-    assert np.abs(traj[:, CHI] - start[CHI]).max() < 0.1
+    assert np.abs(traj[:, MU] - start[MU]).max() < 0.02  # degrees
+    assert np.abs(traj[:, CHI] - start[CHI]).max() < 0.02
     assert np.abs(traj[:, H] - start[H]).max() < 5.0
 
 
 def test_pull_raises_mu_and_roll_changes_chi(sim):
     sim.reset(0)
     pull = fly(sim, [0.0, 0.3, 0.0], 30)
-    assert pull[-1, MU] > 5.0  # SPEC: elevator −0.3 gives μ ≈ +10.9° after 3 s
+    # The load command 0.3 is elevator −0.3 (a pull): μ ≈ +10.9° after 3 s (docs/tasks.md).
+    assert pull[-1, MU] == pytest.approx(10.9, abs=0.5)
     sim.reset(0)
     push = fly(sim, [0.0, -0.5, 0.0], 30)
     assert push[-1, MU] < -3.0
@@ -404,7 +407,8 @@ def test_train_py_runs_msr_rows_on_vvc_end_to_end(tmp_path, algo):
     assert s["steps"] == 256 and 0.0 <= s["success_rate"] <= 1.0 and s["return_mean"] < 0.0
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     header = rows[0].split(",")
-    assert len(rows) == 3 and float(dict(zip(header, rows[-1].split(",")))["msr_kl"]) >= 0.0
+    # MSR ran: the KL between the clean and the perturbed policy was measured, and is not 0.
+    assert len(rows) == 3 and float(dict(zip(header, rows[-1].split(",")))["msr_kl"]) > 0.0
     # ε' = 0.1·δ per goal dimension, as the paper sets it for VVC, reached the loss.
     assert json.loads((run / "config.json").read_text())["experiment"]["algo"]["msr"]["epsilon"] is None
     np.testing.assert_allclose(np.ravel(out["state"].msr_hp["epsilon"]), 0.1 * np.asarray(task.DELTA), rtol=1e-6)

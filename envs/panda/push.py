@@ -72,7 +72,9 @@ class PushTask(DistanceGoalTask):
             goal_low=(-r / 2, -r / 2, z),
             goal_high=(r / 2, r / 2, z),
             distance_threshold=(delta,) * 3,
-            msr_epsilon=(delta,) * 3,
+            # ε' = δ on x and y; the task fixes the goal's z (the cube rests on the table), so MSR
+            # does not perturb it, as the adjacent grid does not.
+            msr_epsilon=(delta, delta, 0.0),
             grid_dims=(0, 1),
         )
         self._obj_qpos = 7  # freejoint after the 7 arm joints: pos (3), quat (4)

@@ -148,6 +148,12 @@ class VVCEnv(GoalEnv):
     def is_success(self, achieved_goal, desired_goal):
         return task.is_success(achieved_goal, desired_goal, self.rules.v_threshold, self.rules.angle_threshold)
 
+    def termination_info(self, state: State):
+        return state.sim.termination
+
+    def relabel(self, achieved_goal, old_goal, new_goal, reward, terminated, success, info):
+        return task.relabel(self.rules, achieved_goal, old_goal, new_goal, reward, info)
+
     # -- episodes
 
     def _check_batch(self, n: int) -> None:

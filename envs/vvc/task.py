@@ -142,6 +142,30 @@ def termination_penalty(rules: VVCRules, step_count: jax.Array) -> jax.Array:
     return -(1.0 - rules.gamma**left) / (1.0 - rules.gamma)
 
 
+# Terminations that do not depend on the goal: HER keeps them (and their penalty) on a new goal.
+GOAL_INDEPENDENT = (CRASH, EXTREME, ROLL, NEG_G)
+
+
+def relabel(rules: VVCRules, achieved_goal, old_goal, new_goal, reward, code):
+    """(reward, terminated, success) of a stored transition (termination `code`, its
+    `reward` got on `old_goal`) had its goal been `new_goal`, by the rules' order:
+    success first; then a goal-independent end or the timeout as stored, with the reward
+    that termination added; "moving away" was measured against the old goal over 20
+    steps, which one row cannot redo for another goal, so it does not end the episode."""
+    new_success = is_success(achieved_goal, new_goal, rules.v_threshold, rules.angle_threshold)
+    kept = jnp.isin(code, jnp.asarray((*GOAL_INDEPENDENT, TIMEOUT)))
+    dense_old, dense_new = compute_reward(achieved_goal, old_goal), compute_reward(achieved_goal, new_goal)
+    bonus = reward - dense_old if rules.termination_reward == "add" else reward  # what the end added
+    new_code = jnp.where(new_success, SUCCESS, jnp.where(kept, code, NONE))
+    new_bonus = jnp.where(new_success, rules.success_reward, bonus)
+    ended = new_code != NONE
+    if rules.termination_reward == "add":
+        new_reward = dense_new + jnp.where(ended, new_bonus, 0.0)
+    else:
+        new_reward = jnp.where(ended, new_bonus, dense_new)
+    return new_reward, ended & (new_code != TIMEOUT), new_success
+
+
 def _wrap180(x):
     return (x + 180.0) % 360.0 - 180.0
 

@@ -47,7 +47,7 @@ class PPOConfig:
     ent_coef: float = 0.0
     max_grad_norm: float = 0.5
     lr: float = 3e-4
-    anneal_lr: bool = True
+    anneal_lr: bool = False  # linear decay to 0 (the paper's VVC runs; its presets turn it on)
     hidden: tuple[int, ...] = (256, 256)
     activation: str = "tanh"
     log_std_init: float = 0.0
@@ -181,7 +181,7 @@ def loss_fn(ppo: PPO, params, mb: Rollout, adv, ret):
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv).mean()
     value = ppo.critic.apply(params["critic"], mb.obs, mb.goal)
-    v_loss = 0.5 * ((value - ret) ** 2).mean()
+    v_loss = ((value - ret) ** 2).mean()  # as SB3 (the paper's code): vf_coef · MSE, no ½
     entropy = gaussian_entropy(log_std).mean()
     total = pg + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
     return total, {"pg_loss": pg, "v_loss": v_loss, "entropy": entropy,

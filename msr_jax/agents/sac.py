@@ -136,7 +136,7 @@ def init(sac: SAC, rng, msr_hp=None) -> TrainState:
         obs=obs, desired_goal=goal, action=jnp.zeros((E, env.action_dim)),
         reward=jnp.zeros(E), terminated=jnp.zeros(E, bool), next_obs=obs,
         next_achieved_goal=env_state.achieved_goal, success=jnp.zeros(E, bool),
-        episode_end=jnp.zeros(E, bool),
+        episode_end=jnp.zeros(E, bool), info=env.termination_info(env_state),
     )
     return TrainState(
         actor_params=actor_params, q_params=q_params, q_target=q_params, log_alpha=log_alpha,
@@ -152,12 +152,8 @@ def sample_batch(sac: SAC, buffer, key) -> replay.Transition:
     cfg, env = sac.cfg, sac.env
     if not cfg.her:
         return replay.sample_uniform(buffer, key, cfg.batch_size)
-    return replay.sample_her(
-        buffer, key, cfg.batch_size,
-        horizon=env.max_episode_steps, relabel_ratio=cfg.her_ratio,
-        compute_reward=env.compute_reward, is_success=env.is_success,
-        terminate_on_success=env.terminate_on_success,
-    )
+    return replay.sample_her(buffer, key, cfg.batch_size, horizon=env.max_episode_steps,
+                             relabel_ratio=cfg.her_ratio, relabel=env.relabel)
 
 
 def critic_update(sac: SAC, ts: TrainState, b: replay.Transition, alpha, key):
@@ -231,6 +227,7 @@ def env_step(sac: SAC, ts: TrainState, _):
         obs=s.obs, desired_goal=s.desired_goal, action=action, reward=nxt.reward,
         terminated=nxt.terminated, next_obs=nxt.final_obs,
         next_achieved_goal=nxt.final_achieved_goal, success=nxt.success, episode_end=nxt.done,
+        info=sac.env.termination_info(nxt),
     )
     ts = ts.replace(
         buffer=replay.add(ts.buffer, transition), env_state=nxt, rng=rng, step=ts.step + 1,
