@@ -7,6 +7,7 @@
 #  3. the PPO Reach chunk's compile time and speed under XLA flag sets;
 #  4. MSR-HER's time to 90 % success on Reach.
 # Usage (on the GPU machine, with .wheels carried): bash benchmarks/gpu_final.sh OUT_DIR
+# (ROWS=... and TABLE_S=... narrow step 1 to fit the device time left.)
 set -u
 out=${1:?out dir}
 source "$(dirname "$0")/device_env.sh"
@@ -14,7 +15,8 @@ tag=$(python -c "import envs; from msr_jax.run import device_tag; print(device_t
 t0=$(date +%s)
 left() { echo $(( ${1} - ($(date +%s) - t0) )); }
 table=benchmarks/results/reproduce-reach-fast-nvidia-h200
-timeout 330 python -m msr_jax.reproduce --task reach --seeds 5 --preset fast --rows ppo,ppo-msr,her,her-msr --merge --force \
+timeout "${TABLE_S:-330}" python -m msr_jax.reproduce --task reach --seeds 5 --preset fast --rows "${ROWS:-ppo,ppo-msr,her,her-msr}" \
+  --merge --force \
   --out "$table" --no-progress --no-compile-cache
 tar czf "$out/reproduce-reach-ppo.tgz" --exclude=checkpoints "$table"
 timeout 80 python benchmarks/cpu_scaling.py --workers 1 2 4 8 16 --steps 40 --envs-per-worker 16 --out "$out"
