@@ -4,12 +4,22 @@ entire `TrainState` pytree (stacked over seeds), so a resumed run continues
 exactly where it stopped.
 
 Orbax writes each step to a temporary directory and renames it when complete,
-so a crash mid-write never leaves a half checkpoint that looks finished.
+so a crash mid-write never leaves a half checkpoint that looks finished. Orbax
+does not notice a checkpoint whose bytes changed afterwards (a flipped bit, a
+bad disk), so each checkpoint also carries a content digest: the SHA-256 of
+every file in `checkpoints/<chunk>/`, written to `<chunk>/sha256.json` after
+the data is on disk. A checkpoint without that file was cut before its digest
+(a crash) and is never trusted, unless it predates digests (see `_Format`).
+`restore` checks the digest and falls back to the newest checkpoint that
+verifies; a bad one is moved to `checkpoints/set-aside/`, never deleted.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
+import os
 from pathlib import Path
 
 import jax
@@ -18,13 +28,99 @@ import orbax.checkpoint as ocp
 # Orbax logs every save at INFO; the run loop reports what matters.
 logging.getLogger("absl").setLevel(logging.WARNING)
 
+DIGEST = "sha256.json"  # in each checkpoint dir, written last
+FORMAT = "format.json"  # in checkpoints/: which chunks predate digests
+SET_ASIDE = "set-aside"  # in checkpoints/: skipped checkpoints, kept for inspection (orbax ignores the name)
+
 
 class CheckpointError(RuntimeError):
     pass
 
 
+def _file_digests(step_dir: Path, sync: bool = False) -> dict[str, str]:
+    """{path relative to step_dir: sha256} of every file but the digest itself; `sync`
+    flushes each file to disk first, so the digest is never durable before the data."""
+    out = {}
+    for f in sorted(p for p in step_dir.rglob("*") if p.is_file() and p.name != DIGEST):
+        with open(f, "rb") as fh:
+            if sync:
+                os.fsync(fh.fileno())
+            out[str(f.relative_to(step_dir))] = hashlib.file_digest(fh, "sha256").hexdigest()
+    return out
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    """Write, flush, rename: a reader sees the whole file or none of it."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, sort_keys=True)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def _mismatch(expected: dict, actual: dict) -> str | None:
+    """The first difference between two digest maps, in words; None if they agree."""
+    for name in sorted(expected.keys() | actual.keys()):
+        if name not in actual:
+            return f"file {name} is missing"
+        if name not in expected:
+            return f"file {name} was not in the checkpoint when it was written"
+        if expected[name] != actual[name]:
+            return f"digest mismatch in {name}"
+    return None
+
+
+def _saved_leaf(raw, path, leaf):
+    """The array at `path` (a jax key path) in orbax's raw restore, checked against `leaf`."""
+    node = raw
+    for key in path:
+        name = getattr(key, "name", getattr(key, "key", getattr(key, "idx", None)))
+        node = node[name] if isinstance(node, list) or name in node else node[str(name)]
+    if node.shape != leaf.shape or node.dtype != leaf.dtype:
+        raise ValueError(f"{jax.tree_util.keystr(path)}: saved {node.dtype}{list(node.shape)}, "
+                         f"expected {leaf.dtype}{list(leaf.shape)}")
+    sharding = getattr(leaf, "sharding", None)
+    return jax.device_put(node, sharding) if sharding is not None else node
+
+
+class _Format:
+    """`checkpoints/format.json`: written before the first checkpoint with a digest.
+
+    Checkpoints written before digests existed have no `sha256.json`. They are accepted
+    unverified, but only if they predate digests: the directory has no format file (no
+    digest-aware writer ever saved there), or the format file lists them in
+    `predate_digests` (they were there when digests began). Any other checkpoint without
+    a digest was cut between its data and its digest, and is never trusted.
+    """
+
+    def __init__(self, directory: Path):
+        self.path = directory / FORMAT
+
+    def predates_digests(self, chunk: int) -> bool:
+        if not self.path.exists():
+            return True
+        try:
+            return chunk in json.loads(self.path.read_text())["predate_digests"]
+        except (OSError, ValueError, KeyError, TypeError):
+            return False  # an unreadable format file trusts nothing undigested
+
+    def ensure(self, undigested: list[int]) -> None:
+        if not self.path.exists():
+            _write_json_atomic(self.path, {"version": 1, "digest": "sha256 per file",
+                                           "predate_digests": sorted(undigested)})
+
+
 class Checkpointer:
-    """Saves `(state, chunk)` under `run_dir/checkpoints/<chunk>`; keeps the last `keep`."""
+    """Saves `(state, chunk)` under `run_dir/checkpoints/<chunk>`; keeps the last `keep`.
+
+    After `restore`, `skipped` holds one line per checkpoint it passed over (newest first).
+    """
 
     def __init__(self, run_dir: str | Path, keep: int = 3):
         if keep < 1:
@@ -34,30 +130,132 @@ class Checkpointer:
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False),
         )
+        self.format = _Format(self.directory)
+        self.skipped: list[str] = []
 
     def save(self, chunk: int, state) -> None:
         """`chunk`: the number of chunks completed when `state` was reached."""
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.format.ensure([s for s in self.manager.all_steps() if not (self._step_dir(s) / DIGEST).exists()])
+        # Checkpoints at or past `chunk` belong to a timeline abandoned by a fallback; orbax
+        # would refuse the save (or keep the stale one as "latest"), so set them aside.
+        stale = [s for s in self.manager.all_steps() if s >= chunk]
+        for s in stale:
+            self._set_aside(s)
+        if stale:
+            self.manager.reload()
         self.manager.save(chunk, args=ocp.args.StandardSave(state), force=True)
         self.manager.wait_until_finished()
+        step_dir = self._step_dir(chunk)
+        _write_json_atomic(step_dir / DIGEST, _file_digests(step_dir, sync=True))
 
     def latest(self) -> int | None:
+        """The newest checkpoint, verified or not (see `latest_verified`)."""
         return self.manager.latest_step()
 
-    def restore(self, like, chunk: int | None = None):
-        """Restore into the structure (and shapes, dtypes) of `like`."""
-        chunk = self.latest() if chunk is None else chunk
-        if chunk is None:
-            raise CheckpointError(f"no checkpoint in {self.directory}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+    def latest_verified(self) -> int | None:
+        """The newest chunk whose checkpoint verifies (or predates digests); None if none."""
+        return next((s for s in self._steps_newest_first() if self.verify(s) is None), None)
+
+    def verify(self, chunk: int) -> str | None:
+        """None if checkpoint `chunk` matches its digest (or predates digests); else why not."""
+        step_dir = self._step_dir(chunk)
         try:
-            state = self.manager.restore(chunk, args=ocp.args.StandardRestore(abstract))
-        except Exception as err:  # orbax raises many kinds; the user needs one message
-            raise CheckpointError(
-                f"checkpoint {self.directory / str(chunk)} could not be read ({type(err).__name__}: "
-                f"{str(err).splitlines()[0] if str(err) else 'no detail'}); it may be corrupt or from "
-                "another config"
-            ) from err
-        return state, chunk
+            expected = json.loads((step_dir / DIGEST).read_text())
+        except FileNotFoundError:
+            if self.format.predates_digests(chunk):
+                return None  # written before digests existed: accepted unverified
+            return "no digest (cut before its digest was written)"
+        except (OSError, ValueError) as err:
+            return f"digest file unreadable ({type(err).__name__})"
+        if not isinstance(expected, dict):
+            return "digest file unreadable (not a mapping)"
+        try:
+            return _mismatch(expected, _file_digests(step_dir))
+        except OSError as err:
+            return f"could not be read ({type(err).__name__}: {err.strerror or err})"
+
+    def restore(self, like, chunk: int | None = None):
+        """Restore into the structure (and shapes, dtypes) of `like`: `(state, chunk)`.
+
+        With `chunk` None: the newest checkpoint that verifies and reads; the ones passed
+        over are described in `self.skipped` and moved to `checkpoints/set-aside/`.
+        """
+        self.skipped = []
+        if chunk is not None:
+            return self._restore_one(like, chunk), chunk
+        steps = self._steps_newest_first()
+        if not steps:
+            raise CheckpointError(f"no checkpoint in {self.directory}")
+        reasons = {}
+        for step in steps:
+            try:
+                state = self._restore_one(like, step)
+            except CheckpointError as err:
+                reasons[step] = err.reason
+                continue
+            self._skip(reasons)
+            return state, step
+        newest = steps[0]
+        raise CheckpointError(f"checkpoints in {self.directory} could not be read: none of {len(steps)} verifies "
+                              f"and restores (the newest, chunk {newest}: {reasons[newest]})")
 
     def close(self) -> None:
         self.manager.close()
+
+    # ------------------------------------------------------------------ internals
+
+    def _step_dir(self, chunk: int) -> Path:
+        return self.directory / str(chunk)
+
+    def _steps_newest_first(self) -> list[int]:
+        return sorted(self.manager.all_steps(), reverse=True)
+
+    def _restore_one(self, like, chunk: int):
+        """Checkpoint `chunk` if it verifies and reads; CheckpointError (with `.reason`) if not."""
+        reason = self.verify(chunk) if self._step_dir(chunk).is_dir() else "no such checkpoint"
+        if reason is None:
+            try:
+                if not (self._step_dir(chunk) / DIGEST).exists():  # predates digests (verify said so)
+                    return self._restore_by_name(like, chunk)
+                abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+                return self.manager.restore(chunk, args=ocp.args.StandardRestore(abstract))
+            except Exception as err:  # orbax raises many kinds; the user needs one message
+                detail = str(err).splitlines()[0][:200] if str(err) else "no detail"
+                reason = (f"could not be read ({type(err).__name__}: {detail}); it may be corrupt or from "
+                          "another config")
+        error = CheckpointError(f"checkpoint {self._step_dir(chunk)}: {reason}")
+        error.reason = reason
+        raise error
+
+    def _restore_by_name(self, like, chunk: int):
+        """A checkpoint from before digests, leaf by leaf into `like`. Its code's state had no
+        empty fields (such as `Transition.info = None`, added since), which orbax's structure
+        check would refuse; every array of `like` must still be there, with its shape and dtype."""
+        raw = self.manager.restore(chunk, args=ocp.args.StandardRestore())
+        n_saved = len(jax.tree.leaves(raw))
+        if n_saved != len(jax.tree.leaves(like)):
+            raise ValueError(f"{n_saved} arrays saved, the state has {len(jax.tree.leaves(like))}")
+        return jax.tree_util.tree_map_with_path(lambda path, leaf: _saved_leaf(raw, path, leaf), like)
+
+    def _skip(self, reasons: dict[int, str]) -> None:
+        """Record and set aside the checkpoints a fallback passed over (newest first)."""
+        for step, reason in reasons.items():
+            where = self._set_aside(step)
+            kept = f"moved to {where}" if where else "left in place"
+            self.skipped.append(f"checkpoint {self._step_dir(step)} skipped: {reason}; {kept}, not deleted")
+        if reasons:
+            self.manager.reload()
+
+    def _set_aside(self, chunk: int) -> Path | None:
+        """Move checkpoint `chunk` under checkpoints/set-aside/ (a fresh name); None if it cannot move."""
+        aside = self.directory / SET_ASIDE
+        target, n = aside / str(chunk), 1
+        while target.exists():
+            target, n = aside / f"{chunk}.{n}", n + 1
+        try:
+            aside.mkdir(exist_ok=True)
+            os.rename(self._step_dir(chunk), target)
+        except OSError:
+            return None  # e.g. a read-only run dir: restoring still works, saving will say why not
+        return target

@@ -2,7 +2,6 @@
 signals, and clear errors for missing or corrupt checkpoints."""
 
 import json
-import os
 import random
 import shutil
 import signal
@@ -117,16 +116,16 @@ def test_resume_without_a_run_or_checkpoint_fails_clearly(tmp_path, capsys):
 
 def test_corrupt_checkpoint_fails_with_a_message_not_a_traceback(tmp_path):
     _main(tmp_path / "r", *SMALL["ppo"])
+    # Every checkpoint: with one good one left, --resume would fall back to it.
     ckpt = tmp_path / "r" / "checkpoints"
-    latest = max(ckpt.iterdir(), key=lambda p: int(p.name))
-    for f in latest.rglob("*"):
+    for f in ckpt.rglob("*"):
         if f.is_file():
             f.write_bytes(b"garbage")
     p = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(tmp_path / "r"), "--no-progress"],
                        cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert p.returncode == 1, p.stderr
     assert "could not be read" in p.stderr and "Traceback" not in p.stderr
-    assert os.path.exists(latest)  # nothing was deleted
+    assert sorted(p.name for p in ckpt.iterdir() if p.is_dir()) == ["2", "3", "4"]  # nothing deleted or moved
 
 
 def test_time_budget_stops_early_evaluates_and_resume_finishes_bit_identical(tmp_path):
