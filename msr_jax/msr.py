@@ -21,6 +21,7 @@ Public API: :func:`gaussian_kl`, :func:`sample_goal_perturbations`, :func:`msr_l
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 from typing import Any, Callable
 
@@ -39,6 +40,7 @@ __all__ = [
 ]
 
 MARGINS = ("sample", "batch")
+INDEX_MAX = 2**31 - 1  # XLA indexes the policy's rows with int32
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -48,25 +50,53 @@ def _is_tracer(x: Any) -> bool:
     return isinstance(x, jax.core.Tracer)
 
 
+def _concrete(name: str, value: Any) -> np.ndarray | None:
+    """`value` as a float64 array, or None if it is absent or traced (under jit / vmap / grad)."""
+    if value is None or _is_tracer(value):
+        return None
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number (or an array of them), got {value!r}") from exc
+
+
 def _check_nonneg(name: str, value: Any) -> None:
-    """Raise ValueError if ``value`` is concrete and has an entry < 0 (or NaN).
+    """Raise ValueError if ``value`` is concrete and has an entry < 0, NaN or infinite.
 
     Traced values (under jit / vmap / grad) are not checked.
     """
-    if value is None or _is_tracer(value):
+    arr = _concrete(name, value)
+    if arr is None:
         return
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a number >= 0 (or an array of them), got {value!r}") from exc
-    if not np.all(arr >= 0):  # also catches NaN
+    if not np.all(np.isfinite(arr)):  # inf eps' or lambda makes the loss inf or NaN, not an error
+        raise ValueError(f"{name} must be finite (every entry), got {value!r}")
+    if not np.all(arr >= 0):
         raise ValueError(f"{name} must be >= 0 (every entry), got {value!r}")
 
 
 def _check_num_perturbations(n: Any) -> int:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ValueError(f"num_perturbations must be a positive Python int (>= 1), got {n!r}")
-    return int(n)
+    return _check_rows(int(n), int(n))
+
+
+def _check_rows(n: int, rows: int) -> int:
+    """`n` if the `rows` it makes (goals, or policy rows) fit an int32 index; ValueError otherwise."""
+    if rows > INDEX_MAX:
+        raise ValueError(f"num_perturbations N = {n} is too large: {rows} rows, beyond the int32 index limit "
+                         "2**31 - 1")
+    return n
+
+
+def _check_box(low: Any, high: Any) -> None:
+    """Concrete goal bounds must not be NaN, and goal_low <= goal_high in every dimension."""
+    lo, hi = _concrete("goal_low", low), _concrete("goal_high", high)
+    for name, arr in (("goal_low", lo), ("goal_high", hi)):
+        if arr is not None and np.any(np.isnan(arr)):
+            raise ValueError(f"{name} has NaN entries: {arr.tolist()}")
+    if lo is not None and hi is not None and np.any(lo > hi):
+        dims = np.flatnonzero(np.broadcast_to(lo > hi, np.broadcast_shapes(lo.shape, hi.shape))).tolist()
+        raise ValueError(f"goal_low > goal_high (dimension(s) {dims}): low {lo.tolist()}, high {hi.tolist()}")
 
 
 def _as_goal_vector(name: str, value: Any, goal_dim: int) -> jax.Array:
@@ -115,10 +145,25 @@ def _to_mean_log_std(out: Any) -> tuple[jax.Array, jax.Array]:
             "policy_fn must return (mean, log_std) or a distribution object with .loc and "
             f".scale_diag/.scale, got {type(out).__name__}"
         )
-    # State-independent log_std (e.g. shape [A]) is broadcast to the batch.
-    log_std = jnp.broadcast_to(log_std, jnp.broadcast_shapes(log_std.shape, mean.shape))
-    mean = jnp.broadcast_to(mean, log_std.shape)
     return mean, log_std
+
+
+def _policy_output(out: Any, rows: int, what: str = "policy_fn") -> tuple[jax.Array, jax.Array]:
+    """(mean, log_std) `[rows, A]` of a policy output; ValueError naming the shapes otherwise.
+
+    A state-independent log_std (shape [A], [1, A] or scalar) is broadcast to the batch. Any
+    other mismatch is refused: broadcasting `[rows]` against `[rows, 1]` would give `[rows, rows]`
+    and sum the KL over the batch.
+    """
+    mean, log_std = _to_mean_log_std(out)
+    if mean.ndim != 2 or mean.shape[0] != rows:
+        raise ValueError(f"{what}: mean must have shape [rows, A] = [{rows}, A], got shape {tuple(mean.shape)}"
+                         + (" (a squeezed action dim? A = 1 needs shape [rows, 1])" if mean.ndim == 1 else ""))
+    a = mean.shape[1]
+    if log_std.shape not in (mean.shape, (a,), (1, a), ()):
+        raise ValueError(f"{what}: log_std must have the shape of mean, [rows, A] = {list(mean.shape)} (or [A] = "
+                         f"[{a}]), got shape {tuple(log_std.shape)}")
+    return mean, jnp.broadcast_to(log_std, mean.shape)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -143,6 +188,7 @@ def sample_goal_perturbations(key, num_perturbations, goal_shape_or_batch_shape,
         shape = tuple(int(s) for s in goal_shape_or_batch_shape)
     if len(shape) == 0:
         raise ValueError("goal_shape_or_batch_shape must have at least one (goal) dimension")
+    _check_rows(n, n * int(np.prod(shape[:-1], dtype=object)))
     _check_nonneg("epsilon", epsilon)
     eps = _as_goal_vector("epsilon", epsilon, shape[-1])
     dtype = jnp.result_type(float)
@@ -207,13 +253,14 @@ def msr_loss(
     _check_nonneg("strength", strength)
     _check_nonneg("epsilon", epsilon)
     goal, m, g_dim = _check_batch(obs, goal)
+    _check_box(goal_low, goal_high)
     eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
     perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, goal_low, goal_high, g_dim)
     if clean is None:
         (mean_c, log_std_c), (mean_p, log_std_p) = _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
     else:
-        mean_c, log_std_c = _check_clean(clean, m)
         mean_p, log_std_p = _perturbed(policy_fn, params, obs, perturbed_goal)
+        mean_c, log_std_c = _check_clean(clean, m, mean_p.shape[-1])
     clean = {"clean_mean": mean_c, "clean_log_std": log_std_c}  # with their gradient, for reuse
     if stop_gradient_clean:
         mean_c, log_std_c = jax.lax.stop_gradient(mean_c), jax.lax.stop_gradient(log_std_c)
@@ -234,6 +281,10 @@ def _check_batch(obs, goal):
     if goal.ndim != 2:
         raise ValueError(f"goal must have shape [M, G], got shape {tuple(goal.shape)}")
     m, g_dim = goal.shape
+    if m == 0:
+        raise ValueError(f"empty batch: goal has shape {tuple(goal.shape)} (M = 0 samples)")
+    if g_dim == 0:
+        raise ValueError(f"goal has no dimensions to perturb: shape {tuple(goal.shape)} (G = 0)")
     for leaf in jax.tree.leaves(obs):
         if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != m:
             raise ValueError(f"every obs leaf must have leading dimension M = {m}, got shape {jnp.shape(leaf)}")
@@ -243,9 +294,10 @@ def _check_batch(obs, goal):
 
 
 def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int) -> jax.Array:
-    """The goal offsets `[N, M, G]`: given, or sampled U(-eps', eps') per goal dimension."""
+    """The goal offsets `[N, M, G]`: given, or sampled U(-eps', eps') per goal dimension.
+    The policy sees (N + 1)·M rows, so N is refused (before anything is allocated) past int32."""
     if perturbations is None:
-        n = _check_num_perturbations(num_perturbations)
+        n = _check_rows(_check_num_perturbations(num_perturbations), (num_perturbations + 1) * m)
         if epsilon is None:
             raise ValueError("epsilon is required when perturbations is not given")
         _as_goal_vector("epsilon", epsilon, g_dim)
@@ -257,7 +309,10 @@ def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int)
         raise ValueError(f"perturbations must have shape [N, M, G], got shape {tuple(perturbations.shape)}")
     if epsilon is not None:
         _as_goal_vector("epsilon", epsilon, g_dim)
-    n = perturbations.shape[0]
+    n = _check_rows(perturbations.shape[0], (perturbations.shape[0] + 1) * m)
+    given = _concrete("perturbations", perturbations)
+    if given is not None and not np.all(np.isfinite(given)):
+        raise ValueError("perturbations must be finite (every entry)")
     try:
         return jnp.broadcast_to(perturbations, (n, m, g_dim))
     except ValueError as exc:
@@ -285,10 +340,7 @@ def _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal):
         return jnp.broadcast_to(x[None], (n + 1,) + x.shape).reshape(((n + 1) * m,) + x.shape[1:])
 
     goals = jnp.concatenate([goal[None], perturbed_goal], axis=0).reshape((n + 1) * m, g_dim)
-    mean, log_std = _to_mean_log_std(policy_fn(params, jax.tree.map(tile, obs), goals))
-    if mean.ndim != 2 or mean.shape[0] != (n + 1) * m:
-        raise ValueError(f"policy_fn must return mean and log_std of shape [rows, A] = [{(n + 1) * m}, A], got "
-                         f"shape {tuple(mean.shape)}")
+    mean, log_std = _policy_output(policy_fn(params, jax.tree.map(tile, obs), goals), (n + 1) * m)
     mean, log_std = (x.reshape((n + 1, m) + x.shape[1:]) for x in (mean, log_std))
     return (mean[0], log_std[0]), (mean[1:], log_std[1:])
 
@@ -301,17 +353,16 @@ def _perturbed(policy_fn, params, obs, perturbed_goal):
         x = jnp.asarray(x)
         return jnp.broadcast_to(x[None], (n,) + x.shape).reshape((n * m,) + x.shape[1:])
 
-    mean, log_std = _to_mean_log_std(policy_fn(params, jax.tree.map(tile, obs), perturbed_goal.reshape(n * m, g_dim)))
-    if mean.ndim != 2 or mean.shape[0] != n * m:
-        raise ValueError(f"policy_fn must return mean and log_std of shape [rows, A] = [{n * m}, A], got "
-                         f"shape {tuple(mean.shape)}")
+    mean, log_std = _policy_output(policy_fn(params, jax.tree.map(tile, obs), perturbed_goal.reshape(n * m, g_dim)),
+                                   n * m)
     return tuple(x.reshape((n, m) + x.shape[1:]) for x in (mean, log_std))
 
 
-def _check_clean(clean, m: int):
-    mean, log_std = _to_mean_log_std(clean)
-    if mean.ndim != 2 or mean.shape[0] != m:
-        raise ValueError(f"clean must be (mean, log_std) of shape [M, A] = [{m}, A], got shape {tuple(mean.shape)}")
+def _check_clean(clean, m: int, a: int):
+    """The caller's clean (mean, log_std), which must be `[M, A]` with the policy's A."""
+    mean, log_std = _policy_output(clean, m, "clean")
+    if mean.shape[1] != a:
+        raise ValueError(f"clean has A = {mean.shape[1]} actions, the policy returns A = {a}")
     return mean, log_std
 
 
@@ -347,8 +398,9 @@ class MSRConfig:
     clip_to_goal_box: bool = True
 
     def __post_init__(self):
-        def real(x):
-            return isinstance(x, (numbers.Real, np.floating, np.integer)) and not isinstance(x, bool)
+        def real(x):  # finite: an inf eps', beta or lambda only shows up as a NaN loss later
+            return (isinstance(x, (numbers.Real, np.floating, np.integer)) and not isinstance(x, bool)
+                    and math.isfinite(x))
 
         if not isinstance(self.enabled, (bool, np.bool_)):
             raise ValueError(f"MSRConfig.enabled must be True or False, got {self.enabled!r}")
@@ -358,19 +410,19 @@ class MSRConfig:
                 entries = tuple(np.asarray(eps, dtype=object).reshape(-1).tolist())
                 if len(entries) == 0 or not all(real(e) and e >= 0 for e in entries):
                     raise ValueError(
-                        "MSRConfig.epsilon must be None, a number >= 0 or a non-empty tuple of "
-                        f"numbers >= 0, got {eps!r}"
+                        "MSRConfig.epsilon must be None, a finite number >= 0 or a non-empty tuple of "
+                        f"them, got {eps!r}"
                     )
                 object.__setattr__(self, "epsilon", tuple(float(e) for e in entries))
             elif not (real(eps) and eps >= 0):
                 raise ValueError(
-                    "MSRConfig.epsilon must be None, a number >= 0 or a non-empty tuple of "
-                    f"numbers >= 0, got {eps!r}"
+                    "MSRConfig.epsilon must be None, a finite number >= 0 or a non-empty tuple of "
+                    f"them, got {eps!r}"
                 )
         if not (real(self.beta) and self.beta >= 0):
-            raise ValueError(f"MSRConfig.beta must be a number >= 0, got {self.beta!r}")
+            raise ValueError(f"MSRConfig.beta must be a finite number >= 0, got {self.beta!r}")
         if not (real(self.strength) and self.strength >= 0):
-            raise ValueError(f"MSRConfig.strength must be a number >= 0, got {self.strength!r}")
+            raise ValueError(f"MSRConfig.strength must be a finite number >= 0, got {self.strength!r}")
         n = self.num_perturbations
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"MSRConfig.num_perturbations must be an int >= 1, got {n!r}")

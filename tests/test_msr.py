@@ -529,3 +529,115 @@ def test_msr_config_defaults_and_validation():
         assert "\n" not in str(ei.value)
     with pytest.raises(ValueError, match="'sample', 'batch'"):
         MSRConfig(margin="x")
+
+
+# ----------------------------------------------------------------------------- bad input, named in one line
+
+W_ONE = np.array([[1.0, 2.0]], dtype=np.float32)  # A = 1 action from G = 2 goal dims
+
+
+def _one_action(shape_mean, shape_log_std):
+    """A linear A = 1 policy whose mean / log_std are reshaped by the given functions of the rows."""
+    def policy(params, obs, goal):
+        mean = goal @ params.T  # [rows, 1]
+        rows = mean.shape[0]
+        return mean.reshape(shape_mean(rows)), jnp.full(shape_log_std(rows), math.log(SIGMA))
+    return policy
+
+
+def _raises_one_line(expected: str, fn, *args, **kwargs):
+    with pytest.raises(ValueError) as err:
+        fn(*args, **kwargs)
+    assert str(err.value) == expected
+
+
+def test_one_action_policy_is_computed_by_hand_and_a_squeezed_output_is_refused():
+    obs, goal = jnp.zeros((2, 3)), jnp.zeros((2, G))
+    kw = dict(perturbations=PERT, beta=0.0)
+    # [rows, 1]: KL_ij = (w . d_ij)^2 / (2 sigma^2) = 2 (d1 + 2 d2)^2
+    kl = 2.0 * (PERT[..., 0] + 2.0 * PERT[..., 1]) ** 2  # [[0.02, 0.08], [0.18, 0.18]]
+    loss, info = msr_loss(_one_action(lambda r: (r, 1), lambda r: (r, 1)), W_ONE, obs, goal, None, **kw)
+    np.testing.assert_allclose(loss, kl.mean(), rtol=1e-5)
+    np.testing.assert_allclose(info["kl_max"], 0.18, rtol=1e-5)
+    rows = 3 * 2  # (N + 1) M
+    squeezed = f"policy_fn: mean must have shape [rows, A] = [{rows}, A], got shape ({rows},) (a squeezed action dim? " \
+               "A = 1 needs shape [rows, 1])"
+    for log_std_shape in (lambda r: (r,), lambda r: (r, 1)):  # the second broadcast to [rows, rows] before
+        _raises_one_line(squeezed, msr_loss, _one_action(lambda r: (r,), log_std_shape), W_ONE, obs, goal, None, **kw)
+    _raises_one_line(f"policy_fn: log_std must have the shape of mean, [rows, A] = [{rows}, 1] (or [A] = [1]), "
+                     f"got shape ({rows},)",
+                     msr_loss, _one_action(lambda r: (r, 1), lambda r: (r,)), W_ONE, obs, goal, None, **kw)
+    _raises_one_line("policy_fn: log_std must have the shape of mean, [rows, A] = [4, 1] (or [A] = [1]), got shape (4, 2)",
+                     msr_loss, _one_action(lambda r: (r, 1), lambda r: (r, 2)), W_ONE, obs, goal, None, **kw,
+                     clean=(jnp.zeros((2, 1)), jnp.zeros((2, 1))))
+    _raises_one_line("clean: mean must have shape [rows, A] = [2, A], got shape (2,) (a squeezed action dim? "
+                     "A = 1 needs shape [rows, 1])",
+                     msr_loss, _one_action(lambda r: (r, 1), lambda r: (r, 1)), W_ONE, obs, goal, None, **kw,
+                     clean=(jnp.zeros(2), jnp.zeros(2)))
+    _raises_one_line("clean has A = 2 actions, the policy returns A = 1",
+                     msr_loss, _one_action(lambda r: (r, 1), lambda r: (r, 1)), W_ONE, obs, goal, None, **kw,
+                     clean=(jnp.zeros((2, 2)), jnp.zeros((2, 2))))
+
+
+def test_empty_batch_and_too_many_perturbations_are_named():
+    key = jax.random.PRNGKey(0)
+    obs, goal = jnp.zeros((3, 3)), jnp.zeros((3, G))
+    _raises_one_line("empty batch: goal has shape (0, 2) (M = 0 samples)",
+                     msr_loss, linear_policy, lin_params(), jnp.zeros((0, 3)), jnp.zeros((0, G)), key, epsilon=0.1)
+    _raises_one_line("goal has no dimensions to perturb: shape (3, 0) (G = 0)",
+                     msr_loss, linear_policy, lin_params(), obs, jnp.zeros((3, 0)), key, epsilon=0.1)
+    n = 2**70
+    _raises_one_line(f"num_perturbations N = {n} is too large: {n} rows, beyond the int32 index limit 2**31 - 1",
+                     msr_loss, linear_policy, lin_params(), obs, goal, key, epsilon=0.1, num_perturbations=n)
+    # N itself fits, (N + 1) M = (2**30 + 1) * 3 = 3221225475 policy rows do not.
+    _raises_one_line("num_perturbations N = 1073741824 is too large: 3221225475 rows, beyond the int32 index limit "
+                     "2**31 - 1", msr_loss, linear_policy, lin_params(), obs, goal, key, epsilon=0.1,
+                     num_perturbations=2**30)
+    _raises_one_line("num_perturbations N = 1073741824 is too large: 3221225472 rows, beyond the int32 index limit "
+                     "2**31 - 1", sample_goal_perturbations, key, 2**30, (3, G), 0.1)
+
+
+def test_goal_box_and_non_finite_hyperparameters_are_named():
+    obs, goal = jnp.zeros((2, 3)), jnp.zeros((2, G))
+
+    def call(**kw):
+        return msr_loss(linear_policy, lin_params(), obs, goal, jax.random.PRNGKey(0), **{"epsilon": 0.1, **kw})
+
+    _raises_one_line("goal_low > goal_high (dimension(s) [1]): low [-1.0, 1.0], high [1.0, 0.5]",
+                     call, goal_low=[-1.0, 1.0], goal_high=[1.0, 0.5])
+    _raises_one_line("goal_low has NaN entries: [nan, 0.0]", call, goal_low=[np.nan, 0.0])
+    _raises_one_line("epsilon must be finite (every entry), got inf", call, epsilon=np.inf)
+    _raises_one_line("epsilon must be finite (every entry), got [0.1, inf]", call, epsilon=[0.1, np.inf])
+    _raises_one_line("beta must be finite (every entry), got inf", call, beta=float("inf"))
+    _raises_one_line("strength must be finite (every entry), got nan", call, strength=float("nan"))
+    _raises_one_line("perturbations must be finite (every entry)", call,
+                     perturbations=np.where(PERT == 0.3, np.inf, PERT))
+    # A box with low == high in a dimension (a goal coordinate the task fixes) is fine.
+    loss, _ = call(goal_low=[-1.0, 0.0], goal_high=[1.0, 0.0], beta=0.0, perturbations=PERT)
+    # d2 clipped to 0 (goal 0 is inside the box): KL = 2 d1^2 -> [[0.02, 0], [0.18, 0.02]]
+    np.testing.assert_allclose(loss, (0.02 + 0.18 + 0.02) / 4, rtol=1e-4)
+
+
+def test_traced_non_finite_hyperparameters_still_trace():
+    obs, goal = jnp.zeros((2, 3)), jnp.zeros((2, G))
+
+    def loss(beta, strength, eps):
+        return msr_loss(linear_policy, lin_params(), obs, goal, jax.random.PRNGKey(0), epsilon=eps, beta=beta,
+                        strength=strength, goal_low=-eps, goal_high=eps)[0]
+
+    # Traced values are not checked (no raise); the arithmetic then runs as written:
+    assert float(jax.jit(loss)(0.0, jnp.inf, 0.1)) == np.inf  # inf * a positive mean KL
+    assert float(jax.jit(loss)(jnp.inf, 1.0, 0.1)) == 0.0  # max(KL - inf, 0) = 0
+    hinge = float(loss(0.0, 1.0, 0.1))  # mean KL, beta 0
+    assert hinge > 0.0
+    np.testing.assert_allclose(jax.vmap(loss, in_axes=(0, None, None))(jnp.array([0.0, jnp.inf]), 1.0, 0.1),
+                               [hinge, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(jax.grad(loss, argnums=1)(0.0, jnp.inf, 0.1), hinge, rtol=1e-6)  # d/d lambda
+
+
+def test_msr_config_refuses_non_finite_values():
+    for kw, field in ((dict(beta=float("inf")), "beta"), (dict(strength=np.float32("nan")), "strength"),
+                      (dict(epsilon=float("inf")), "epsilon"), (dict(epsilon=(0.1, float("inf"))), "epsilon")):
+        with pytest.raises(ValueError, match=f"MSRConfig.{field} must be .*finite") as err:
+            MSRConfig(**kw)
+        assert "\n" not in str(err.value)
