@@ -45,6 +45,7 @@ from __future__ import annotations
 import mmap
 import os
 import pickle
+import queue
 import subprocess
 import sys
 import threading
@@ -142,8 +143,13 @@ class _SharedBlock:
 # A stub package module lets `envs.hostpool` and the factory's module (e.g.
 # `envs.vvc.jsbsim_sim`) import without executing `envs/__init__.py`.
 _BOOT = r"""
-import signal, sys, types, importlib.util
+import os, signal, sys, types, importlib.util
 signal.signal(signal.SIGINT, signal.SIG_IGN)
+if sys.platform.startswith("linux"):  # killed with the parent, even when stopped (SIGSTOP) or in a new session
+    import ctypes
+    ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
+    if os.getppid() != int(sys.argv[6]):  # the parent died before prctl
+        sys.exit(0)
 path, pkg, pkg_dir = sys.argv[1], sys.argv[2], sys.argv[3]
 if pkg:
     stub = types.ModuleType(pkg)
@@ -246,6 +252,46 @@ def _serve(conn, views, sims, lo, hi, names, parent_pid) -> None:
 
 
 # ----------------------------------------------------------------------------- parent side
+
+
+class _Spawner:
+    """Starts every worker from one thread that lives as long as the process. Linux sends the
+    parent-death signal when the *thread* that started a child ends, and a respawn may come from
+    one of XLA's callback threads, which come and go."""
+
+    def __init__(self):
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        threading.Thread(target=self._serve, name="hostpool-spawner", daemon=True).start()
+
+    def _serve(self):
+        while True:
+            fn, box, done = self._jobs.get()
+            try:
+                box.append((True, fn()))
+            except BaseException as err:  # handed to the caller
+                box.append((False, err))
+            done.set()
+
+    def run(self, fn):
+        box, done = [], threading.Event()
+        self._jobs.put((fn, box, done))
+        done.wait()
+        ok, value = box[0]
+        if not ok:
+            raise value
+        return value
+
+
+_SPAWNER: _Spawner | None = None
+_SPAWNER_LOCK = threading.Lock()
+
+
+def _spawner() -> _Spawner:
+    global _SPAWNER
+    with _SPAWNER_LOCK:
+        if _SPAWNER is None:
+            _SPAWNER = _Spawner()
+        return _SPAWNER
 
 
 class _Worker:
@@ -396,7 +442,8 @@ class HostPool:
         here = os.path.abspath(__file__)
         cmd = [sys.executable, "-c", _BOOT, here, pkg, pkg_dir, str(fd_c), str(fd_m), str(os.getpid())]
         try:
-            w.proc = subprocess.Popen(cmd, pass_fds=(fd_c, fd_m), env=self._worker_env, close_fds=True)
+            w.proc = _spawner().run(lambda: subprocess.Popen(cmd, pass_fds=(fd_c, fd_m), env=self._worker_env,
+                                                              close_fds=True))
         finally:
             child_end.close()
         w.conn = parent_end

@@ -266,14 +266,17 @@ def _signal_status(pid: int) -> str:
         return "unknown"
 
 
-@pytest.mark.parametrize("mode", ["exit", "raise", "sigint", "sigkill"])
+@pytest.mark.parametrize("mode", ["exit", "raise", "sigint", "sigkill", "stopped"])
 def test_no_orphans_when_the_parent_ends(mode):
+    """`stopped`: the parent in its own session (setsid), one worker stopped (SIGSTOP, so it cannot
+    poll for its parent), then the parent SIGKILLed: the kernel's parent-death signal ends it."""
     script = _SCRIPT.format(root=ROOT, envs=os.path.join(ROOT, "envs"), tests=os.path.join(ROOT, "tests"))
     proc = subprocess.Popen(
-        [sys.executable, "-c", script, "loop" if mode in ("sigint", "sigkill") else mode],
+        [sys.executable, "-c", script, "loop" if mode in ("sigint", "sigkill", "stopped") else mode],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=mode == "stopped",
     )
     try:
         pids = json.loads(proc.stdout.readline())
@@ -281,6 +284,9 @@ def test_no_orphans_when_the_parent_ends(mode):
         if mode == "sigint":
             time.sleep(0.2)
             proc.send_signal(signal.SIGINT)  # Ctrl-C
+        elif mode == "stopped":
+            os.kill(pids[0], signal.SIGSTOP)
+            proc.kill()
         elif mode == "sigkill":
             time.sleep(0.2)
             proc.kill()  # no atexit, no finalizer: the workers must notice on their own
@@ -296,4 +302,7 @@ def test_no_orphans_when_the_parent_ends(mode):
             proc.kill()
     if mode == "exit":
         assert proc.returncode == 0, proc.stderr.read()
-    assert _wait_gone(pids, timeout=10.0) == []
+    left = _wait_gone(pids, timeout=10.0)
+    for pid in left:  # leave no stopped orphan behind on failure
+        os.kill(pid, signal.SIGKILL)
+    assert left == []
