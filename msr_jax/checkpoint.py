@@ -9,7 +9,8 @@ does not notice a checkpoint whose bytes changed afterwards (a flipped bit, a
 bad disk), so each checkpoint also carries a content digest: the SHA-256 of
 every file in `checkpoints/<chunk>/`, written to `<chunk>/sha256.json` after
 the data is on disk. A checkpoint without that file was cut before its digest
-(a crash) and is never trusted, unless it predates digests (see `_Format`).
+(a crash) and is trusted only when it predates digests (see `_Format`) or when
+no checkpoint verifies.
 `restore` checks the digest and falls back to the newest checkpoint that
 verifies; a bad one is moved to `checkpoints/set-aside/`, never deleted.
 """
@@ -30,6 +31,7 @@ logging.getLogger("absl").setLevel(logging.WARNING)
 
 DIGEST = "sha256.json"  # in each checkpoint dir, written last
 FORMAT = "format.json"  # in checkpoints/: which chunks predate digests
+NO_DIGEST = "no digest (cut before its digest was written)"
 SET_ASIDE = "set-aside"  # in checkpoints/: skipped checkpoints, kept for inspection (orbax ignores the name)
 
 
@@ -165,7 +167,7 @@ class Checkpointer:
         except FileNotFoundError:
             if self.format.predates_digests(chunk):
                 return None  # written before digests existed: accepted unverified
-            return "no digest (cut before its digest was written)"
+            return NO_DIGEST
         except (OSError, ValueError) as err:
             return f"digest file unreadable ({type(err).__name__})"
         if not isinstance(expected, dict):
@@ -196,6 +198,16 @@ class Checkpointer:
                 continue
             self._skip(reasons)
             return state, step
+        # Nothing verifies: a run killed between its first checkpoint's data and its digest
+        # still has that checkpoint, complete as far as orbax knows; better than starting over.
+        for step in (s for s in steps if reasons[s] == NO_DIGEST):
+            try:
+                state = self._restore_one(like, step, unverified=True)
+            except CheckpointError:
+                continue
+            self._skip({s: r for s, r in reasons.items() if s != step})
+            self.skipped.append(f"chunk {step}: restored without a digest (cut before its digest was written)")
+            return state, step
         newest = steps[0]
         raise CheckpointError(f"checkpoints in {self.directory} could not be read: none of {len(steps)} verifies "
                               f"and restores (the newest, chunk {newest}: {reasons[newest]})")
@@ -211,12 +223,14 @@ class Checkpointer:
     def _steps_newest_first(self) -> list[int]:
         return sorted(self.manager.all_steps(), reverse=True)
 
-    def _restore_one(self, like, chunk: int):
-        """Checkpoint `chunk` if it verifies and reads; CheckpointError (with `.reason`) if not."""
+    def _restore_one(self, like, chunk: int, unverified: bool = False):
+        """Checkpoint `chunk` if it verifies (or `unverified`) and reads; CheckpointError (with
+        `.reason`) if not."""
         reason = self.verify(chunk) if self._step_dir(chunk).is_dir() else "no such checkpoint"
-        if reason is None:
+        if reason is None or (unverified and reason == NO_DIGEST):
+            reason = None
             try:
-                if not (self._step_dir(chunk) / DIGEST).exists():  # predates digests (verify said so)
+                if not (self._step_dir(chunk) / DIGEST).exists() and not unverified:  # predates digests
                     return self._restore_by_name(like, chunk)
                 abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
                 return self.manager.restore(chunk, args=ocp.args.StandardRestore(abstract))

@@ -131,20 +131,34 @@ def test_a_checkpoint_cut_before_its_digest_is_skipped(tmp_path, monkeypatch):
     _assert_same(state, _state(2))
 
 
-def test_nothing_that_verifies_is_one_line_and_deletes_nothing(tmp_path, monkeypatch):
+def test_a_run_killed_before_its_first_digest_restores_that_checkpoint_with_a_note(tmp_path, monkeypatch):
     ckpt = Checkpointer(tmp_path)
     monkeypatch.setattr(checkpoint, "_file_digests", _killed)
     with pytest.raises(KeyboardInterrupt):
         ckpt.save(1, _state(1))  # the first checkpoint of a run with digests, cut: not "from before digests"
     monkeypatch.undo()
+    fresh = _fresh(tmp_path)
+    state, chunk = fresh.restore(_state(0))  # orbax finalised it; nothing better exists
+    assert chunk == 1 and fresh.skipped == ["chunk 1: restored without a digest (cut before its digest was written)"]
+    _assert_same(state, _state(1))
+    with pytest.raises(CheckpointError, match=r"checkpoints/1: no digest"):
+        _fresh(tmp_path).restore(_state(0), chunk=1)  # asked for by number: verified or refused
+
+
+def test_nothing_that_verifies_is_one_line_and_deletes_nothing(tmp_path):
+    Checkpointer(tmp_path).save(1, _state(1))
+    ckdir = tmp_path / "checkpoints"
+    data = next(p for p in sorted((ckdir / "1").rglob("*")) if p.is_file() and p.name != "sha256.json"
+                and p.stat().st_size > 0)
+    raw = bytearray(data.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    data.write_bytes(bytes(raw))
     with pytest.raises(CheckpointError) as err:
         _fresh(tmp_path).restore(_state(0))
-    ckdir = tmp_path / "checkpoints"
+    name = data.relative_to(ckdir / "1")
     assert str(err.value) == (f"checkpoints in {ckdir} could not be read: none of 1 verifies and restores "
-                              "(the newest, chunk 1: no digest (cut before its digest was written))")
-    assert (ckdir / "1" / "default").is_dir()
-    with pytest.raises(CheckpointError, match=r"checkpoints/1: no digest"):
-        _fresh(tmp_path).restore(_state(0), chunk=1)
+                              f"(the newest, chunk 1: digest mismatch in {name})")
+    assert "\n" not in str(err.value) and (ckdir / "1" / "default").is_dir()
 
 
 def test_a_checkpoint_from_before_digests_restores_and_stays_accepted(tmp_path):
