@@ -74,11 +74,16 @@ def parse(argv) -> tuple[ex.Experiment, bool]:
     return ex.resumed(default.exp, exp), True
 
 
+def _fail(err, code: int):
+    print(f"error: {err}", file=sys.stderr)
+    raise SystemExit(code)
+
+
 def main(argv=None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     from msr_jax import compile_cache
     from msr_jax.checkpoint import CheckpointError
-    from msr_jax.run import TrainingDiverged, prepare_run_dir, run
+    from msr_jax.run import RunIOError, TrainingDiverged, open_run_dir, run
 
     try:
         exp, resume = parse(argv)
@@ -86,18 +91,18 @@ def main(argv=None) -> dict:
         if exp.run.run_dir is None:
             exp = exp.with_run(run_dir=f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         agent, env = ex.build(exp)
-        if not resume:
-            prepare_run_dir(exp.run.run_dir, exp.run.overwrite)  # fail before compiling
+        lock = open_run_dir(exp.run.run_dir, exp.run.overwrite, resume)  # refused if another process holds it
     except (ValueError, TypeError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2)
-    print(f"{exp.name}: {exp.algo.total_steps:,} env steps × {exp.run.num_seeds} seed(s), preset {exp.preset}")
+        _fail(err, 2)
+    print(ex.describe(exp, agent))
     try:
-        return run(agent, env, exp.run, config=ex.to_json(exp), resume=resume)
-    except (TrainingDiverged, CheckpointError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(1)
+        return run(agent, env, exp.run, config=ex.to_json(exp), resume=resume, lock=lock)
+    except (TrainingDiverged, CheckpointError, RunIOError) as err:
+        _fail(err, 1)
+    except ValueError as err:  # found once the run dir is read (e.g. --total-steps below what it trained)
+        _fail(err, 2)
     finally:
+        lock.release()
         env.close()
 
 

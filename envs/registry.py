@@ -25,6 +25,9 @@ class TaskInfo:
     physics_backends: tuple[str, ...] = ("auto",)  # what `backend` may be
     vmappable: bool = True  # seeds can be vmapped (see GoalEnv.vmappable)
     fixed_batch: bool = False  # the env is built for one batch size, `num_envs`
+    # The final evaluation's default size (episodes, achievable goals whose adjacent grids are
+    # rolled out): the paper's where the env is JAX, what a host simulator finishes in minutes else.
+    eval_size: tuple[int, int] = (1000, 100)
 
 
 def _point(num_envs, backend, sparse=False, **options):
@@ -58,7 +61,7 @@ TASKS: dict[str, TaskInfo] = {
                  physics_backends=BACKENDS),
         TaskInfo("push", "panda", _panda("push"), "Franka Panda Push of a 4 cm cube", physics_backends=BACKENDS),
         TaskInfo("vvc", "vvc", _vvc, "F-16 velocity-vector control on JSBSim, in a pool of worker processes",
-                 vmappable=False, fixed_batch=True),
+                 vmappable=False, fixed_batch=True, eval_size=(100, 2)),
     )
 }
 

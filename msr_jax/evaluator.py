@@ -74,6 +74,8 @@ class Evaluator:
         self.timings: dict = {}
         self._compiled: dict = {}
         self._thread: threading.Thread | None = None
+        self.on_call: Callable | None = None  # (rollout calls so far, None): progress
+        self._calls = 0
         self._programs: dict = {}
         self._rollout = self._program("rollout", self._rollout_one)
 
@@ -82,7 +84,7 @@ class Evaluator:
         (the periodic evaluation during training)."""
         other = copy.copy(self)
         other.num_episodes, other.num_goals, other.max_tries = int(num_episodes), int(num_goals), 10 * int(num_goals)
-        other.timings = {}
+        other.timings, other.on_call = {}, None
         return other
 
     # -- the programs (per seed; seed_map adds the seed axis)
@@ -153,6 +155,9 @@ class Evaluator:
             idx = np.minimum(np.arange(lo, lo + B), N - 1)
             args = (params, keys[:, idx], goals[:, idx], given[:, idx])
             parts.append(self._call("rollout", self._rollout, args))
+            self._calls += 1
+            if self.on_call is not None:
+                self.on_call(self._calls, None)
         ep = {}
         for k in parts[0]:
             axis = 2 if k in ("obs", "alive") else 1  # [S, T, B, ...] or [S, B, ...]
@@ -192,6 +197,7 @@ class Evaluator:
         return jnp.asarray(goal_buf), keys, count, tries
 
     def __call__(self, params, keys):
+        self._calls = 0
         t0 = time.perf_counter()
         sizes = f"keys-{self.num_episodes}-{self.num_goals}-{self.max_tries}"
         ep_keys, cand, placeholders = self._program(sizes, self._keys_one)(keys)

@@ -25,7 +25,7 @@ from typing import Annotated, Literal, Optional, Union
 import tyro
 
 from envs.registry import BACKENDS, TASKS, check_backend, task_info
-from msr_jax import presets
+from msr_jax import logger, presets
 from msr_jax.agents.ppo import PPOConfig
 from msr_jax.agents.sac import SACConfig
 from msr_jax.msr import MSRConfig
@@ -33,6 +33,9 @@ from msr_jax.msr import MSRConfig
 CONFIG_VERSION = 2
 ALGOS = ("sac", "her", "ppo")
 ALGO_NAMES = {"sac": "GC-SAC", "her": "HER", "ppo": "GC-PPO"}
+
+
+SEED_MAX = 2**31 - 2**20
 
 
 def _positive(owner: str, **values) -> None:
@@ -54,21 +57,29 @@ class RunConfig:
     overwrite: bool = False
     """Replace a run already in the run dir."""
     eval_episodes: int = 1000
-    """Episodes (sampled goals) per seed for the final success rate and J(π)."""
+    """Episodes (sampled goals) per seed for the final success rate and J(π) (vvc's default: 100)."""
     continuity_goals: int = 100
-    """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success (0: skip)."""
+    """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success (0: skip;
+    vvc's default: 2, each 3 grids of 121 episodes in the simulator pool)."""
     eval_every: int = 0
     """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
     time_budget: Optional[float] = None
-    """Minutes of training after which the run stops, checkpoints and is evaluated (resumable)."""
+    """Minutes of training after which the run stops (after the chunk in flight), checkpoints and is
+    evaluated; compilation before and the evaluation after come on top. --resume trains on."""
     checkpoint_every: int = 10
     """Save the whole train state every this many chunks (and at the end)."""
     keep_checkpoints: int = 3
     """Checkpoints kept (the newest)."""
     progress: bool = True
-    """Show a progress bar."""
+    """Show a progress bar on a terminal (else, and with --no-progress, one plain line per chunk)."""
     target_success: Optional[float] = None
     """Stop once the periodic evaluation's success rate (mean over seeds) reaches this (needs --eval-every)."""
+    devices: str = "all"
+    """Local devices the seeds are split over ("all" or a count; the most that divide
+    --num-seeds evenly). Seeds are independent: no communication, the same numbers."""
+    log: str = "tensorboard"
+    """Scalars per chunk beside metrics.csv: tensorboard (event files in the run dir), wandb
+    (offline unless WANDB_MODE says; the wandb extra) or none."""
     compile_cache: bool = True
     """Keep compiled programs in JAX's persistent cache (JAX_COMPILATION_CACHE_DIR, else
     ~/.cache/msr-jax/xla), so a second run of the same shapes starts in seconds."""
@@ -79,6 +90,14 @@ class RunConfig:
         for name in ("continuity_goals", "eval_every", "seed"):
             if getattr(self, name) < 0:
                 raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
+        logger.check(self.log)
+        if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
+            raise ValueError(f"--devices: must be 'all' or a count >= 1, got {self.devices!r}")
+        if self.seed > SEED_MAX:  # the run's keys come from seed + up to ~1e6 (evaluation, chunks)
+            raise ValueError(f"--seed: must be <= {SEED_MAX:,}, got {self.seed:,}")
+        for name in ("num_seeds", "eval_episodes", "continuity_goals", "checkpoint_every", "keep_checkpoints"):
+            if getattr(self, name) > 2**31 - 1:
+                raise ValueError(f"run.{name}: must fit in int32, got {getattr(self, name):,}")
         if self.time_budget is not None and not (self.time_budget > 0 and math.isfinite(self.time_budget)):
             raise ValueError(f"--time-budget: must be > 0 minutes, got {self.time_budget}")
         if self.target_success is not None:
@@ -133,15 +152,19 @@ class Experiment:
 
     @classmethod
     def from_preset(cls, algo: str = "her", task: str = "point", preset: str = "fast", *, msr=False,
-                    backend: str = "auto", run: RunConfig = RunConfig(), shape: str = "auto",
+                    backend: str = "auto", run: RunConfig | None = None, shape: str = "auto",
                     platform: str | None = None) -> "Experiment":
         """The preset's config of `algo` on `task`; `msr` is a bool or an `MSRConfig`;
-        `shape` "auto" takes the kind of `platform` (default: JAX's backend)."""
+        `shape` "auto" takes the kind of `platform` (default: JAX's backend). Without `run`,
+        the run's defaults with the task's evaluation size."""
         if algo not in ALGOS:
             raise ValueError(f"algo: must be one of {', '.join(ALGOS)}, got {algo!r}")
         msr = msr if isinstance(msr, MSRConfig) else MSRConfig(enabled=bool(msr))
         shape = presets.shape_for(shape, platform)
-        cfg = presets.preset(algo, task_info(task).family, task, preset, msr, shape=shape)
+        info = task_info(task)
+        cfg = presets.preset(algo, info.family, task, preset, msr, shape=shape)
+        if run is None:
+            run = RunConfig(eval_episodes=info.eval_size[0], continuity_goals=info.eval_size[1])
         return cls(task=task, backend=backend, preset=preset, shape=shape, algo=cfg, run=run)
 
     def with_algo(self, **changes) -> "Experiment":
@@ -154,8 +177,23 @@ class Experiment:
         return dataclasses.replace(self, run=dataclasses.replace(self.run, **changes))
 
 
-# What a resumed run may take from the command line; any other change is refused.
-RESUMABLE = ("run.progress", "run.time_budget", "run.compile_cache")
+# What a resumed run may take from the command line (config.json then records it); any other
+# change is refused. A larger --total-steps trains the run on (PPO's decaying learning rate, where
+# on, is then stretched over the new total).
+RESUMABLE = ("algo.total_steps", "run.progress", "run.time_budget", "run.compile_cache", "run.eval_episodes",
+             "run.continuity_goals", "run.eval_every", "run.checkpoint_every", "run.keep_checkpoints",
+             "run.target_success", "run.log", "run.devices")
+
+
+def describe(exp: "Experiment", agent) -> str:
+    """The run's header: what will train, with the steps that will actually run."""
+    steps = agent.num_chunks * agent.steps_per_chunk
+    asked = exp.algo.total_steps
+    why = ("" if steps == asked else
+           f" (asked {asked:,}: {agent.num_chunks} chunks of {agent.steps_per_chunk:,}, a whole number of "
+           f"{'rollouts' if isinstance(exp.algo, PPOConfig) else 'vector steps'} of {exp.algo.num_envs} envs)")
+    return (f"{exp.name}: {steps:,} env steps per seed{why} × {exp.run.num_seeds} seed(s), preset {exp.preset} "
+            f"({exp.shape} shape)")
 
 
 def _flag(path: str) -> str:

@@ -17,6 +17,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.ticker import EngFormatter, MaxNLocator  # noqa: E402
 
 _PANELS = (
     ("kl", r"$D_{KL}(\pi_{g+\epsilon}, \pi_g)$", "viridis"),
@@ -122,12 +123,13 @@ def training_curves(
 
     `x` falls back to `chunk` when the CSV has no such column; a `<column>_std`
     column (spread over seeds) is drawn as a band; absent columns are skipped
-    (a ValueError if none is present).
+    (a ValueError if none is present), and so is one that is 0 or NaN throughout.
     """
     data = _read_csv(metrics_csv_path)
     if x not in data:
         x = "chunk" if "chunk" in data else next(iter(data))
-    cols = [c for c in columns if c in data]
+    # A column that never moved from 0 (msr_kl with MSR off) or holds no number says nothing.
+    cols = [c for c in columns if c in data and np.isfinite(data[c]).any() and np.nanmax(np.abs(data[c])) > 0]
     if not cols:
         raise ValueError(f"{metrics_csv_path}: none of the columns {tuple(columns)} (has {tuple(data)})")
     xs = data[x]
@@ -139,6 +141,8 @@ def training_curves(
             sd = data[c + "_std"]
             ax.fill_between(xs, ys - sd, ys + sd, alpha=0.25)
         ax.set_xlabel(x)
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=4))  # few, short ticks: 1.2M, not 1200000
+        ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         ax.set_title(c)
         ax.grid(alpha=0.3)
     return _save(fig, path, title)

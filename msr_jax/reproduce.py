@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional, Sequence
@@ -84,12 +85,12 @@ class Args:
     """point, point_sparse, reach, push or vvc."""
     seeds: int = 5
     """Seeds per row (vmapped in one run; one run each on vvc)."""
-    preset: str = "paper"
-    """paper: the paper's hyper-parameters and steps; fast: many parallel envs."""
+    preset: str = "fast"
+    """fast: many parallel envs (minutes a row on a CPU); paper: the paper's hyper-parameters and steps."""
     rows: Optional[str] = None
     """Comma-separated rows (default: ppo,ppo-msr,sac,sac-msr,her,her-msr)."""
     out: Optional[str] = None
-    """Output dir (default: benchmarks/results/reproduce-<task>-<preset>-<device>/)."""
+    """Output dir (default: runs/reproduce-<task>-<preset>-<device>/)."""
     total_steps: Optional[int] = None
     """Env steps per seed for every row (default: the preset's)."""
     chunk_steps: Optional[int] = None
@@ -207,9 +208,9 @@ def _cell(entry: dict, fmt: str) -> str:
     finite = sum(x is not None for x in entry["per_seed"])
     if entry["mean"] is not None and finite < len(entry["per_seed"]):
         ours += f" [{finite}/{len(entry['per_seed'])} seeds]"  # the others had no value (no achievable goal)
-    if "paper" not in entry:
+    if entry.get("paper") is None:  # the paper gives no value here (or no paper values at all)
         return ours
-    return f"{ours} (paper {'—' if entry['paper'] is None else format(entry['paper'], fmt)})"
+    return f"{ours} (paper {format(entry['paper'], fmt)})"
 
 
 def merge_tables(earlier: dict, table: dict) -> dict:
@@ -232,22 +233,38 @@ def merge_tables(earlier: dict, table: dict) -> dict:
             "notes": notes, "merged": True}
 
 
-def render_markdown(table: dict) -> str:
-    """table.md from the dict of `build_table` (so the two files always agree)."""
+def _cells(table: dict) -> tuple[list[str], list[list[str]], str]:
+    """(header, rows of cells, the line under the title) of a table from `build_table`."""
     cols = table["columns"]
     head = ["row", *[c["label"] for c in cols], "steps / seed", "wall time (s)"]
-    lines = [f"# {table['title']}", "",
-             f"Device: {table['device']} · preset: {table['preset']} · seeds: {table['num_seeds']} · "
-             f"total wall time: {table['total_wall_time_s']:.1f} s", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     for row in table["rows"]:
         failed = f" (failed: {row['error']})".replace("|", "/") if row.get("error") else ""
-        cells = [row["name"] + failed]
-        cells += [_cell(row["metrics"][c["key"]], c["fmt"]) for c in cols]
-        cells += [f"{row['steps']:,}", f"{row['wall_time_s']:.1f}"]
-        lines.append("| " + " | ".join(cells) + " |")
+        rows.append([row["name"] + failed, *[_cell(row["metrics"][c["key"]], c["fmt"]) for c in cols],
+                     f"{row['steps']:,}", f"{row['wall_time_s']:.1f}"])
+    meta = (f"Device: {table['device']} · preset: {table['preset']} · seeds: {table['num_seeds']} · "
+            f"total wall time: {table['total_wall_time_s']:.1f} s")
+    return head, rows, meta
+
+
+def render_markdown(table: dict) -> str:
+    """table.md from the dict of `build_table` (so the two files always agree)."""
+    head, rows, meta = _cells(table)
+    lines = [f"# {table['title']}", "", meta, "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(cells) + " |" for cells in rows]
     lines += ["", *table.get("notes", [])]
     return "\n".join(lines) + "\n"
+
+
+def render_rich(table: dict):
+    """The same table for the terminal."""
+    from rich.table import Table
+
+    head, rows, meta = _cells(table)
+    out = Table(*head, title=table["title"], caption="\n".join([meta, *table.get("notes", [])]))
+    for cells in rows:
+        out.add_row(*cells)
+    return out
 
 
 def write_table(out: Path, table: dict) -> None:
@@ -270,7 +287,7 @@ class RunPlan:
     spec: dict  # compared on a rerun
     msr_hp: Optional[dict] = None  # per-run traced MSR hyper-parameters (sweeps, twins)
     seed_index: Optional[tuple[int, ...]] = None
-    heatmap_seeds: tuple[int, ...] = (0,)  # runs whose adjacent grids are drawn
+    heatmap_seeds: Optional[dict] = None  # {run index: name} of the runs whose adjacent grids are drawn
 
     @property
     def run_dir(self) -> Path:
@@ -347,7 +364,7 @@ def default_out(a: Args) -> Path:
         name = f"reproduce-{a.task}-{a.preset}-{device_tag()}"
     else:
         name = f"ablate-{a.task}-{a.algo}-{ABLATIONS[a.ablate.lower()]}-{a.preset}-{device_tag()}"
-    return Path("benchmarks/results") / name
+    return Path("runs") / name
 
 
 def _run_plan(a: Args, run_dir: Path, algo: str, msr: dict | None, seed: int, num_seeds: int, spec: dict,
@@ -396,7 +413,7 @@ def _twin_plan(a: Args, run_dir: Path, key: str) -> RunPlan:
     run_spec = {"rows": [key, TWINS[key]], "twin": True, "seed_index": list(seed_index),
                 "msr_hp": {k: v.tolist() for k, v in hp.items()}}
     run = _run_plan(a, run_dir, ROWS[key][0], {}, a.seed, 2 * a.seeds, run_spec, msr_hp=hp, seed_index=seed_index)
-    run.heatmap_seeds = (0, a.seeds)
+    run.heatmap_seeds = {0: ROWS[key][2], a.seeds: ROWS[TWINS[key]][2]}
     return run
 
 
@@ -574,7 +591,7 @@ def copy_heatmaps(out: Path, row: RowPlan, plan: Plan) -> None:
     run = plan.runs[ri]
     mults = run.env.spec.grid_multipliers
     for m in mults:
-        png = run.run_dir / heatmap_name(idx[0], m, len(mults), run.heatmap_seeds)
+        png = run.run_dir / heatmap_name(idx[0], m, len(mults), tuple(run.heatmap_seeds or (0,)))
         if png.exists():
             (out / "heatmaps").mkdir(parents=True, exist_ok=True)
             shutil.copyfile(png, out / "heatmaps" / f"{row.key}{'' if len(mults) == 1 else f'_x{m:g}'}.png")
@@ -609,6 +626,13 @@ def _earlier_table(a: Args, out: Path) -> dict:
     return earlier
 
 
+def _eta(elapsed: float, trained: int, left: int) -> str:
+    """'  (12 min so far, about 30 min to go)' once a run has trained, from the mean time per trained run."""
+    if trained == 0:
+        return ""
+    return f"  ({elapsed / 60:.0f} min so far, about {elapsed / trained * left / 60:.0f} min to go)"
+
+
 def _merged(earlier, table: dict) -> dict:
     return table if earlier is None else merge_tables(json.loads(json.dumps(earlier)), table)
 
@@ -637,13 +661,15 @@ def main(argv=None) -> dict:
 
     console = Console()
     mults = plan.runs[0].env.spec.grid_multipliers
-    columns = columns_for(mults) + (TRAINING_COLUMNS if a.ablate else ())
+    columns = columns_for(mults) + TRAINING_COLUMNS
     device, devices = device_tag(), machine_info()["devices"]
     console.print(f"[bold]{plan.title}[/bold]: {len(plan.rows)} rows × {a.seeds} seeds, preset {a.preset}, "
                   f"{device}; results in {out}/")
     results, errors, handled = [], {}, set()
+    t0, trained_rows = time.perf_counter(), 0
     for i, row in enumerate(plan.rows):
-        console.rule(f"[{i + 1}/{len(plan.rows)}] {row.name}")
+        console.rule(f"[{i + 1}/{len(plan.rows)}] {row.name}" + _eta(time.perf_counter() - t0, trained_rows,
+                                                                       len(plan.rows) - i))
         for ri, _ in row.sources:
             if ri in handled:
                 continue
@@ -654,6 +680,7 @@ def main(argv=None) -> dict:
                 continue
             if status == "partial" and not a.force:
                 console.print(f"resuming {run.run_dir} from its last checkpoint")
+            trained_rows += 1
             try:
                 train_run(run, status, a.force)
             except (TrainingDiverged, CheckpointError) as err:
@@ -669,7 +696,8 @@ def main(argv=None) -> dict:
         write_table(out, _merged(earlier, _table(a, plan, results, columns, device, devices, argv)))
     table = _merged(earlier, _table(a, plan, results, columns, device, devices, argv))
     write_table(out, table)
-    print(render_markdown(table), end="")
+    console.print(render_rich(table))
+    console.print(f"written: {out}/table.md, {out}/table.json")
     if errors:
         raise SystemExit(1)
     return table

@@ -3,7 +3,8 @@
 Seeds are vmapped: `num_seeds` runs share every compiled function. After each
 chunk the loop checks that losses and parameters are finite, writes one row of
 `metrics.csv` (mean and std over seeds; a deterministic function of config and
-seed) and one of `timing.csv` (wall clock), advances a progress bar, and every
+seed), the same scalars to TensorBoard or W&B (`--log`), and one row of `timing.csv`
+(wall clock), advances a progress bar, and every
 `checkpoint_every` chunks saves the whole train state. SIGINT/SIGTERM finish
 the chunk in flight, save a checkpoint and exit; `resume=True` continues from
 the latest checkpoint. At the end the deterministic policy of every seed is
@@ -12,9 +13,9 @@ evaluated, and `summary.json` and the final actor parameters are written.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
+import math
 import os
 import platform
 import signal
@@ -30,35 +31,27 @@ from flax import serialization
 
 from msr_jax.evaluator import Evaluator, seed_map
 from msr_jax.experiment import RunConfig, to_jsonable
+from msr_jax.logger import Logger
+from msr_jax.progress import Reporter
+from msr_jax.rundir import CsvLog, RunDirError, RunDirLock, open_run_dir, prepare_run_dir
+
+__all__ = ["run", "train_loop", "RunDirError", "RunDirLock", "RunIOError", "TrainingDiverged", "open_run_dir",
+           "prepare_run_dir", "device_tag", "machine_info", "nan_mean_std"]
 
 # Chunk metrics shown in the progress bar and kept with seed spread in the CSV;
 # they are NaN (not an error) in a chunk where no episode finished.
 HEADLINE = ("return_mean", "success_rate")
-RUN_FILES = ("config.json", "metrics.csv", "timing.csv", "summary.json", "params.msgpack")
-
-
-class RunDirError(ValueError):
-    pass
+PERIODIC = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate")
+# Speed figures a resume that trains no chunk keeps from the summary before it.
+SPEED = ("steps_per_second", "steps_per_second_per_seed", "compile_time_s", "train_time_s")
 
 
 class TrainingDiverged(RuntimeError):
     pass
 
 
-def prepare_run_dir(run_dir: str | os.PathLike, overwrite: bool = False) -> Path:
-    """Create `run_dir`; refuse one that already holds a run unless `overwrite`."""
-    path = Path(run_dir)
-    held = path.exists() and any((path / f).exists() for f in (*RUN_FILES, "checkpoints"))
-    if held and not overwrite:
-        raise RunDirError(f"run dir {path} already holds a run; pass --overwrite, --resume it or pick another --run-dir")
-    if held:
-        import shutil
-
-        for f in RUN_FILES:
-            (path / f).unlink(missing_ok=True)
-        shutil.rmtree(path / "checkpoints", ignore_errors=True)
-    path.mkdir(parents=True, exist_ok=True)
-    return path
+class RunIOError(OSError):
+    """Writing the run's files failed (a full disk, a read-only mount): one line, the path in it."""
 
 
 def machine_info() -> dict:
@@ -107,6 +100,35 @@ class Compiling:
         if self._err is not None:
             raise self._err
         return self._out
+
+
+def seed_mesh(num_seeds: int, devices: str = "all"):
+    """A 1-D mesh ("seed") of the local devices the seeds are split over, or None for one
+    device: the most devices (of `devices`, "all" or a count) that divide the seeds evenly."""
+    from jax.sharding import Mesh
+
+    local = jax.local_devices()
+    n = math.gcd(len(local) if devices == "all" else min(int(devices), len(local)), num_seeds)
+    return Mesh(np.array(local[:n]), ("seed",)) if n > 1 else None
+
+
+def on_mesh(fn, mesh):
+    """`fn` (over a leading seed axis) with its seeds split over `mesh`: each device runs `fn`
+    on its own seeds, the very program one device runs on that many, and nothing is
+    communicated (seeds are independent)."""
+    if mesh is None:
+        return fn
+    from jax.sharding import PartitionSpec
+
+    # check_vma off: the agents' lax.cond branches mix per-seed values with constants, which is
+    # fine when nothing is shared across devices.
+    return jax.shard_map(fn, mesh=mesh, in_specs=PartitionSpec("seed"), out_specs=PartitionSpec("seed"),
+                         check_vma=False)
+
+
+def on_one_device(tree):
+    """`tree` gathered onto the first device: the evaluation is compiled for one."""
+    return jax.device_put(tree, jax.local_devices()[0])
 
 
 class TraceCounter:
@@ -168,18 +190,25 @@ def heatmap_name(seed: int, multiplier: float, multipliers: int, seeds: tuple = 
             + ".png")
 
 
-def _plots(path: Path, grids, seeds: tuple = (0,)) -> None:
-    """Heatmaps of the adjacent grids of `seeds` (run indices) and the training curves."""
+def _plots(path: Path, grids, seeds: dict | None = None, spec=None) -> None:
+    """Heatmaps of the adjacent grids of `seeds` ({run index: name}; default run 0, named
+    after the run dir) and the training curves; `spec` (the env's GoalSpec) names δ."""
     from msr_jax import plots
 
+    seeds = seeds or {0: path.name}
+    dims = spec.grid_dims if spec is not None else (0, 1)
+    delta = ("" if spec is None else
+             f", δ = ({', '.join(f'{spec.distance_threshold[d]:g}' for d in dims)}) the success threshold")
     for m, g in (grids or {}).items():
-        for seed in seeds:
+        for seed, name in seeds.items():
             one = jax.tree.map(lambda x: np.asarray(x)[seed], g)
             if int(one["num_achievable"]) > 0:
-                plots.heatmaps(one, one["axes"], path / heatmap_name(seed, m, len(grids), seeds),
-                               title=f"adjacent goals, ε = {m:g}·δ (seed {seed})")
+                plots.heatmaps(one, one["axes"], path / heatmap_name(seed, m, len(grids), tuple(seeds)),
+                               title=f"{name} (run {seed}): goals g + ε, ε on an 11 × 11 grid of ±{m:g}·δ "
+                                     f"in goal dims {dims[0]}, {dims[1]}{delta}; mean over achievable g",
+                               dim_names=(f"ε[{dims[0]}]", f"ε[{dims[1]}]"))
     try:
-        plots.training_curves(path / "metrics.csv", path / "curves.png")
+        plots.training_curves(path / "metrics.csv", path / "curves.png", title=path.name)
     except ValueError:
         pass  # no plottable column yet
 
@@ -200,48 +229,6 @@ def _stop_on_signals():
             signal.signal(s, h)
 
 
-def _progress(enabled: bool):
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    return Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[rate]} steps/s  return {task.fields[ret]}  success {task.fields[succ]}"),
-        TimeRemainingColumn(),
-        disable=not enabled,
-        transient=False,
-    )
-
-
-class _CsvLog:
-    """Appends rows; on resume keeps only the rows of chunks already checkpointed."""
-
-    def __init__(self, path: Path, keep_chunks: int):
-        self.path = path
-        rows = []
-        if keep_chunks and path.exists():
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < keep_chunks]
-        self.fieldnames = list(rows[0]) if rows else None
-        self.file = open(path, "w", newline="")
-        self.writer = None
-        for r in rows:
-            self.write(r)
-
-    def write(self, row: dict) -> None:
-        if self.writer is None:
-            self.fieldnames = self.fieldnames or list(row)
-            # A resumed run keeps its header: a column added since it started is left out.
-            self.writer = csv.DictWriter(self.file, fieldnames=self.fieldnames, extrasaction="ignore")
-            self.writer.writeheader()
-        self.writer.writerow(row)
-        self.file.flush()
-
-    def close(self) -> None:
-        self.file.close()
-
-
 @dataclasses.dataclass
 class Trained:
     """What the training loop hands to the evaluation and the summary."""
@@ -252,108 +239,126 @@ class Trained:
     last: dict | None = None  # the last chunk's metrics (per seed)
     out_of_time: bool = False
     reached_target: bool = False
-    setup_time_s: float = 0.0  # from the run's start to the first chunk (init, restore)
+    setup_time_s: float = 0.0  # from the run's start to the first chunk (init, restore, compile wait)
     train_time_s: float = 0.0
     compile_time_s: float = 0.0
-    rates: list = dataclasses.field(default_factory=list)  # steps/s of the chunks after the first
+    chunk_s: list = dataclasses.field(default_factory=list)  # the chunks trained in this process
+    msr_active_max: float = 0.0  # the largest hinge-active fraction of any chunk
     traces: int = 0  # compilations of the chunk
 
 
 def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool = False, msr_hp=None,
-        seed_index=None, heatmap_seeds: tuple = (0,), log=print) -> dict:
+        seed_index=None, heatmap_seeds: dict | None = None, lock: RunDirLock | None = None, log=print) -> dict:
     """Train `cfg.num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`, in
-    `cfg.run_dir`, then evaluate them and write the summary; `config` is what
-    config.json records. `resume` continues from the latest checkpoint there.
+    `cfg.run_dir` (locked for the run; pass `lock` when the caller holds it), then
+    evaluate them and write the summary; `config` is what config.json records.
+    `resume` continues from the latest checkpoint there.
 
     For sweeps: `msr_hp` gives each of the `num_seeds` runs its own traced MSR
     hyper-parameters (`msr_hparams` leaves with a leading run axis), and
     `seed_index` the seed each run uses (default 0, 1, ...); runs sharing a
     seed start from the same key and are evaluated on the same goals, so they
-    differ only by their hyper-parameters. `heatmap_seeds`: the runs whose adjacent
-    grids are drawn.
+    differ only by their hyper-parameters. `heatmap_seeds`: {run index: name} of the
+    runs whose adjacent grids are drawn (default: run 0, named after the run dir).
 
-    `cfg.time_budget`: stop training after the first chunk that ends past that
-    many minutes of training (compilation included), checkpoint, and evaluate
-    as if the run had ended; a resume continues it towards `total_steps`.
+    `cfg.time_budget`: stop after the first chunk that ends past that many minutes of
+    training (compilation before it and the evaluation after it come on top),
+    checkpoint, and evaluate as if the run had ended; a resume continues it.
     """
     if cfg.run_dir is None:
         raise ValueError("run: needs cfg.run_dir")
     if not env.vmappable and cfg.num_seeds != 1:
         raise ValueError("num_seeds: a host-simulated env trains one seed per run")
     t_start = time.perf_counter()
-    if resume:
-        path = Path(cfg.run_dir)
-    else:
-        path = prepare_run_dir(cfg.run_dir, cfg.overwrite)
-        (path / "config.json").write_text(json.dumps(to_jsonable(config or {}), indent=2))
-    run_keys = _run_keys(cfg.num_seeds, seed_index)
-    final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
-                      num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers)
+    own = lock is None
+    lock = RunDirLock(cfg.run_dir) if own else lock
     try:
-        trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume, log=log,
-                             t_start=t_start)
+        path = Path(cfg.run_dir) if resume else prepare_run_dir(cfg.run_dir, cfg.overwrite)
+        before = _previous_summary(path) if resume else {}
+        if config is not None:
+            _write(path / "config.json", json.dumps(to_jsonable(config), indent=2))
+        run_keys = _run_keys(cfg.num_seeds, seed_index)
+        final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
+                          num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers)
+        with Reporter(cfg.progress, log) as rep:
+            try:
+                trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume,
+                                     rep=rep, t_start=t_start)
+            finally:
+                final.wait()
+            t_eval = time.perf_counter()
+            results, grids = final_evaluation(agent, env, cfg, final, trained, run_keys, rep, path)
+        summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
+                            wall_time_s=time.perf_counter() - t_start, before=before)
+        summary["eval_timings"] = dict(final.timings)
+        write_results(path, agent, trained.state, summary, grids, heatmap_seeds, env.spec)
     finally:
-        final.wait()
-    t_eval = time.perf_counter()
-    results, grids = jax.device_get(final(agent.params_of(trained.state), run_keys(cfg.seed + 10_000)))
-    summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
-                        wall_time_s=time.perf_counter() - t_start)
-    summary["eval_timings"] = dict(final.timings)
-    write_results(path, agent, trained.state, summary, grids, heatmap_seeds)
-    log(
-        f"success {summary['success_rate']:.3f} ± {summary['success_rate_std']:.3f}  "
-        f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}  "
-        f"({summary['steps']:,} steps × {cfg.num_seeds} seeds in {summary['wall_time_s']:.0f}s, "
-        f"{summary['steps_per_second']:,.0f} steps/s)\nresults in {path}/"
-    )
+        if own:
+            lock.release()
+    log(_summary_line(summary, cfg, agent, path))
     return {"summary": summary, "state": trained.state}
 
 
-PERIODIC = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate")
+def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path) -> str:
+    msr = ""
+    if agent.msr:
+        msr = (f"  MSR KL {summary['train_msr_kl']:.3g}, hinge active {100 * summary['train_msr_active']:.1f} %"
+               + ("" if summary["msr_ever_active"] else " (never active: KL stayed below β; MSR changed nothing)"))
+    return (f"success {summary['success_rate']:.3f} ± {summary['success_rate_std']:.3f}  "
+            f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}{msr}\n"
+            f"{summary['steps']:,} steps per seed × {cfg.num_seeds} seed(s) in {summary['wall_time_s']:.0f} s "
+            f"(compile {summary['compile_time_s']:.0f} s, training {summary['train_time_s']:.0f} s, evaluation "
+            f"{summary['eval_time_s']:.0f} s); {summary['steps_per_second']:,.0f} env steps/s over all seeds\n"
+            f"results in {path}/")
 
 
 def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
-               resume=False, log=print, t_start: float | None = None) -> Trained:
-    """The chunks, each followed by the finiteness check, the CSV rows, the progress bar,
-    a checkpoint when due, and the signal, time-budget and target checks. The chunk and
+               resume=False, rep: Reporter | None = None, t_start: float | None = None) -> Trained:
+    """The chunks, each followed by the finiteness check, the CSV rows, the progress, a
+    checkpoint when due, and the signal, time-budget and target checks. The chunk and
     `final` compile in background threads from the start, beside the init (XLA compiles
     on the host's cores while the main thread initialises)."""
+    rep = rep or Reporter(False)
     t_start = time.perf_counter() if t_start is None else t_start
-    chunk_fn = TraceCounter(seed_map(agent.train_chunk, env.vmappable))
-    init = jax.jit(seed_map(agent.init, env.vmappable))
+    mesh = seed_mesh(cfg.num_seeds, cfg.devices if env.vmappable else "1")
+    chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk, env.vmappable), mesh))
+    init = jax.jit(on_mesh(seed_map(agent.init, env.vmappable), mesh))
     keys = run_keys(cfg.seed)
     init_args = (keys,) if msr_hp is None else (keys, msr_hp)
+    rep.phase("compiling", info="the training chunk and the evaluation, beside the init")
     abstract = jax.eval_shape(init, *init_args)
     chunk = Compiling(jax.jit(chunk_fn, donate_argnums=0), abstract)
     final.compile_in_background(agent.params_of(abstract))
     try:
-        state, start, ckpt = _initial_state(agent, env, cfg, path, init(*init_args), resume, log)
+        state, start, ckpt = _initial_state(agent, env, cfg, path, init(*init_args), resume, rep.line)
     except BaseException:
         chunk.wait()  # a process must not exit inside a compilation
         raise
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
     periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
-    logs = (_CsvLog(path / "metrics.csv", start), _CsvLog(path / "timing.csv", start))
+    logs = (CsvLog(path / "metrics.csv", start, rep.line), CsvLog(path / "timing.csv", start, rep.line),
+            Logger(cfg.log, path))
     out = Trained(state, start, start)
     try:
-        with _progress(cfg.progress) as bar, _stop_on_signals() as stop:
-            task = bar.add_task("training", total=agent.num_chunks * agent.steps_per_chunk,
-                                completed=start * agent.steps_per_chunk, rate="-", ret="-", succ="-")
+        with _stop_on_signals() as stop:
             compiled = chunk.result()
             out.compile_time_s = chunk.seconds
             t_train = time.perf_counter()
             out.setup_time_s = t_train - t_start
+            _announce(agent, cfg, rep, start)
             for i in range(start, agent.num_chunks):
                 t0 = time.perf_counter()
                 out.state, metrics = compiled(out.state)
                 metrics = _checked(out.state, metrics, i, ckpt)
                 dt = time.perf_counter() - t0
                 row = _log_chunk(agent, cfg, out, logs, periodic, run_keys, i, metrics, dt, t_start)
-                bar.update(task, completed=(i + 1) * agent.steps_per_chunk, rate=f"{row['rate']:,.0f}",
-                           ret=f"{row['return_mean']:.2f}", succ=f"{row['success_rate']:.2f}")
-                if _stop_after_chunk(agent, cfg, out, row, ckpt, stop, time.perf_counter() - t_train, path, log):
+                eta = (agent.num_chunks - i - 1) * float(np.mean(out.chunk_s))
+                rep.chunk(i, agent.num_chunks, (i + 1) * agent.steps_per_chunk,
+                          agent.num_chunks * agent.steps_per_chunk, row["rate"], row["return_mean"],
+                          row["success_rate"], eta)
+                if _stop_after_chunk(agent, cfg, out, row, ckpt, stop, time.perf_counter() - t_train, path, rep):
                     break
-        out.train_time_s = time.perf_counter() - t_train
+        out.train_time_s = float(np.sum(out.chunk_s))
     finally:
         chunk.wait()
         for f in logs:
@@ -361,6 +366,14 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
         ckpt.close()
     out.traces = chunk_fn.traces
     return out
+
+
+def _announce(agent, cfg: RunConfig, rep: Reporter, start: int) -> None:
+    if start >= agent.num_chunks:
+        rep.line(f"all {agent.num_chunks} chunks were trained before: evaluating")
+    elif cfg.time_budget is not None:
+        rep.line(f"time budget: {cfg.time_budget:g} min of training; the run stops after the chunk that passes it, "
+                 "then evaluates (compilation before and the evaluation after come on top)")
 
 
 def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, log):
@@ -371,6 +384,11 @@ def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, 
     if not resume:
         return state, 0, ckpt
     state, start = ckpt.restore(state)
+    for skipped in ckpt.skipped:
+        log(skipped)
+    if start > agent.num_chunks:
+        raise RunDirError(f"--total-steps: the run in {path} has trained {start * agent.steps_per_chunk:,} steps "
+                          f"per seed already, more than the {agent.num_chunks * agent.steps_per_chunk:,} asked")
     log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
         + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
     return state, start, ckpt
@@ -379,24 +397,26 @@ def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, 
 def _log_chunk(agent, cfg: RunConfig, out: Trained, logs, periodic, run_keys, i: int, metrics, dt: float,
                t_start: float) -> dict:
     """Record chunk i: its rate, the periodic evaluation where due, one row of metrics.csv
-    and one of timing.csv; returns the row (with its rate)."""
+    and one of timing.csv; returns the row (with its rate over all seeds)."""
     rate = agent.steps_per_chunk * cfg.num_seeds / dt
-    out.rates.append(rate)
+    out.chunk_s.append(dt)
     row = {"chunk": i, **_seed_stats(metrics)}
+    out.msr_active_max = max(out.msr_active_max, float(np.max(metrics.get("msr_active", 0.0))))
     t_eval = time.perf_counter()
     if periodic is not None:
         due = (i + 1) % cfg.eval_every == 0 or i + 1 == agent.num_chunks
         row.update(_periodic_row(periodic, agent, out.state, run_keys(cfg.seed + 20_000 + i), due))
     eval_s = time.perf_counter() - t_eval
-    logs[0].write(row)
-    logs[1].write({"chunk": i, "wall_time_s": time.perf_counter() - t_start, "chunk_s": dt, "eval_s": eval_s,
-                   "steps_per_second": rate})
+    _io(logs[0].write, row)
+    _io(logs[2].write, row)
+    _io(logs[1].write, {"chunk": i, "wall_time_s": time.perf_counter() - t_start, "chunk_s": dt, "eval_s": eval_s,
+                        "steps_per_second": rate})
     out.last, out.done = metrics, i + 1
     return {**row, "rate": rate}
 
 
 def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, stop, trained_s: float, path,
-                      log) -> bool:
+                      rep: Reporter) -> bool:
     """Checkpoint when due; True to stop (time budget or target reached); SystemExit on a signal."""
     out.out_of_time = (cfg.time_budget_s is not None and out.done < agent.num_chunks
                        and trained_s >= cfg.time_budget_s)
@@ -404,25 +424,46 @@ def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, stop
                           and row.get("eval_success_rate", float("nan")) >= cfg.target_success)
     if (out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or stop["signal"] or out.out_of_time
             or out.reached_target):
-        ckpt.save(out.done, out.state)
+        _io(ckpt.save, out.done, out.state, what=f"checkpoint {out.done} in {ckpt.directory}")
     if stop["signal"]:
-        log(f"{stop['signal']}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
-            f"continue with: python train.py --resume {path}")
+        rep.line(f"{stop['signal']}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
+                 f"continue with: python train.py --resume {path}")
         raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
     if out.out_of_time:
-        log(f"time budget of {cfg.time_budget_s:.0f}s reached after chunk {out.done}/{agent.num_chunks}; "
-            f"evaluating now (python train.py --resume {path} trains on)")
+        rep.line(f"time budget of {cfg.time_budget:g} min of training reached after chunk "
+                 f"{out.done}/{agent.num_chunks} ({trained_s:.0f} s); evaluating now "
+                 f"(python train.py --resume {path} trains on)")
     if out.reached_target:
-        log(f"success {row['eval_success_rate']:.3f} >= {cfg.target_success} after chunk "
-            f"{out.done}/{agent.num_chunks}; evaluating now")
+        rep.line(f"success {row['eval_success_rate']:.3f} >= {cfg.target_success} after chunk "
+                 f"{out.done}/{agent.num_chunks}; evaluating now")
     return out.out_of_time or out.reached_target
+
+
+def _io(fn, *args, what: str | None = None):
+    """`fn(*args)`, a failure to write turned into one line (RunIOError) with the path."""
+    try:
+        return fn(*args)
+    except OSError as err:
+        raise RunIOError(f"{what or err.filename or 'a run file'}: {err.strerror or err}") from None
+    except Exception as err:  # orbax wraps the OSError of a full or read-only disk in its own errors
+        cause = err
+        while cause is not None and not isinstance(cause, OSError):
+            cause = cause.__cause__ or cause.__context__
+        if cause is None and "No space left" not in str(err) and "Read-only" not in str(err):
+            raise
+        reason = cause.strerror if cause is not None and cause.strerror else str(err).splitlines()[0][:200]
+        raise RunIOError(f"{what or 'a run file'} could not be written: {reason}") from None
+
+
+def _write(path: Path, text: str) -> None:
+    _io(path.write_text, text)
 
 
 def _checked(state, metrics, i: int, ckpt) -> dict:
     """The chunk's metrics on the host; TrainingDiverged if a loss or the state is not finite."""
     bad = [k for k, v in jax.device_get(_nonfinite(state, metrics)).items() if v]
     if bad:
-        last = ckpt.latest()
+        last = ckpt.latest_verified()
         raise TrainingDiverged(
             f"chunk {i}: non-finite {', '.join(bad)}; stopped. Last good checkpoint: "
             + (f"chunk {last} in {ckpt.directory}" if last is not None else "none yet")
@@ -432,31 +473,66 @@ def _checked(state, metrics, i: int, ckpt) -> dict:
 
 def _periodic_row(periodic: Evaluator, agent, state, keys, due: bool) -> dict:
     """eval_* columns of metrics.csv: the periodic evaluation where due, NaN elsewhere."""
-    ev = jax.device_get(periodic(agent.params_of(state), keys)[0]) if due else None
+    ev = jax.device_get(periodic(on_one_device(agent.params_of(state)), keys)[0]) if due else None
     return {"eval_" + name: _seed_stats({name: ev[name]})[name] if ev is not None and name in ev else float("nan")
             for name in PERIODIC}
 
 
+def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trained, run_keys, rep: Reporter,
+                     path: Path):
+    """(results per seed, the adjacent grids) of the deterministic policies, its size and an
+    estimate of its time shown first; Ctrl-C stops it in one line (the state is saved)."""
+    T = env.max_episode_steps
+    episodes = cfg.eval_episodes + cfg.continuity_goals * (1 + 121 * len(env.spec.grid_multipliers))
+    # Host simulators bound training and evaluation alike, so the training rate predicts the
+    # evaluation's time there; a JAX env evaluates far faster than it trains (no gradients).
+    rate = (agent.steps_per_chunk * cfg.num_seeds / np.mean(trained.chunk_s)
+            if trained.chunk_s and not env.vmappable else None)
+    est = "" if rate is None else f", about {episodes * T * cfg.num_seeds / rate / 60:.0f} min at the training rate"
+    rep.phase("evaluating", info=f"{cfg.eval_episodes:,} episodes and {cfg.continuity_goals} achievable goals' "
+                                 f"grids (up to {episodes:,} episodes of {T} steps per seed{est})")
+    final.on_call = rep.step
+    try:
+        results, grids = jax.device_get(final(on_one_device(agent.params_of(trained.state)),
+                                              run_keys(cfg.seed + 10_000)))
+    except KeyboardInterrupt:
+        rep.line(f"interrupted during the final evaluation; the trained state is saved: python train.py "
+                 f"--resume {path} evaluates it")
+        raise SystemExit(130) from None
+    rep.phase("writing results")
+    return results, grids
+
+
+def _previous_summary(path: Path) -> dict:
+    try:
+        return json.loads((path / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
 def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_time_s: float,
-              wall_time_s: float) -> dict:
+              wall_time_s: float, before: dict | None = None) -> dict:
     """summary.json: every evaluation metric as mean and std over seeds (NaN-aware), the
-    values per seed, and what the run cost."""
+    values per seed, what the run cost, and how strongly MSR acted."""
     summary = {}
     for k, v in results.items():
         mean, std = nan_mean_std(v)
         summary[k] = mean
         summary["return_std" if k == "return_mean" else f"{k}_std"] = std
     total = agent.num_chunks * agent.steps_per_chunk
-    compile_time = trained.compile_time_s
+    trained_steps = len(trained.chunk_s) * agent.steps_per_chunk * cfg.num_seeds
+    last = trained.last or {}
     summary.update({
         "per_seed": {k: np.asarray(v).tolist() for k, v in results.items()},
         # The last chunk's training metrics of each seed (a sweep's runs are told apart here).
-        **({"final_chunk_per_seed": {k: np.asarray(v).tolist() for k, v in trained.last.items()}}
-           if trained.last else {}),
+        **({"final_chunk_per_seed": {k: np.asarray(v).tolist() for k, v in last.items()}} if last else {}),
+        "train_msr_kl": nan_mean_std(last.get("msr_kl", np.nan))[0],
+        "train_msr_active": nan_mean_std(last.get("msr_active", np.nan))[0],
+        "msr_ever_active": trained.msr_active_max > 0 or bool(before and before.get("msr_ever_active")),
         "eval_time_s": eval_time_s,
         "eval_episodes": cfg.eval_episodes,
         "num_seeds": cfg.num_seeds,
-        "steps": int(trained.done * agent.steps_per_chunk),
+        "steps": int(trained.done * agent.steps_per_chunk),  # per seed
         "planned_steps": int(total),
         "stopped_by_time_budget": trained.out_of_time,
         "stopped_at_target_success": trained.reached_target,
@@ -464,17 +540,22 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
         "wall_time_s": wall_time_s,
         "setup_time_s": trained.setup_time_s,
         "train_time_s": trained.train_time_s,
-        "compile_time_s": compile_time,
-        # Median over the chunks trained in this process (compilation is apart); NaN if none ran.
-        "steps_per_second": float(np.median(trained.rates)) if trained.rates else float("nan"),
+        "compile_time_s": trained.compile_time_s,
+        # Env steps over all seeds per second of the chunks trained in this process (compilation apart).
+        "steps_per_second": trained_steps / trained.train_time_s if trained.chunk_s else float("nan"),
+        "steps_per_second_per_seed": (trained_steps / cfg.num_seeds / trained.train_time_s if trained.chunk_s
+                                      else float("nan")),
         "chunk_traces": trained.traces,
         "machine": machine_info(),
     })
+    if not trained.chunk_s and before:  # a resume that only evaluated keeps the run's speed
+        summary.update({k: before[k] for k in SPEED if before.get(k) is not None})
     return summary
 
 
-def write_results(path: Path, agent, state, summary: dict, grids, heatmap_seeds: tuple = (0,)) -> None:
+def write_results(path: Path, agent, state, summary: dict, grids, heatmap_seeds: dict | None = None,
+                  spec=None) -> None:
     """summary.json, the final actor parameters, the heatmaps and the training curves."""
-    (path / "summary.json").write_text(json.dumps(to_jsonable(summary), indent=2))
-    (path / "params.msgpack").write_bytes(serialization.to_bytes(jax.device_get(agent.params_of(state))))
-    _plots(path, grids, heatmap_seeds)
+    _write(path / "summary.json", json.dumps(to_jsonable(summary), indent=2))
+    _io((path / "params.msgpack").write_bytes, serialization.to_bytes(jax.device_get(agent.params_of(state))))
+    _plots(path, grids, heatmap_seeds, spec)

@@ -17,34 +17,77 @@ def _cli(*argv, cwd=ROOT):
     return p, time.perf_counter() - t0
 
 
-@pytest.mark.parametrize(
-    "argv,needle",
-    [
-        (["--algo", "dqn"], "algo"),
-        (["--task", "moon"], "unknown task"),
-        (["--preset", "slow"], "preset"),
-        (["--bogus-option", "1"], "bogus"),
-        (["--algo.batch-size", "0"], "batch_size"),
-        (["--algo.nonsense", "3"], "nonsense"),
-        (["--algo.batch-size", "abc"], "batch-size"),
-        (["--msr", "--algo.msr.num-perturbations", "0"], "num_perturbations"),
-        (["--msr", "--algo.msr.beta", "-1"], "beta"),
-        (["--msr", "--algo.msr.strength", "-0.5"], "strength"),
-        (["--msr", "--algo.msr.epsilon", "0.1", "0.1", "0.1"], "epsilon"),
-        (["--msr", "--algo.msr.epsilon", "-0.1"], "epsilon"),
-        (["--num-seeds", "0"], "num_seeds"),
-        (["--total-steps", "-5"], "total_steps"),
-        (["--algo.batch-size", "300000"], "batch_size"),
-        (["--algo", "ppo", "--algo.minibatch-size", "1000"], "minibatch_size"),
-        (["--time-budget", "0"], "time-budget"),
-    ],
-)
+BAD_OPTIONS = [
+    (["--algo", "dqn"], "algo"),
+    (["--task", "moon"], "unknown task"),
+    (["--preset", "slow"], "preset"),
+    (["--bogus-option", "1"], "bogus"),
+    (["--algo.batch-size", "0"], "batch_size"),
+    (["--algo.nonsense", "3"], "nonsense"),
+    (["--algo.batch-size", "abc"], "batch-size"),
+    (["--msr", "--algo.msr.num-perturbations", "0"], "num_perturbations"),
+    (["--msr", "--algo.msr.beta", "-1"], "beta"),
+    (["--msr", "--algo.msr.strength", "-0.5"], "strength"),
+    (["--msr", "--algo.msr.epsilon", "0.1", "0.1", "0.1"], "epsilon"),
+    (["--msr", "--algo.msr.epsilon", "-0.1"], "epsilon"),
+    (["--num-seeds", "0"], "num_seeds"),
+    (["--total-steps", "-5"], "total_steps"),
+    (["--algo.batch-size", "300000"], "batch_size"),
+    (["--algo", "ppo", "--algo.minibatch-size", "1000"], "minibatch_size"),
+    (["--time-budget", "0"], "time-budget"),
+    # Each of these passed the checks above once and failed only after compiling:
+    (["--algo.activation", "foo"], "activation: must be one of"),
+    (["--algo.lr", "inf"], "lr: must be a finite number"),
+    (["--algo.init-alpha", "inf"], "init_alpha: must be a finite number"),
+    (["--algo.target-entropy", "nan"], "target_entropy: must be a finite number"),
+    (["--msr", "--algo.msr.strength", "inf"], "strength must be a finite number"),
+    (["--msr", "--algo.msr.beta", "inf"], "beta must be a finite number"),
+    (["--msr", "--algo.msr.epsilon", "inf", "inf"], "epsilon must be None, a finite number"),
+    (["--seed", str(10**20)], "--seed: must be <="),
+    (["--algo.buffer-size", str(10**12)], "buffer_size: must fit in int32"),
+    (["--algo", "ppo", "--algo.lr", "nan"], "lr: must be a finite number"),
+]
+
+
+@pytest.mark.parametrize("argv,needle", BAD_OPTIONS)
 def test_invalid_options_fail_before_compiling_with_a_reason(tmp_path, argv, needle):
-    p, _ = _cli(*argv, "--run-dir", str(tmp_path / "r"))
-    assert p.returncode == 2, p.stdout + p.stderr
-    assert needle in p.stderr
-    assert "Traceback" not in p.stderr
-    assert not (tmp_path / "r" / "metrics.csv").exists()  # nothing was trained
+    err = _refused(tmp_path / "r", *argv)
+    assert needle in err
+    assert not (tmp_path / "r").exists()  # nothing written, so the corrected rerun is not refused
+
+
+def _refused(run_dir, *argv, code=2) -> str:
+    """train.main exits with `code` and one line on stderr (a traceback would raise instead)."""
+    import train
+
+    with pytest.raises(SystemExit) as exit_info:
+        train.main([*argv, "--no-progress", "--run-dir", str(run_dir)])
+    assert exit_info.value.code == code
+    return _last_err()
+
+
+_CAPSYS = {}
+
+
+@pytest.fixture(autouse=True)
+def _keep_capsys(capsys):
+    _CAPSYS["it"] = capsys
+    yield
+
+
+def _last_err() -> str:
+    """stderr: tyro's own box for what it cannot parse, else our one line."""
+    err = _CAPSYS["it"].readouterr().err.strip()
+    assert "Traceback" not in err
+    if err.startswith("error: "):
+        assert "\n" not in err, err
+    return err
+
+
+def test_a_bad_option_in_a_fresh_process_is_refused_without_a_traceback(tmp_path):
+    p, _ = _cli("--algo.activation", "foo", "--run-dir", str(tmp_path / "r"))
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert "activation: must be one of relu, tanh," in p.stderr and not (tmp_path / "r").exists()
 
 
 def test_a_run_dir_holding_a_run_is_not_overwritten(tmp_path):
@@ -54,3 +97,62 @@ def test_a_run_dir_holding_a_run_is_not_overwritten(tmp_path):
     p, _ = _cli("--run-dir", str(run))
     assert p.returncode == 2 and "already holds a run" in p.stderr
     assert (run / "summary.json").read_text() == "{}"
+
+
+def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_path, capsys):
+    import re
+
+    import train
+
+    out = train.main(["--algo", "ppo", "--msr", "--total-steps", "100", "--eval-episodes", "20",
+                      "--continuity-goals", "0", "--no-progress", "--run-dir", str(tmp_path / "r")])
+    s, log = out["summary"], capsys.readouterr().out
+    # The header states what runs: a whole number of PPO rollouts, not the 100 asked.
+    header = re.search(r"ppo-point-msr: ([\d,]+) env steps per seed \(asked 100: 1 chunks of ([\d,]+), a whole "
+                       r"number of rollouts of (\d+) envs\)", log)
+    assert header, log
+    assert int(header[1].replace(",", "")) == s["steps"] == s["planned_steps"] > 100
+    lines = log.splitlines()
+    at = {k: next(i for i, line in enumerate(lines) if line.startswith(k))
+          for k in ("compiling: the training chunk", "compiling: done in", "chunk 1/1:", "evaluating: 20 episodes",
+                    "evaluating: done in", "success ")}
+    assert list(at.values()) == sorted(at.values()), log  # the phases in order, each in its own line
+    assert re.search(r"chunk 1/1: .* ETA 0:00", log)
+    # PPO's KL on `point` stays far below beta = 0.1: MSR never acts, and the run says so.
+    assert not s["msr_ever_active"] and s["train_msr_active"] == 0.0 and 0 < s["train_msr_kl"] < 0.1
+    assert "(never active: KL stayed below β; MSR changed nothing)" in log
+    # Speed over the chunks this process trained; compilation apart.
+    assert s["steps_per_second"] == pytest.approx(s["steps"] / s["train_time_s"])
+    assert 0 < s["compile_time_s"] and s["train_time_s"] < s["wall_time_s"]
+    # TensorBoard (the default --log) got every number of every metrics.csv row, at its env step.
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "r" / "metrics.csv")))
+    events = _tensorboard_scalars(tmp_path / "r")
+    for row in rows:
+        step = int(float(row["env_steps"]))
+        for k, v in row.items():
+            if k != "chunk" and v not in ("", "nan"):
+                assert events[(k, step)] == pytest.approx(float(v), rel=1e-6), k
+
+
+def _tensorboard_scalars(run_dir) -> dict:
+    """{(tag, step): value} read from the TFRecord event files: 8-byte length, 4-byte CRC,
+    the Event proto, 4-byte CRC, again and again."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out = {}
+    files = sorted(run_dir.glob("events.out.tfevents.*"))
+    assert files, "no event file"
+    for f in files:
+        data = f.read_bytes()
+        at = 0
+        while at < len(data):
+            (n,) = struct.unpack("<Q", data[at:at + 8])
+            event = event_pb2.Event.FromString(data[at + 12:at + 12 + n])
+            at += 12 + n + 4
+            for v in event.summary.value:
+                out[(v.tag, event.step)] = v.simple_value
+    return out

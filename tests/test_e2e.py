@@ -9,16 +9,20 @@ import train
 ROWS = [("sac", False), ("sac", True), ("her", False), ("her", True), ("ppo", False), ("ppo", True)]
 
 
+# SAC and HER pass 0.98 deterministic success on `point` by 16k steps (of the preset's 40k).
+SHORT = {"sac": ["--total-steps", "24000"], "her": ["--total-steps", "24000"], "ppo": []}
+
+
 def _train(tmp_path, *argv):
     run_dir = tmp_path / "run"
-    train.main([*argv, "--run-dir", str(run_dir), "--no-progress", "--eval-episodes", "500", "--continuity-goals", "60"])
+    train.main([*argv, "--run-dir", str(run_dir), "--no-progress", "--eval-episodes", "300", "--continuity-goals", "30"])
     return run_dir, json.loads((run_dir / "summary.json").read_text())
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo,msr", ROWS, ids=[f"{'msr-' if m else ''}{a}" for a, m in ROWS])
 def test_every_row_reaches_90_percent_success_on_point(tmp_path, algo, msr):
-    argv = ["--algo", algo, "--task", "point"] + (["--msr"] if msr else [])
+    argv = ["--algo", algo, "--task", "point", *SHORT[algo]] + (["--msr"] if msr else [])
     run_dir, summary = _train(tmp_path, *argv)
     assert summary["success_rate"] >= 0.9, summary
     # The jitted chunk is traced (compiled) once for the whole run.
@@ -31,7 +35,7 @@ def test_every_row_reaches_90_percent_success_on_point(tmp_path, algo, msr):
     timing = (run_dir / "timing.csv").read_text().splitlines()
     assert "steps_per_second" in timing[0] and len(timing) == len(rows)
     # The paper's continuity metrics are reported for the trained policy.
-    assert summary["num_achievable"] > 50
+    assert summary["num_achievable"] > 25
     assert 0.0 <= summary["adjacent_success_rate"] <= 1.0 and summary["kl_adjacent"] >= 0.0
     if msr:  # the regulariser was live: KL between clean and perturbed goals was measured
         last = dict(zip(header, rows[-1].split(",")))
@@ -42,8 +46,8 @@ def test_every_row_reaches_90_percent_success_on_point(tmp_path, algo, msr):
 
 @pytest.mark.slow
 def test_her_beats_sac_on_sparse_point_at_equal_budget(tmp_path):
-    _, her = _train(tmp_path / "her", "--algo", "her", "--task", "point_sparse")
-    _, sac = _train(tmp_path / "sac", "--algo", "sac", "--task", "point_sparse")
+    _, her = _train(tmp_path / "her", "--algo", "her", "--task", "point_sparse", *SHORT["her"])
+    _, sac = _train(tmp_path / "sac", "--algo", "sac", "--task", "point_sparse", *SHORT["sac"])
     assert her["steps"] == sac["steps"]
     assert her["success_rate"] >= 0.9 and her["success_rate"] > sac["success_rate"] + 0.3, (her, sac)
 

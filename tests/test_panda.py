@@ -238,7 +238,8 @@ def test_specs(reach, push):
     assert s.distance_threshold == s.msr_epsilon == (0.01,) * 3 and s.grid_dims == (0, 1)
     s = push.task.spec
     assert (s.goal_low, s.goal_high) == ((-0.25, -0.25, 0.02), (0.25, 0.25, 0.02))
-    assert s.distance_threshold == s.msr_epsilon == (0.05,) * 3 and s.grid_dims == (0, 1)
+    # The box fixes Push's goal z, so MSR leaves it unperturbed (eps'_z = 0).
+    assert s.distance_threshold == (0.05,) * 3 and s.msr_epsilon == (0.05, 0.05, 0.0) and s.grid_dims == (0, 1)
     for h, od in ((reach, 6), (push, 18)):
         assert (h.task.obs_dim, h.task.goal_dim, h.task.action_dim, h.task.max_episode_steps) == (od, 3, 7, 50)
         assert h.task.terminate_on_success

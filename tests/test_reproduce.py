@@ -46,9 +46,9 @@ Device: cpu-2core · preset: paper · seeds: 2 · total wall time: 12.3 s
 
 | row | D_KL | return gap | J | adjacent success % | success % | steps / seed | wall time (s) |
 |---|---|---|---|---|---|---|---|
-| HER | 0.5 ± 0 [1/2 seeds] (paper —) | -0.5 ± 0.25 (paper —) | -2.00 ± 1.00 (paper -1.16) \
+| HER | 0.5 ± 0 [1/2 seeds] | -0.5 ± 0.25 | -2.00 ± 1.00 (paper -1.16) \
 | 50.00 ± 25.00 (paper 98.98) | 75.00 ± 25.00 (paper 94.60) | 50,000 | 12.3 |
-| MSR-GC-PPO (failed: chunk 3: non-finite q_loss) | n/a (paper —) | n/a (paper —) | n/a (paper -1.03) \
+| MSR-GC-PPO (failed: chunk 3: non-finite q_loss) | n/a | n/a | n/a (paper -1.03) \
 | n/a (paper 98.79) | n/a (paper 98.05) | 0 | 0.0 |
 
 note a
@@ -208,6 +208,9 @@ def test_a_row_and_its_msr_twin_train_in_one_program_and_a_rerun_skips_it(tmp_pa
         assert row["num_seeds"] == 2 and row["steps"] == 8192 and row["wall_time_s"] > 0 and row["error"] is None
         for key, m in row["metrics"].items():
             assert len(m["per_seed"]) == 2 and m["paper"] is None  # the paper has no `point`
+            if key.startswith("train_msr") and row["row"] == "ppo":  # MSR off: nothing measured
+                assert m["mean"] is None
+                continue
             assert m["mean"] is not None and math.isfinite(m["mean"]) and m["std"] >= 0, (row["row"], key, m)
         assert (out / "heatmaps" / f"{row['row']}.png").stat().st_size > 0
     twin = out / "runs" / "ppo+ppo-msr"
@@ -215,7 +218,8 @@ def test_a_row_and_its_msr_twin_train_in_one_program_and_a_rerun_skips_it(tmp_pa
     assert summary["num_seeds"] == 4 and summary["chunk_traces"] == 1  # both rows, one compiled program
     assert table["total_wall_time_s"] == pytest.approx(summary["wall_time_s"])  # the shared run counts once
     md = (out / "table.md").read_text()
-    assert "| GC-PPO |" in md and "| MSR-GC-PPO |" in md and "(paper —)" in md
+    assert "| GC-PPO |" in md and "| MSR-GC-PPO |" in md and "(paper" not in md  # no paper values: none shown
+    assert "MSR KL (training)" in md and "hinge active % (training)" in md
 
     # The twin's MSR-off half is the plain row: GC-PPO without MSR on the same seeds, bit for bit.
     # (Vmapped alike: the number of runs vmapped side by side changes XLA's rounding by itself.)

@@ -1,7 +1,9 @@
 """Nothing lost: exact resume after SIGKILL, determinism, divergence guard,
 signals, and clear errors for missing or corrupt checkpoints."""
 
+import errno
 import json
+import os
 import random
 import shutil
 import signal
@@ -32,42 +34,64 @@ def _main(run_dir, *argv):
     return train.main([*COMMON, *argv, "--run-dir", str(run_dir)])
 
 
+@pytest.fixture(scope="module")
+def full_runs(tmp_path_factory):
+    """Uninterrupted runs of SMALL[algo] (seed 0), made once per module on first use."""
+    done = {}
+
+    def get(algo: str) -> Path:
+        if algo not in done:
+            done[algo] = tmp_path_factory.mktemp(f"full-{algo}")
+            _main(done[algo], *SMALL[algo])
+        return done[algo]
+
+    return get
+
+
+def _same_run(a: Path, b: Path) -> None:
+    assert (a / "params.msgpack").read_bytes() == (b / "params.msgpack").read_bytes()
+    assert (a / "metrics.csv").read_text() == (b / "metrics.csv").read_text()
+
+
 def _spawn(run_dir, *argv):
     return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *COMMON, *argv, "--run-dir", str(run_dir)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _wait_for_checkpoint(run_dir, chunk, proc, timeout=240):
-    target = Path(run_dir) / "checkpoints" / str(chunk)
+    target = Path(run_dir) / "checkpoints" / str(chunk) / "sha256.json"  # written last
     t0 = time.time()
-    while not target.is_dir():
+    while not target.exists():
         assert proc.poll() is None, proc.communicate()
         assert time.time() - t0 < timeout, "no checkpoint appeared"
         time.sleep(0.05)
 
 
 @pytest.mark.parametrize("algo", ["sac", "her", "ppo", "her-reach"])
-def test_sigkilled_run_resumes_to_bit_identical_params(tmp_path, algo):
-    _main(tmp_path / "full", *SMALL[algo])
+def test_sigkilled_run_resumes_to_bit_identical_params(tmp_path, full_runs, capsys, algo):
     kill_after = random.Random(algo).randint(1, 2)  # 4 chunks: die after chunk 1 or 2
     proc = _spawn(tmp_path / "cut", *SMALL[algo])
     _wait_for_checkpoint(tmp_path / "cut", kill_after, proc)
+    if algo == "ppo":  # the live run holds its dir: neither --overwrite nor --resume may touch it
+        for argv in (["--overwrite", *SMALL[algo], "--run-dir"], ["--resume"]):
+            with pytest.raises(SystemExit) as e:
+                train.main([*argv, str(tmp_path / "cut"), "--no-progress"])
+            err = capsys.readouterr().err
+            assert e.value.code == 2 and f"is in use by process {proc.pid};" in err and err.count("\n") == 1
+            assert proc.poll() is None
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert not (tmp_path / "cut" / "summary.json").exists()
 
-    out = train.main(["--resume", str(tmp_path / "cut"), "--no-progress"])
+    out = train.main(["--resume", str(tmp_path / "cut"), "--no-progress"])  # the kernel dropped the lock
     assert out["summary"]["resumed_at_chunk"] >= kill_after
-    full, cut = (tmp_path / d / "params.msgpack" for d in ("full", "cut"))
-    assert full.read_bytes() == cut.read_bytes()
-    assert (tmp_path / "full" / "metrics.csv").read_text() == (tmp_path / "cut" / "metrics.csv").read_text()
+    _same_run(full_runs(algo), tmp_path / "cut")
 
 
-def test_same_config_and_seed_give_identical_metrics(tmp_path):
-    _main(tmp_path / "a", *SMALL["ppo"], "--seed", "3")
-    _main(tmp_path / "b", *SMALL["ppo"], "--seed", "3")
-    a, b = ((tmp_path / d / "metrics.csv").read_text() for d in "ab")
-    assert a == b and len(a.splitlines()) == 5
+def test_same_config_and_seed_give_identical_metrics(tmp_path, full_runs):
+    _main(tmp_path / "b", *SMALL["ppo"], "--seed", "0")
+    a = (full_runs("ppo") / "metrics.csv").read_text()
+    assert (tmp_path / "b" / "metrics.csv").read_text() == a and len(a.splitlines()) == 5
     _main(tmp_path / "c", *SMALL["ppo"], "--seed", "4")
     assert (tmp_path / "c" / "metrics.csv").read_text() != a
 
@@ -82,7 +106,7 @@ def test_divergence_stops_with_the_chunk_and_quantity_and_keeps_good_checkpoint(
     err = capsys.readouterr().err
     assert "chunk 1: non-finite" in err and "Last good checkpoint: chunk 1" in err
     assert any(q in err for q in ("q_loss", "actor_loss", "q_params", "actor_params"))
-    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["1"]
+    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir() if p.name.isdigit()) == ["1"]
 
 
 def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path):
@@ -96,7 +120,7 @@ def test_sigterm_saves_a_checkpoint_and_the_run_resumes(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 143, err
-    saved = [int(p.name) for p in (tmp_path / "r" / "checkpoints").iterdir()]
+    saved = [int(p.name) for p in (tmp_path / "r" / "checkpoints").iterdir() if p.name.isdigit()]
     assert len(saved) == 1 and 1 <= saved[0] < 4
     out = train.main(["--resume", str(tmp_path / "r"), "--no-progress"])
     assert out["summary"]["resumed_at_chunk"] == saved[0]
@@ -128,17 +152,116 @@ def test_corrupt_checkpoint_fails_with_a_message_not_a_traceback(tmp_path):
     assert sorted(p.name for p in ckpt.iterdir() if p.is_dir()) == ["2", "3", "4"]  # nothing deleted or moved
 
 
-def test_time_budget_stops_early_evaluates_and_resume_finishes_bit_identical(tmp_path):
-    _main(tmp_path / "full", *SMALL["ppo"])
-    # A budget of ~0: the first chunk (compilation included) already spends it.
+def test_time_budget_stops_early_evaluates_and_resume_finishes_bit_identical(tmp_path, full_runs):
+    # A budget of ~0: the first chunk already spends it.
     out = _main(tmp_path / "cut", *SMALL["ppo"], "--time-budget", "1e-6")
     s = out["summary"]
     assert s["stopped_by_time_budget"] and s["steps"] == 8192 and s["planned_steps"] == 32768
     assert 0.0 <= s["success_rate"] <= 1.0 and (tmp_path / "cut" / "checkpoints" / "1").is_dir()
     out = train.main(["--resume", str(tmp_path / "cut"), "--no-progress", "--time-budget", "60"])
-    assert not out["summary"]["stopped_by_time_budget"] and out["summary"]["steps"] == 32768
-    full, cut = (tmp_path / d / "params.msgpack" for d in ("full", "cut"))
-    assert full.read_bytes() == cut.read_bytes()
+    s = out["summary"]
+    assert not s["stopped_by_time_budget"] and s["steps"] == 32768
+    _same_run(full_runs("ppo"), tmp_path / "cut")
+    # The resumed process's speed is over the 3 chunks it trained, as timing.csv has them.
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "cut" / "timing.csv")))
+    assert [r["chunk"] for r in rows] == ["0", "1", "2", "3"]
+    assert s["train_time_s"] == pytest.approx(sum(float(r["chunk_s"]) for r in rows[1:]))
+    assert s["steps_per_second"] == pytest.approx(3 * 8192 / s["train_time_s"])
+
+
+def test_resuming_a_finished_run_evaluates_again_and_keeps_its_speed(tmp_path, full_runs):
+    run = tmp_path / "done"
+    shutil.copytree(full_runs("ppo"), run)
+    before = json.loads((run / "summary.json").read_text())
+    out = train.main(["--resume", str(run), "--no-progress"])["summary"]
+    assert out["resumed_at_chunk"] == 4 and out["steps"] == 32768
+    for k in ("steps_per_second", "steps_per_second_per_seed", "compile_time_s", "train_time_s"):
+        assert out[k] == before[k] and before[k] > 0
+    assert out["success_rate"] == before["success_rate"]  # the same policy on the same goals
+
+
+def test_ctrl_c_in_the_final_evaluation_exits_130_and_resume_total_steps_trains_on(tmp_path, full_runs,
+                                                                                   monkeypatch, capsys):
+    from msr_jax.evaluator import Evaluator
+
+    def interrupted(self, params, keys):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Evaluator, "__call__", interrupted)
+    half = [a if a != "32768" else "16384" for a in SMALL["ppo"]]
+    with pytest.raises(SystemExit) as e:
+        _main(tmp_path / "r", *half)
+    out = capsys.readouterr().out
+    assert e.value.code == 130 and "interrupted during the final evaluation" in out and "Traceback" not in out
+    monkeypatch.undo()
+    # The checkpoint of chunk 2 was saved before the evaluation; a larger --total-steps trains on
+    # from it, to what a run of that length from the start gives.
+    out = train.main(["--resume", str(tmp_path / "r"), "--no-progress", "--total-steps", "32768"])["summary"]
+    assert out["resumed_at_chunk"] == 2 and out["steps"] == 32768
+    _same_run(full_runs("ppo"), tmp_path / "r")
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["experiment"]["algo"]["total_steps"] == 32768
+    with pytest.raises(SystemExit) as e:  # shorter than trained: refused in one line
+        train.main(["--resume", str(tmp_path / "r"), "--no-progress", "--total-steps", "8192"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "has trained 32,768 steps per seed already" in err and err.count("\n") == 1
+
+
+def test_a_full_disk_at_a_checkpoint_is_one_line_and_loses_nothing(tmp_path, full_runs, monkeypatch, capsys):
+    from msr_jax.checkpoint import Checkpointer
+
+    save, calls = Checkpointer.save, []
+
+    def disk_full_at_the_second(self, chunk, state):
+        calls.append(chunk)
+        if len(calls) == 2:  # as orbax reports it: its own error, the OSError as its cause
+            try:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(self.directory / str(chunk)))
+            except OSError as err:
+                raise RuntimeError("array write failed; see the cause") from err
+        return save(self, chunk, state)
+
+    monkeypatch.setattr(Checkpointer, "save", disk_full_at_the_second)
+    with pytest.raises(SystemExit) as e:
+        _main(tmp_path / "r", *SMALL["ppo"])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and err == f"error: checkpoint 2 in {tmp_path / 'r' / 'checkpoints'} could not be " \
+        "written: No space left on device\n"
+    monkeypatch.undo()
+    # A garbled metrics.csv (the disk filled mid-row, say) costs its rows, not the run.
+    (tmp_path / "r" / "metrics.csv").write_bytes(b"\xff\xfe\x00chunk,ret\n\x00\x00\xffgarbage,\n")
+    train.main(["--resume", str(tmp_path / "r"), "--no-progress"])
+    assert "metrics.csv: 1 unreadable row(s) left out" in capsys.readouterr().out
+    full = full_runs("ppo")
+    assert (full / "params.msgpack").read_bytes() == (tmp_path / "r" / "params.msgpack").read_bytes()
+    rows = (tmp_path / "r" / "metrics.csv").read_text().splitlines()
+    assert rows[1:] == (full / "metrics.csv").read_text().splitlines()[2:]  # chunks 1-3 again; chunk 0's lost
+
+
+def test_run_dir_problems_are_one_line_before_anything_compiles(tmp_path, monkeypatch, capsys):
+    from msr_jax.rundir import RunDirLock
+
+    def refused(run_dir, *argv) -> str:
+        with pytest.raises(SystemExit) as e:
+            train.main([*SMALL["ppo"], "--no-progress", "--run-dir", str(run_dir), *argv])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.startswith("error: ") and err.count("\n") == 1, err
+        return err
+
+    (tmp_path / "file").write_text("x")
+    assert "a file is there, not a directory" in refused(tmp_path / "file")
+    assert "a path component is a file" in refused(tmp_path / "file" / "r")
+    assert "file name too long" in refused(tmp_path / ("r" * 300))
+    with RunDirLock(tmp_path / "held"):
+        assert f"in use by process {os.getpid()};" in refused(tmp_path / "held", "--overwrite")
+    assert not any((tmp_path / "held").glob("*.csv"))
+
+    def read_only(self, *a, **k):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+
+    monkeypatch.setattr(Path, "mkdir", read_only)
+    assert "read-only file system" in refused(tmp_path / "ro")
 
 
 def test_a_run_written_before_config_json_had_a_version_still_resumes(tmp_path):
@@ -162,9 +285,9 @@ def test_a_run_written_before_config_json_had_a_version_still_resumes(tmp_path):
     assert rows[:2] == first_row and [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2", "3"]
 
 
-def test_resume_refuses_options_it_would_otherwise_ignore(tmp_path, capsys):
-    _main(tmp_path / "r", *SMALL["ppo"], "--time-budget", "1e-6")
+def test_resume_refuses_options_it_would_otherwise_ignore(full_runs, capsys):
     with pytest.raises(SystemExit) as e:
-        train.main(["--resume", str(tmp_path / "r"), "--algo.lr", "0.1", "--eval-episodes", "7"])
+        train.main(["--resume", str(full_runs("ppo")), "--algo.lr", "0.1", "--algo.gamma", "0.5", "--eval-episodes", "7"])
     err = capsys.readouterr().err
-    assert e.value.code == 2 and "--algo.lr" in err and "--eval-episodes" in err and err.count("\n") == 1
+    assert e.value.code == 2 and "--algo.lr" in err and "--algo.gamma" in err and err.count("\n") == 1
+    assert "--eval-episodes" not in err  # the evaluation's size may change on resume

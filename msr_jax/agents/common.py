@@ -22,6 +22,7 @@ class Agent(NamedTuple):
     policy_dist: Callable  # (params, obs, goal) -> (mean, log_std) (pre-tanh for SAC)
     act: Callable  # deterministic: (params, obs, goal) -> action
     params_of: Callable  # TrainState -> the actor's params
+    msr: bool = False  # the config adds L_MSR
 
 
 @struct.dataclass
@@ -116,9 +117,32 @@ def chunk_layout(total_steps: int, num_envs: int, chunk_steps: int) -> tuple[int
     return per_chunk, num_chunks
 
 
+INT32_MAX = 2**31 - 1  # step counters, buffer slots and indices are int32 on the device
+
+
 def check_positive(cfg, *names: str) -> None:
     for name in names:
         value = getattr(cfg, name)
         if not value > 0:
             raise ValueError(f"{type(cfg).__name__}.{name}: must be > 0, got {value}")
+
+
+def check_config(cfg, floats: tuple[str, ...], ints: tuple[str, ...]) -> None:
+    """One-line errors for what would fail after compiling: a float that is not finite, an
+    integer beyond int32, an activation the networks do not know."""
+    from msr_jax.networks import ACTIVATIONS
+
+    owner = type(cfg).__name__
+    for name in floats:
+        value = getattr(cfg, name)
+        if value is not None and not math.isfinite(value):
+            raise ValueError(f"{owner}.{name}: must be a finite number, got {value}")
+    for name in ints:
+        value = getattr(cfg, name)
+        if not -INT32_MAX <= value <= INT32_MAX:
+            raise ValueError(f"{owner}.{name}: must fit in int32 (|x| <= {INT32_MAX:,}), got {value:,}")
+    if any(not 0 < h <= INT32_MAX for h in cfg.hidden):
+        raise ValueError(f"{owner}.hidden: needs positive layer widths, got {cfg.hidden}")
+    if cfg.activation not in ACTIVATIONS:
+        raise ValueError(f"{owner}.activation: must be one of {', '.join(ACTIVATIONS)}, got {cfg.activation!r}")
 

@@ -21,6 +21,7 @@ from envs.core import AutoResetGoalEnv, GoalEnv, State
 from msr_jax.agents.common import (
     Agent,
     EpisodeStats,
+    check_config,
     check_positive,
     chunk_layout,
     add_msr_grad,
@@ -55,6 +56,9 @@ class PPOConfig:
     msr: MSRConfig = MSRConfig()
 
     def __post_init__(self):
+        check_config(self, ("gamma", "gae_lambda", "clip", "vf_coef", "ent_coef", "max_grad_norm", "lr",
+                            "log_std_init"),
+                     ("num_envs", "total_steps", "chunk_steps", "n_steps", "epochs", "minibatch_size"))
         check_positive(self, "num_envs", "total_steps", "chunk_steps", "n_steps", "epochs",
                        "minibatch_size", "lr", "clip", "max_grad_norm")
         if not 0.0 <= self.gamma < 1.0:
@@ -257,5 +261,5 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     return Agent(
         init=partial(init, ppo), train_chunk=partial(train_chunk, ppo), num_chunks=num_chunks,
         steps_per_chunk=rollouts_per_chunk * rollout_steps, policy_dist=ppo.policy_dist, act=ppo.act,
-        params_of=lambda ts: ts.params["actor"],
+        params_of=lambda ts: ts.params["actor"], msr=cfg.msr.enabled,
     )

@@ -24,6 +24,7 @@ from msr_jax import replay
 from msr_jax.agents.common import (
     Agent,
     EpisodeStats,
+    check_config,
     check_positive,
     chunk_layout,
     add_msr_grad,
@@ -56,6 +57,9 @@ class SACConfig:
     msr: MSRConfig = MSRConfig()
 
     def __post_init__(self):
+        check_config(self, ("gamma", "tau", "lr", "init_alpha", "target_entropy", "her_ratio"),
+                     ("num_envs", "total_steps", "chunk_steps", "batch_size", "buffer_size", "learning_starts",
+                      "updates_per_step"))
         check_positive(self, "num_envs", "total_steps", "chunk_steps", "batch_size", "buffer_size",
                        "updates_per_step", "lr", "init_alpha")
         if self.learning_starts < 0:
@@ -271,5 +275,5 @@ def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
     return Agent(
         init=partial(init, sac), train_chunk=partial(train_chunk, sac), num_chunks=num_chunks,
         steps_per_chunk=steps_per_chunk * cfg.num_envs, policy_dist=sac.policy_dist, act=sac.act,
-        params_of=lambda ts: ts.actor_params,
+        params_of=lambda ts: ts.actor_params, msr=cfg.msr.enabled,
     )
