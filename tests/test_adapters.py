@@ -1,0 +1,87 @@
+"""Our tasks through other libraries' interfaces: gymnasium (its own env checker, the
+GoalEnv dict, same-step autoreset) and Brax (its Env API, a full reset with a fresh goal,
+and Brax's own PPO training on our env)."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from envs.adapters.gymnasium import GoalGymEnv, GoalVectorEnv
+
+
+def test_one_env_passes_gymnasiums_own_env_checker():
+    env = GoalGymEnv("point")
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=3)
+    assert env.observation_space.contains(obs)
+    again, _ = env.reset(seed=3)
+    assert all(np.array_equal(obs[k], again[k]) for k in obs)
+
+
+def test_vector_env_resets_in_the_same_step_and_keeps_where_the_episode_ended():
+    venv = GoalVectorEnv("point", num_envs=4)
+    obs, _ = venv.reset(seed=0)
+    assert venv.observation_space.contains(obs) and obs["observation"].shape == (4, venv.env.obs_dim)
+    goals = obs["desired_goal"].copy()
+    zero = np.zeros((4, venv.env.action_dim), np.float32)
+    T = venv.env.max_episode_steps
+    for t in range(T):  # standing still: no success, every episode hits the time limit at step T
+        obs, reward, terminated, truncated, info = venv.step(zero)
+        assert not terminated.any() and truncated.all() == (t == T - 1)
+    final = info["final_obs"]
+    assert info["_final_obs"].all()
+    for i in range(4):
+        # the episode ended on its own goal; the returned obs starts a new episode with a new one
+        np.testing.assert_array_equal(final[i]["desired_goal"], goals[i])
+        assert not np.allclose(obs["desired_goal"][i], goals[i])
+        # point's dense reward, by hand: minus the distance still to go
+        np.testing.assert_allclose(reward[i], -np.linalg.norm(final[i]["achieved_goal"] - goals[i]), rtol=1e-5)
+    # compute_reward relabels over any batch shape with the same function
+    ag = np.stack([final[i]["achieved_goal"] for i in range(4)])
+    np.testing.assert_allclose(venv.compute_reward(ag[None], goals[None], None)[0], reward, rtol=1e-5)
+
+
+def test_a_vector_env_needs_its_size():
+    with pytest.raises(ValueError, match="needs num_envs >= 1"):
+        GoalVectorEnv("point")
+
+
+# ----------------------------------------------------------------------------- brax
+
+from envs.adapters import brax as brax_adapter  # noqa: E402
+
+
+def test_brax_full_reset_gives_a_fresh_goal_where_brax_would_keep_the_first():
+    env = brax_adapter.BraxGoalEnv.make("point", obs="dict")
+    wrapped = brax_adapter.wrap_env_fn(env, episode_length=5)
+    state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
+    first = state.obs["desired_goal"]
+    step = jax.jit(wrapped.step)
+    for _ in range(5):
+        state = step(state, jnp.zeros((3, env.action_size)))
+    assert np.asarray(state.done).all()
+    assert not np.allclose(state.obs["desired_goal"], first)  # new episodes, new goals
+    np.testing.assert_array_equal(state.info["final_obs"]["desired_goal"], first)
+
+
+@pytest.mark.slow
+def test_brax_ppo_trains_on_our_env():
+    from brax.training.agents.ppo import networks as ppo_networks
+    from brax.training.agents.ppo import train as ppo
+
+    env = brax_adapter.BraxGoalEnv.make("point", obs="flat")
+    seen = []
+    _, params, metrics = ppo.train(
+        environment=env, num_timesteps=4096, episode_length=env.episode_length, wrap_env_fn=brax_adapter.wrap_env_fn,
+        num_envs=16, batch_size=16, unroll_length=8, num_minibatches=4, num_updates_per_batch=1, num_evals=2,
+        num_eval_envs=16, learning_rate=3e-4, seed=0, progress_fn=lambda step, m: seen.append((step, m)),
+        network_factory=functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=(16, 16),
+                                          value_hidden_layer_sizes=(16, 16)))
+    assert len(seen) == 2 and seen[-1][0] >= 4096
+    success = float(seen[-1][1]["eval/episode_success"])
+    assert 0.0 <= success <= 1.0  # summed over an episode; success ends it, so counted at most once
+    assert np.isfinite(float(metrics["eval/episode_reward"]))
