@@ -1,0 +1,69 @@
+"""Seeds split over devices: the same command on 4 (forced CPU) devices trains each seed as
+one device does, and a checkpoint of one layout resumes on another.
+
+Bit for bit is out of reach on XLA:CPU: the partitioned program rounds apart from the
+one-device program in the last float32 bits (about 1e-7 after a few hundred updates, seen
+here), as a batch of 4 vmapped seeds does from a batch of 1. A seed that trained on the wrong
+device's data, or a resume from the wrong chunk, shows up as differences of order 0.1."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+import shutil
+
+
+ROOT = Path(__file__).resolve().parents[1]
+RUN = ["--algo", "her", "--task", "point", "--num-seeds", "4", "--total-steps", "4000", "--algo.chunk-steps", "1000",
+       "--algo.learning-starts", "200", "--algo.hidden", "16", "16", "--eval-episodes", "20", "--continuity-goals", "0",
+       "--no-progress", "--checkpoint-every", "1", "--log", "none"]
+
+
+def _train(run_dir, *argv, devices=4):
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") +
+                                       f" --xla_force_host_platform_device_count={devices}").strip()}
+    p = subprocess.run([sys.executable, str(ROOT / "train.py"), *argv, "--run-dir", str(run_dir)], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    return json.loads((Path(run_dir) / "summary.json").read_text())
+
+
+def _params(run_dir):
+    from flax import serialization
+
+    return jax.tree.leaves(serialization.msgpack_restore((Path(run_dir) / "params.msgpack").read_bytes()))
+
+
+@pytest.mark.slow
+def test_seeds_split_over_four_devices_train_what_one_device_trains(tmp_path):
+    four = _train(tmp_path / "four", *RUN)  # --devices all: 4 seeds, one per device
+    assert len(four["machine"]["devices"]) == 4
+    got = _params(tmp_path / "four")
+    _train(tmp_path / "one", *RUN, "--devices", "1")  # the four seeds vmapped on one device
+    assert len({float(np.asarray(got[0])[i].ravel()[0]) for i in range(4)}) == 4  # four different seeds
+    for a, b in zip(_params(tmp_path / "one"), got):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    # A checkpoint written on 4 devices resumes on 2 to the same end.
+    cut = tmp_path / "cut"
+    shutil.copytree(tmp_path / "four", cut)
+    for d in (cut / "checkpoints").iterdir():
+        if d.name.isdigit() and int(d.name) > 2:
+            shutil.rmtree(d)
+    for f in ("summary.json", "params.msgpack"):
+        (cut / f).unlink()
+    _train(cut, "--resume", str(cut), "--no-progress", devices=2)
+    for a, b in zip(_params(cut), got):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def test_devices_must_be_all_or_a_count(capsys):
+    import train
+
+    with pytest.raises(SystemExit) as e:
+        train.main(["--devices", "many", "--no-progress", "--run-dir", "/nonexistent/x"])
+    assert e.value.code == 2 and "--devices: must be 'all' or a count >= 1" in capsys.readouterr().err
