@@ -1,0 +1,87 @@
+"""Every command in the README's fenced bash blocks runs, with a tiny budget added, so the
+README cannot drift from the code. A line that is neither `python train.py ...`,
+`python -m msr_jax.reproduce ...` nor the install/test lines fails the test: a new kind of
+command needs a runner here."""
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+import train
+from msr_jax import reproduce
+
+ROOT = Path(__file__).resolve().parents[1]
+# What each command gets on top of its own flags: enough to run every code path, no more.
+TINY_TRAIN = ["--total-steps", "64", "--eval-episodes", "4", "--continuity-goals", "1", "--no-progress"]
+TINY_REPRODUCE = ["--total-steps", "64", "--eval-episodes", "4", "--continuity-goals", "1", "--seeds", "1",
+                  "--no-progress"]
+OVERRIDDEN = {"--total-steps", "--seeds", "--num-seeds"}  # dropped from the README's line, given tiny instead
+INSTALL_AND_TEST = "pip install -e '.[test]' && pytest"  # this very suite
+
+
+def readme_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    lines = []
+    for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
+        for line in block.splitlines():
+            line = line.split(" #")[0].strip()
+            if line and not line.startswith("#"):
+                lines.append(line)
+    return lines
+
+
+def _argv(line: str, prefix: str) -> list[str]:
+    args = shlex.split(line[len(prefix):])
+    out, skip = [], False
+    for a in args:
+        if skip:
+            skip = False
+        elif a in OVERRIDDEN:
+            skip = True
+        else:
+            out.append(a)
+    return out
+
+
+def _tiny(argv: list[str]) -> list[str]:
+    """vvc's adjacent grids are 3 × 121 episodes of a host simulator: none in a docs check."""
+    return ["--continuity-goals", "0"] if "vvc" in argv else []
+
+
+COMMANDS = readme_commands()
+
+
+def test_the_readme_has_the_commands_this_file_runs():
+    assert COMMANDS[0] == "pip install -e . && python train.py" and INSTALL_AND_TEST in COMMANDS
+    assert sum(c.startswith("python train.py") for c in COMMANDS) >= 8
+    assert sum(c.startswith("python -m msr_jax.reproduce") for c in COMMANDS) >= 4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("line", [c for c in COMMANDS if c != INSTALL_AND_TEST])
+def test_readme_command_runs(line, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    line = line.removeprefix("pip install -e . && ")
+    if line.startswith("python train.py"):
+        argv = _argv(line, "python train.py")
+        if "--help" in argv:
+            with pytest.raises(SystemExit) as e:
+                train.main(argv)
+            assert e.value.code == 0 and "--algo.msr.beta" in capsys.readouterr().out
+            return
+        if "--resume" in argv:  # the README's example dir: a run made here first
+            train.main(["--run-dir", "made", *TINY_TRAIN])
+            argv[argv.index("--resume") + 1] = "made"
+            out = train.main([*argv, "--no-progress"])
+        else:
+            out = train.main([*argv, *TINY_TRAIN, *_tiny(argv), "--run-dir", "r"])
+        assert out["summary"]["steps"] > 0 and (tmp_path / ("made" if "--resume" in argv else "r") /
+                                                 "summary.json").exists()
+    elif line.startswith("python -m msr_jax.reproduce"):
+        argv = _argv(line, "python -m msr_jax.reproduce")
+        table = reproduce.main([*argv, *TINY_REPRODUCE, "--out", "out"])
+        assert table["rows"] and (tmp_path / "out" / "table.md").exists()
+    else:
+        pytest.fail(f"README command with no runner in tests/test_readme.py: {line}")
