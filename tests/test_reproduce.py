@@ -208,8 +208,8 @@ def test_a_row_and_its_msr_twin_train_in_one_program_and_a_rerun_skips_it(tmp_pa
         assert row["num_seeds"] == 2 and row["steps"] == 8192 and row["wall_time_s"] > 0 and row["error"] is None
         for key, m in row["metrics"].items():
             assert len(m["per_seed"]) == 2 and m["paper"] is None  # the paper has no `point`
-            if key.startswith("train_msr") and row["row"] == "ppo":  # MSR off: nothing measured
-                assert m["mean"] is None
+            if key.startswith("train_msr"):  # the twin program measures MSR's KL for both halves (λ = 0 in one)
+                assert row["row"] == "ppo" or m["mean"] is not None
                 continue
             assert m["mean"] is not None and math.isfinite(m["mean"]) and m["std"] >= 0, (row["row"], key, m)
         assert (out / "heatmaps" / f"{row['row']}.png").stat().st_size > 0
