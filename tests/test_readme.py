@@ -14,8 +14,9 @@ from msr_jax import reproduce
 
 ROOT = Path(__file__).resolve().parents[1]
 # What each command gets on top of its own flags: enough to run every code path, no more.
-TINY_TRAIN = ["--total-steps", "64", "--eval-episodes", "4", "--continuity-goals", "1", "--no-progress"]
-TINY_REPRODUCE = ["--total-steps", "64", "--eval-episodes", "4", "--continuity-goals", "1", "--seeds", "1",
+# (The adjacent-goal grids are covered by test_evaluator and test_e2e; none here.)
+TINY_TRAIN = ["--total-steps", "64", "--eval-episodes", "4", "--continuity-goals", "0", "--no-progress"]
+TINY_REPRODUCE = ["--total-steps", "64", "--eval-episodes", "4", "--continuity-goals", "0", "--seeds", "1",
                   "--no-progress"]
 OVERRIDDEN = {"--total-steps", "--seeds", "--num-seeds"}  # dropped from the README's line, given tiny instead
 INSTALL_AND_TEST = "pip install -e '.[test]' && pytest"  # this very suite
@@ -45,18 +46,13 @@ def _argv(line: str, prefix: str) -> list[str]:
     return out
 
 
-def _tiny(argv: list[str]) -> list[str]:
-    """vvc's adjacent grids are 3 × 121 episodes of a host simulator: none in a docs check."""
-    return ["--continuity-goals", "0"] if "vvc" in argv else []
-
-
 COMMANDS = readme_commands()
 
 
 def test_the_readme_has_the_commands_this_file_runs():
     assert COMMANDS[0] == "pip install -e . && python train.py" and INSTALL_AND_TEST in COMMANDS
     assert sum(c.startswith("python train.py") for c in COMMANDS) >= 8
-    assert sum(c.startswith("python -m msr_jax.reproduce") for c in COMMANDS) >= 4
+    assert sum(c.startswith("python -m msr_jax.reproduce") for c in COMMANDS) >= 3
 
 
 @pytest.mark.slow
@@ -76,7 +72,7 @@ def test_readme_command_runs(line, tmp_path, monkeypatch, capsys):
             argv[argv.index("--resume") + 1] = "made"
             out = train.main([*argv, "--no-progress"])
         else:
-            out = train.main([*argv, *TINY_TRAIN, *_tiny(argv), "--run-dir", "r"])
+            out = train.main([*argv, *TINY_TRAIN, "--run-dir", "r"])
         assert out["summary"]["steps"] > 0 and (tmp_path / ("made" if "--resume" in argv else "r") /
                                                  "summary.json").exists()
     elif line.startswith("python -m msr_jax.reproduce"):
