@@ -51,7 +51,7 @@ COMMANDS = readme_commands()
 
 def test_the_readme_has_the_commands_this_file_runs():
     assert COMMANDS[0] == "pip install -e . && python train.py" and INSTALL_AND_TEST in COMMANDS
-    assert sum(c.startswith("python train.py") for c in COMMANDS) >= 8
+    assert sum(c.startswith("python train.py") for c in COMMANDS) >= 7  # beside the first, install-and-run line
     assert sum(c.startswith("python -m msr_jax.reproduce") for c in COMMANDS) >= 3
 
 
