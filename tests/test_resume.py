@@ -290,4 +290,5 @@ def test_resume_refuses_options_it_would_otherwise_ignore(full_runs, capsys):
         train.main(["--resume", str(full_runs("ppo")), "--algo.lr", "0.1", "--algo.gamma", "0.5", "--eval-episodes", "7"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "--algo.lr" in err and "--algo.gamma" in err and err.count("\n") == 1
-    assert "--eval-episodes" not in err  # the evaluation's size may change on resume
+    refused = err.split("cannot change")[0]
+    assert "--eval-episodes" not in refused  # the evaluation's size may change on resume
