@@ -65,3 +65,31 @@ def test_the_compile_cache_goes_to_a_user_dir_unless_jax_is_told_otherwise(tmp_p
         jax.config.update("jax_compilation_cache_dir", before)
     exp, _ = train.parse(["--no-compile-cache"])
     assert exp.run.compile_cache is False
+
+
+def test_a_run_shorter_than_a_chunk_is_one_chunk_of_its_own_length():
+    import dataclasses
+
+    from msr_jax.agents.common import chunk_layout
+
+    # The paper preset's SAC chunk is 10,000 steps: 64 asked are 64 trained, in one chunk.
+    sac = Experiment.from_preset("sac", "point", "paper").with_algo(total_steps=64).algo
+    assert sac.num_envs == 1 and sac.chunk_steps == 64 and chunk_layout(64, 1, sac.chunk_steps) == (64, 1)
+    # A resume asking for more keeps the run's chunk, so its checkpoints keep their step counts.
+    assert dataclasses.replace(sac, total_steps=640).chunk_steps == 64
+    # PPO trains whole rollouts: 40 steps of 4 envs x 8 are two rollouts of 32.
+    ppo = Experiment.from_preset("ppo", "point", "fast").with_algo(num_envs=4, n_steps=8, minibatch_size=32,
+                                                                   total_steps=40, chunk_steps=4096).algo
+    assert ppo.chunk_steps == 40 and chunk_layout(40, 32, ppo.chunk_steps) == (1, 2)
+
+
+def test_ppo_on_other_num_envs_keeps_its_minibatches_per_rollout():
+    from msr_jax.agents.ppo import PPOConfig
+
+    cfg = PPOConfig(num_envs=64, n_steps=64, minibatch_size=1024)  # 4 minibatches of a 4096-step rollout
+    assert cfg.with_num_envs(32).minibatch_size == 1024  # still divides: left alone
+    assert cfg.with_num_envs(24).minibatch_size == 384  # 1536 / 4
+    assert PPOConfig(num_envs=8, n_steps=2, minibatch_size=4).with_num_envs(3).minibatch_size == 6  # 6 / 4 isn't whole
+    # train.py's --num-envs goes through it (the fast point preset is that first config).
+    algo = train.parse(["--algo", "ppo", "--task", "point", "--shape", "cpu", "--num-envs", "24"])[0].algo
+    assert (algo.num_envs, algo.n_steps, algo.minibatch_size) == (24, 64, 384)

@@ -61,6 +61,9 @@ class PPOConfig:
                      ("num_envs", "total_steps", "chunk_steps", "n_steps", "epochs", "minibatch_size"))
         check_positive(self, "num_envs", "total_steps", "chunk_steps", "n_steps", "epochs",
                        "minibatch_size", "lr", "clip", "max_grad_norm")
+        # A run shorter than a chunk is one chunk of its own length (and a resume with more
+        # --total-steps keeps that chunk), not a whole chunk past what was asked.
+        object.__setattr__(self, "chunk_steps", min(self.chunk_steps, self.total_steps))
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"PPOConfig.gamma: must be in [0, 1), got {self.gamma}")
         if not 0.0 <= self.gae_lambda <= 1.0:
@@ -72,6 +75,16 @@ class PPOConfig:
             )
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ValueError(f"PPOConfig.hidden: needs positive layer widths, got {self.hidden}")
+
+    def with_num_envs(self, num_envs: int) -> "PPOConfig":
+        """This config on `num_envs` envs, with as many minibatches per rollout as before
+        where that still splits the new rollout evenly (else one minibatch of it)."""
+        batch = num_envs * self.n_steps
+        if batch % self.minibatch_size == 0:
+            return dataclasses.replace(self, num_envs=num_envs)
+        per_rollout = max(1, self.num_envs * self.n_steps // self.minibatch_size)
+        minibatch = batch // per_rollout if batch % per_rollout == 0 else batch
+        return dataclasses.replace(self, num_envs=num_envs, minibatch_size=minibatch)
 
 
 @struct.dataclass

@@ -62,6 +62,9 @@ class SACConfig:
                       "updates_per_step"))
         check_positive(self, "num_envs", "total_steps", "chunk_steps", "batch_size", "buffer_size",
                        "updates_per_step", "lr", "init_alpha")
+        # A run shorter than a chunk is one chunk of its own length (and a resume with more
+        # --total-steps keeps that chunk), not a whole chunk past what was asked.
+        object.__setattr__(self, "chunk_steps", min(self.chunk_steps, self.total_steps))
         if self.learning_starts < 0:
             raise ValueError(f"SACConfig.learning_starts: must be >= 0, got {self.learning_starts}")
         if not 0.0 <= self.gamma < 1.0:
@@ -78,6 +81,9 @@ class SACConfig:
             )
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ValueError(f"SACConfig.hidden: needs positive layer widths, got {self.hidden}")
+
+    def with_num_envs(self, num_envs: int) -> "SACConfig":
+        return dataclasses.replace(self, num_envs=num_envs)
 
 
 @struct.dataclass
