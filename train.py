@@ -43,14 +43,8 @@ class Train:
 
     def experiment(self) -> ex.Experiment:
         exp = self.exp.with_msr(enabled=True) if self.msr else self.exp
-        short = {k: v for k, v in (("total_steps", self.total_steps), ("num_envs", self.num_envs)) if v is not None}
-        a = exp.algo
-        if isinstance(a, ex.PPOConfig) and "num_envs" in short and (short["num_envs"] * a.n_steps) % a.minibatch_size:
-            # keep the number of minibatches per rollout, so the new rollout still splits evenly
-            per_rollout = max(1, a.num_envs * a.n_steps // a.minibatch_size)
-            batch = short["num_envs"] * a.n_steps
-            short["minibatch_size"] = batch // per_rollout if batch % per_rollout == 0 else batch
-        return exp.with_algo(**short) if short else exp
+        exp = exp if self.num_envs is None else exp.with_num_envs(self.num_envs)
+        return exp if self.total_steps is None else exp.with_algo(total_steps=self.total_steps)
 
 
 def _defaults(argv) -> Train:

@@ -170,6 +170,10 @@ class Experiment:
     def with_algo(self, **changes) -> "Experiment":
         return dataclasses.replace(self, algo=dataclasses.replace(self.algo, **changes))
 
+    def with_num_envs(self, num_envs: int) -> "Experiment":
+        """On `num_envs` envs per seed (PPO keeps its minibatches per rollout)."""
+        return dataclasses.replace(self, algo=self.algo.with_num_envs(num_envs))
+
     def with_msr(self, **changes) -> "Experiment":
         return self.with_algo(msr=dataclasses.replace(self.algo.msr, **changes))
 

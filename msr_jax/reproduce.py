@@ -95,6 +95,8 @@ class Args:
     """Env steps per seed for every row (default: the preset's)."""
     chunk_steps: Optional[int] = None
     """Env steps per jitted chunk (default: the preset's)."""
+    num_envs: Optional[int] = None
+    """Parallel envs per seed for every row (default: the preset's)."""
     seed: int = 0
     """First seed; the rows use seeds seed .. seed + seeds - 1."""
     eval_episodes: int = 1000
@@ -381,6 +383,7 @@ def _run_plan(a: Args, run_dir: Path, algo: str, msr: dict | None, seed: int, nu
                                  msr=MSRConfig(enabled=msr is not None, **(msr or {})))
     steps = {k: v for k, v in (("total_steps", a.total_steps), ("chunk_steps", a.chunk_steps)) if v is not None}
     exp = exp.with_algo(**steps) if steps else exp
+    exp = exp if a.num_envs is None else exp.with_num_envs(a.num_envs)
     env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs)  # starts no simulator
     spec = {**spec, "task": a.task, "backend": a.backend, "preset": a.preset, "seed": seed, "num_seeds": num_seeds,
             "eval_episodes": a.eval_episodes, "continuity_goals": a.continuity_goals}

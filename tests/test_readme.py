@@ -15,10 +15,10 @@ from msr_jax import reproduce
 ROOT = Path(__file__).resolve().parents[1]
 # What each command gets on top of its own flags: enough to run every code path, no more.
 # (The adjacent-goal grids are covered by test_evaluator and test_e2e; none here.)
-TINY_TRAIN = ["--total-steps", "64", "--eval-episodes", "4", "--continuity-goals", "0", "--no-progress"]
-TINY_REPRODUCE = ["--total-steps", "64", "--eval-episodes", "4", "--continuity-goals", "0", "--seeds", "1",
-                  "--no-progress"]
-OVERRIDDEN = {"--total-steps", "--seeds", "--num-seeds"}  # dropped from the README's line, given tiny instead
+TINY_TRAIN = ["--total-steps", "64", "--num-envs", "4", "--eval-episodes", "4", "--continuity-goals", "0", "--no-progress"]
+TINY_REPRODUCE = ["--total-steps", "64", "--num-envs", "4", "--eval-episodes", "4", "--continuity-goals", "0",
+                  "--seeds", "1", "--no-progress"]
+OVERRIDDEN = {"--total-steps", "--seeds", "--num-seeds", "--num-envs"}  # dropped from the README's line, given tiny instead
 INSTALL_AND_TEST = "pip install -e '.[test]' && pytest"  # this very suite
 
 

@@ -136,6 +136,7 @@ def test_a_sweeps_runs_are_regrouped_into_one_row_per_value(tmp_path):
         (["--preset", "slow"], "preset"),
         (["--seeds", "0"], "seeds: must be >= 1"),
         (["--total-steps", "-5"], "total_steps"),
+        (["--num-envs", "0"], "num_envs: must be"),
         (["--ablate", "gamma", "--values", "1"], "unknown hyper-parameter 'gamma'"),
         (["--ablate", "beta"], "at least one value"),
         (["--ablate", "beta", "--values", "-1"], "values >= 0"),
