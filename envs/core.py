@@ -182,6 +182,8 @@ class JaxGoalTask:
     max_episode_steps: int
     spec: GoalSpec
     terminate_on_success: bool = True
+    # What steps the physics: plain JAX here; "mjx" or "mujoco" (C MuJoCo on the host) for Panda.
+    physics: str = "jax"
 
     def reset_one(self, key: jax.Array) -> State:
         raise NotImplementedError

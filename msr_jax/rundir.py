@@ -63,12 +63,11 @@ class RunDirLock:
 
 
 def prepare_run_dir(run_dir: str | os.PathLike, overwrite: bool = False) -> Path:
-    """Create `run_dir`; refuse one that holds a trained run unless `overwrite` (take the
-    lock first: `overwrite` must never delete a live run's files)."""
+    """Empty the locked `run_dir` of an earlier run's files; refuse one that holds a trained
+    run unless `overwrite` (`RunDirLock` first, which also refuses a file in the way:
+    `overwrite` must never delete a live run's files)."""
     path = Path(run_dir)
     try:
-        if path.exists() and not path.is_dir():
-            raise RunDirError(f"run dir {path}: a file is there, not a directory")
         held = path.is_dir() and any((path / f).exists() for f in TRAINED)
         if held and not overwrite:
             raise RunDirError(f"run dir {path} already holds a run; pass --overwrite, --resume it or pick another "

@@ -57,6 +57,7 @@ from envs.adapters import brax as brax_adapter  # noqa: E402
 
 def test_brax_full_reset_gives_a_fresh_goal_where_brax_would_keep_the_first():
     env = brax_adapter.BraxGoalEnv.make("point", obs="dict")
+    assert env.backend == "jax" and brax_adapter.BraxGoalEnv.make("reach", backend="mjx").backend == "mjx"
     wrapped = brax_adapter.wrap_env_fn(env, episode_length=5)
     state = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(0), 3))
     first = state.obs["desired_goal"]

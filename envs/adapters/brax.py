@@ -88,8 +88,7 @@ class BraxGoalEnv(Env):
 
     @property
     def backend(self) -> str:
-        # The physics: "mjx" or "mujoco" for the Panda tasks, plain JAX for the others.
-        return getattr(getattr(self.task, "sim", None), "backend", "jax")
+        return self.task.physics  # "jax", or "mjx" / "mujoco" for the Panda tasks
 
     def observe(self, s):
         """Brax's observation of a task state `s`."""

@@ -62,6 +62,7 @@ class PushTask(DistanceGoalTask):
     def __init__(self, config: PushConfig = PushConfig()):
         self.config = config
         self.sim = PandaSim("push", backend=config.backend, threads=config.mujoco_threads)
+        self.physics = self.sim.backend
         self.obs_dim = 18
         self.goal_dim = 3
         self.action_dim = 7

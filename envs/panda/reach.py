@@ -35,6 +35,7 @@ class ReachTask(DistanceGoalTask):
     def __init__(self, config: ReachConfig = ReachConfig()):
         self.config = config
         self.sim = PandaSim("reach", backend=config.backend, threads=config.mujoco_threads)
+        self.physics = self.sim.backend
         self.obs_dim = 6
         self.goal_dim = 3
         self.action_dim = 7
