@@ -127,6 +127,12 @@ def check_positive(cfg, *names: str) -> None:
             raise ValueError(f"{type(cfg).__name__}.{name}: must be > 0, got {value}")
 
 
+def fit_chunk(cfg) -> None:
+    """Clamp a (frozen) config's `chunk_steps` to its `total_steps`: a run shorter than a
+    chunk is one chunk of its own length, and a resume with more --total-steps keeps it."""
+    object.__setattr__(cfg, "chunk_steps", min(cfg.chunk_steps, cfg.total_steps))
+
+
 def check_config(cfg, floats: tuple[str, ...], ints: tuple[str, ...]) -> None:
     """One-line errors for what would fail after compiling: a float that is not finite, an
     integer beyond int32, an activation the networks do not know."""

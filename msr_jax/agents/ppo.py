@@ -24,6 +24,7 @@ from msr_jax.agents.common import (
     check_config,
     check_positive,
     chunk_layout,
+    fit_chunk,
     add_msr_grad,
     msr_hparams,
     validate_msr_epsilon,
@@ -61,9 +62,7 @@ class PPOConfig:
                      ("num_envs", "total_steps", "chunk_steps", "n_steps", "epochs", "minibatch_size"))
         check_positive(self, "num_envs", "total_steps", "chunk_steps", "n_steps", "epochs",
                        "minibatch_size", "lr", "clip", "max_grad_norm")
-        # A run shorter than a chunk is one chunk of its own length (and a resume with more
-        # --total-steps keeps that chunk), not a whole chunk past what was asked.
-        object.__setattr__(self, "chunk_steps", min(self.chunk_steps, self.total_steps))
+        fit_chunk(self)
         if not 0.0 <= self.gamma < 1.0:
             raise ValueError(f"PPOConfig.gamma: must be in [0, 1), got {self.gamma}")
         if not 0.0 <= self.gae_lambda <= 1.0:
@@ -82,7 +81,7 @@ class PPOConfig:
         batch = num_envs * self.n_steps
         if batch % self.minibatch_size == 0:
             return dataclasses.replace(self, num_envs=num_envs)
-        per_rollout = max(1, self.num_envs * self.n_steps // self.minibatch_size)
+        per_rollout = self.num_envs * self.n_steps // self.minibatch_size  # >= 1: it divides the rollout
         minibatch = batch // per_rollout if batch % per_rollout == 0 else batch
         return dataclasses.replace(self, num_envs=num_envs, minibatch_size=minibatch)
 

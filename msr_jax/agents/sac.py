@@ -27,6 +27,7 @@ from msr_jax.agents.common import (
     check_config,
     check_positive,
     chunk_layout,
+    fit_chunk,
     add_msr_grad,
     msr_hparams,
     validate_msr_epsilon,
@@ -62,9 +63,7 @@ class SACConfig:
                       "updates_per_step"))
         check_positive(self, "num_envs", "total_steps", "chunk_steps", "batch_size", "buffer_size",
                        "updates_per_step", "lr", "init_alpha")
-        # A run shorter than a chunk is one chunk of its own length (and a resume with more
-        # --total-steps keeps that chunk), not a whole chunk past what was asked.
-        object.__setattr__(self, "chunk_steps", min(self.chunk_steps, self.total_steps))
+        fit_chunk(self)
         if self.learning_starts < 0:
             raise ValueError(f"SACConfig.learning_starts: must be >= 0, got {self.learning_starts}")
         if not 0.0 <= self.gamma < 1.0:
