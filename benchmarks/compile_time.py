@@ -1,11 +1,13 @@
-"""How long the training chunk takes to compile, and how fast it then runs, under XLA flag sets.
+"""How long the training chunk takes to trace, lower and compile, and how fast it then runs,
+under XLA flag sets and config changes.
 
     python benchmarks/compile_time.py --algo ppo --task reach --flags "|--xla_gpu_autotune_level=0"
+    python benchmarks/compile_time.py --algo ppo --task reach --set num_envs=8192 n_steps=16 --tag 8192x16
 
 Each flag set runs in a fresh process (XLA_FLAGS is read once, at start): it builds the
-run's agent from the preset of this machine, compiles its chunk ahead of time (the
-persistent cache off), then times `--chunks` chunks. Writes
-benchmarks/results/compile_time-<algo>-<task>-<device>.json.
+run's agent from the preset of this machine (with `--set`'s changes to the algo config),
+traces and lowers its chunk, compiles it ahead of time (the persistent cache off), then
+times `--chunks` chunks. Writes benchmarks/results/compile_time-<algo>-<task>-<device>[-<tag>].json.
 """
 
 from __future__ import annotations
@@ -22,22 +24,43 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def measure(algo: str, task: str, chunks: int) -> dict:
-    """In this process: (compile seconds, steps/s of the chunks after it)."""
+def parse_set(items) -> dict:
+    """["num_envs=8192", "lr=1e-3"] -> {"num_envs": 8192, "lr": 0.001} (ints, floats, else strings)."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--set: expected key=value, got {item!r}")
+        for cast in (int, float):
+            try:
+                out[key] = cast(value)
+                break
+            except ValueError:
+                continue
+        else:
+            out[key] = value
+    return out
+
+
+def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: dict | None = None) -> dict:
+    """In this process: (trace+lower and compile seconds, steps/s of the chunks after it)."""
     import envs  # noqa: F401
     import jax
 
     from msr_jax import compile_cache
     from msr_jax.experiment import Experiment, build
-    from msr_jax.run import TraceCounter
+    from msr_jax.run import TraceCounter, device_tag, machine_info
 
     compile_cache.enable(False)
-    exp = Experiment.from_preset(algo, task, "fast")
+    exp = Experiment.from_preset(algo, task, "fast", backend=backend).with_algo(**(changes or {}))
     agent, env = build(exp)
     state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.PRNGKey(0), 1))
     chunk = jax.jit(TraceCounter(jax.vmap(agent.train_chunk)), donate_argnums=0)
     t0 = time.perf_counter()
-    compiled = chunk.lower(state).compile()
+    lowered = chunk.lower(state)
+    lower_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     times = []
     for _ in range(chunks):
@@ -46,8 +69,11 @@ def measure(algo: str, task: str, chunks: int) -> dict:
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     env.close()
-    return {"compile_s": compile_s, "chunk_s": times, "steps_per_chunk": agent.steps_per_chunk,
-            "steps_per_second": agent.steps_per_chunk / min(times), "shape": exp.shape}
+    return {"lower_s": lower_s, "compile_s": compile_s, "chunk_s": times, "steps_per_chunk": agent.steps_per_chunk,
+            "steps_per_second": agent.steps_per_chunk / min(times), "shape": exp.shape,
+            "machine": {**machine_info(), "tag": device_tag()},
+            "algo_config": {k: getattr(exp.algo, k) for k in ("num_envs", "chunk_steps")
+                            + tuple(sorted(changes or {}))}}
 
 
 def main(argv=None):
@@ -57,17 +83,21 @@ def main(argv=None):
     p.add_argument("--flags", default="|--xla_gpu_autotune_level=0",
                    help="XLA flag sets separated by '|' (an empty one: the defaults)")
     p.add_argument("--chunks", type=int, default=3)
+    p.add_argument("--backend", default="auto", help="the task's physics (Panda: auto, mjx, mujoco)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="changes to the preset's algo config")
+    p.add_argument("--tag", default=None, help="suffix of the result file's name")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        print(json.dumps(measure(args.algo, args.task, args.chunks)))
+        print(json.dumps(measure(args.algo, args.task, args.chunks, args.backend, parse_set(args.set))))
         return
-    rows = []
+    parse_set(args.set)  # bad input fails here, not in each child
+    rows, machine = [], None
     for flags in args.flags.split("|"):
         env = {**os.environ, "XLA_FLAGS": " ".join(x for x in (os.environ.get("XLA_FLAGS", ""), flags) if x)}
         cmd = [sys.executable, __file__, "--child", "--algo", args.algo, "--task", args.task,
-               "--chunks", str(args.chunks)]
+               "--chunks", str(args.chunks), "--backend", args.backend, "--set", *args.set]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         row = {"flags": flags, "process_s": time.perf_counter() - t0, "returncode": proc.returncode}
@@ -75,17 +105,27 @@ def main(argv=None):
             row.update(json.loads(proc.stdout.strip().splitlines()[-1]))
         except (IndexError, ValueError):
             row["error"] = proc.stderr.strip().splitlines()[-3:]
+        machine = machine or row.pop("machine", None)
+        row.pop("machine", None)
         rows.append(row)
         print(json.dumps(row), flush=True)
-    import envs  # noqa: F401
-    from msr_jax.run import device_tag, machine_info
+        if machine:  # after every flag set: a run cut off keeps the rows it has
+            write(args, machine, rows)
+    if machine is None:  # no child got as far: this process names the machine (its JAX starts only now)
+        import envs  # noqa: F401
+        from msr_jax.run import device_tag, machine_info
 
-    path = Path(args.out) / f"compile_time-{args.algo}-{args.task}-{device_tag()}.json"
+        write(args, {**machine_info(), "tag": device_tag()}, rows)
+
+
+def write(args, machine: dict, rows: list) -> None:
+    tag = f"-{args.tag}" if args.tag else ""
+    path = Path(args.out) / f"compile_time-{args.algo}-{args.task}-{machine['tag']}{tag}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"benchmark": "compile_time", "algo": args.algo, "task": args.task,
-                                "machine": machine_info(), "command": " ".join(sys.argv), "rows": rows},
-                               indent=2) + "\n")
-    print(f"wrote {path}")
+                                "machine": machine, "command": " ".join(sys.argv), "changes": parse_set(args.set),
+                                "rows": rows}, indent=2) + "\n")
+    print(f"wrote {path}", flush=True)
 
 
 if __name__ == "__main__":

@@ -67,7 +67,8 @@ def main(argv=None):
     path = Path(args.out) / f"default_runs-{args.task}-{tag}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"benchmark": "default_runs", "task": args.task, "device": tag,
-                                "compile_cache": args.cache, "command": " ".join(sys.argv), "runs": rows},
+                                "compile_cache": args.cache, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                                "command": " ".join(sys.argv), "runs": rows},
                                indent=2) + "\n")
     print(f"wrote {path}")
 

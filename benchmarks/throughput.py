@@ -11,6 +11,9 @@ also times bare C MuJoCo physics for the same batch and substeps:
 `mujoco.rollout` from each state, ``substeps`` steps at a held joint target per
 agent step, chained in a Python loop (no JAX, no task logic, no resets), on one
 thread per CPU; the ratio mujoco/raw is what the env adds around the physics.
+`--threads 1 2 4 8 16` times the C MuJoCo backend and the raw physics on that many
+host threads each (default: one per CPU) and reports each one's parallel efficiency
+(steps/s on T threads over T × steps/s on the first count given).
 
 Writes benchmarks/results/throughput-<task>-<device>.json (rows per backend and
 batch, and the ratios per batch) and a PNG plot.
@@ -59,9 +62,11 @@ def interleaved(runners: dict, batch: int, steps: int, repeats: int) -> list[dic
     return [_row(batch, steps, first[n], times[n], backend=n, load_average_1min=os.getloadavg()[0]) for n in runners]
 
 
-def jax_runner(task: str, batch: int, steps: int, backend: str = "auto"):
-    """(backend name, call(i)): `steps` auto-reset env steps of random actions in one jitted scan."""
-    env = AutoResetGoalEnv(make_env(task, backend=backend))
+def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads: int = 0):
+    """(backend name, call(i)): `steps` auto-reset env steps of random actions in one jitted scan
+    (`threads`: the C MuJoCo backend's host threads, 0 for one per CPU)."""
+    options = {"mujoco_threads": threads} if threads and task in PANDA else {}
+    env = AutoResetGoalEnv(make_env(task, backend=backend, **options))
 
     def rollout(state, key):
         def body(carry, k):
@@ -88,9 +93,9 @@ def measure(task: str, batch: int, steps: int, repeats: int, backend: str = "aut
     return interleaved({name: call}, batch, steps, repeats)[0]
 
 
-def raw_runner(task: str, batch: int, steps: int):
+def raw_runner(task: str, batch: int, steps: int, threads: int = 0):
     """call(i): bare `mujoco.rollout` physics, `steps` agent steps of `substeps`
-    each from the reset states, one thread per CPU; and a close()."""
+    each from the reset states, on `threads` threads (0: one per CPU); and a close()."""
     import mujoco
     from mujoco import rollout
 
@@ -106,7 +111,7 @@ def raw_runner(task: str, batch: int, steps: int):
     for i in range(batch):
         d.qpos[:] = qpos[i]
         mujoco.mj_getState(m, d, state0[i], spec)
-    nthread = (os.cpu_count() or 1) if batch > 1 else 0  # 0: on the calling thread
+    nthread = min(threads or os.cpu_count() or 1, batch) if batch > 1 else 0  # 0: on the calling thread
     datas = [mujoco.MjData(m) for _ in range(max(nthread, 1))]
     rng = np.random.default_rng(0)
     runner = rollout.Rollout(nthread=nthread)
@@ -124,17 +129,30 @@ def raw_runner(task: str, batch: int, steps: int):
 
 
 def ratios(rows: list[dict]) -> list[dict]:
-    """Per batch: steps/s of every pair (a / b) of the backends measured."""
+    """Per batch (and thread count, where given): steps/s of every pair (a / b) of the backends measured."""
     by = {}
     for r in rows:
-        by.setdefault(r["batch"], {})[r["backend"]] = r["agent_steps_per_s"]
+        by.setdefault((r["batch"], r.get("threads")), {})[r["backend"]] = r["agent_steps_per_s"]
     out = []
-    for b, speeds in sorted(by.items()):
-        row = {"batch": b}
+    for (b, t), speeds in sorted(by.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0)):
+        row = {"batch": b, **({} if t is None else {"threads": t})}
         for num, den in (("mujoco", "mjx"), ("mujoco", "raw-rollout"), ("mjx", "raw-rollout")):
             if num in speeds and den in speeds:
                 row[f"{num}/{den}"] = speeds[num] / speeds[den]
         out.append(row)
+    return out
+
+
+def efficiency(rows: list[dict]) -> list[dict]:
+    """Per backend and batch: steps/s on T threads / (T / T0 × steps/s on the first count T0)."""
+    first, out = {}, []
+    for r in (r for r in rows if r.get("threads")):
+        key = (r["backend"], r["batch"])
+        base = first.setdefault(key, r)
+        scale = r["threads"] / base["threads"]
+        out.append({"backend": r["backend"], "batch": r["batch"], "threads": r["threads"],
+                    "agent_steps_per_s": r["agent_steps_per_s"],
+                    "parallel_efficiency": r["agent_steps_per_s"] / (scale * base["agent_steps_per_s"])})
     return out
 
 
@@ -168,9 +186,13 @@ def main(argv=None):
     p.add_argument("--backend", nargs="+", default=["auto"], choices=["auto", "mjx", "mujoco"],
                    help="physics of reach/push, one or several")
     p.add_argument("--raw", action="store_true", help="also time bare mujoco.rollout physics (reach/push)")
+    p.add_argument("--threads", type=int, nargs="+", default=None,
+                   help="host threads of the C MuJoCo backend and the raw physics, one run per count")
     p.add_argument("--tag", default=None, help="name in the output file (default: the device)")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
+    if args.threads is not None and (min(args.threads) < 1 or "mjx" in args.backend):
+        p.error("--threads: counts must be >= 1, and apply to the C MuJoCo backend and --raw only")
     if min(args.batches) < 1 or args.steps < 1 or args.repeats < 1:
         p.error("batches, steps and repeats must be >= 1")
     if args.task not in PANDA and (args.raw or args.backend != ["auto"]):
@@ -178,26 +200,32 @@ def main(argv=None):
     tag = args.tag or device_tag()
     rows = []
     for b in args.batches:
-        runners = dict(jax_runner(args.task, b, args.steps, be) for be in args.backend)
-        close = None
-        if args.raw:
-            runners["raw-rollout"], close = raw_runner(args.task, b, args.steps)
-        try:
-            batch_rows = interleaved(runners, b, args.steps, args.repeats)
-        finally:
-            if close is not None:
-                close()
-        for row in batch_rows:
-            rows.append(row)
-            print(f"{args.task} {row['backend']:>11} batch {b:6d}: {row['agent_steps_per_s']:12,.0f} agent steps/s  "
-                  f"(first call {row['compile_s']:.1f}s)", flush=True)
+        for threads in args.threads or [0]:
+            runners = dict(jax_runner(args.task, b, args.steps, be, threads) for be in args.backend)
+            close = None
+            if args.raw:
+                runners["raw-rollout"], close = raw_runner(args.task, b, args.steps, threads)
+            try:
+                batch_rows = interleaved(runners, b, args.steps, args.repeats)
+            finally:
+                if close is not None:
+                    close()
+            for row in batch_rows:
+                row.update({"threads": threads} if threads else {})
+                rows.append(row)
+                print(f"{args.task} {row['backend']:>11} batch {b:6d}{f' threads {threads:3d}' if threads else ''}: "
+                      f"{row['agent_steps_per_s']:12,.0f} agent steps/s  (first call {row['compile_s']:.1f}s)",
+                      flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "throughput", "task": args.task, "machine": machine_info(),
               "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-              "rows": rows, "ratios": ratios(rows)}
+              "rows": rows, "ratios": ratios(rows), **({"scaling": efficiency(rows)} if args.threads else {})}
     for r in (r for r in result["ratios"] if len(r) > 1):
-        print("  ".join([f"batch {r['batch']:6d}"] + [f"{k} {v:.2f}" for k, v in r.items() if k != "batch"]))
+        print("  ".join([f"batch {r['batch']:6d}"] + [f"{k} {v:.2f}" for k, v in r.items() if k not in ("batch", "threads")]
+                        + ([f"threads {r['threads']}"] if "threads" in r else [])))
+    for r in result.get("scaling", []):
+        print(f"{r['backend']:>11} batch {r['batch']:6d} threads {r['threads']:3d}: efficiency {r['parallel_efficiency']:.2f}")
     path = out / f"throughput-{args.task}-{tag}.json"
     path.write_text(json.dumps(result, indent=2))
     plot(rows, f"{args.task} on {tag}", path.with_suffix(".png"))

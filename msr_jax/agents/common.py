@@ -103,8 +103,9 @@ def add_msr_grad(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, k
     CPU, SAC's agree to float32 rounding (tests/test_agents.py)."""
     if not msr.enabled:
         return grads, {k: jnp.float32(v) for k, v in MSR_OFF.items()}
-    (_, info), g = jax.value_and_grad(
-        lambda p: msr_term(msr, hp, spec, policy_fn, p, obs, goal, key), has_aux=True)(params)
+    with jax.named_scope("msr"):  # profiles (benchmarks/msr_profile.py) tell MSR's kernels apart by it
+        (_, info), g = jax.value_and_grad(
+            lambda p: msr_term(msr, hp, spec, policy_fn, p, obs, goal, key), has_aux=True)(params)
     on = hp["strength"] > 0
     return jax.tree.map(lambda a, b: jnp.where(on, a + b, a), grads, g), info
 
