@@ -247,6 +247,21 @@ class Trained:
     traces: int = 0  # compilations of the chunk
 
 
+def _import_in_background(module: str) -> threading.Thread:
+    """Import `module` in a thread (the caller joins it before use; an import error shows there)."""
+    import importlib
+
+    def work():
+        try:
+            importlib.import_module(module)
+        except ImportError:
+            pass  # the caller's own import raises it, in its thread
+
+    thread = threading.Thread(target=work, name=f"import-{module}", daemon=True)
+    thread.start()
+    return thread
+
+
 def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool = False, msr_hp=None,
         seed_index=None, heatmap_seeds: dict | None = None, lock: RunDirLock | None = None, log=print) -> dict:
     """Train `cfg.num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`, in
@@ -280,18 +295,20 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         run_keys = _run_keys(cfg.num_seeds, seed_index)
         final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
                           num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers)
+        plotting = _import_in_background("msr_jax.plots")  # matplotlib's import, beside the compilation
         with Reporter(cfg.progress, log) as rep:
             try:
                 trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume,
                                      rep=rep, t_start=t_start)
             finally:
                 final.wait()
+                plotting.join()
             t_eval = time.perf_counter()
             results, grids = final_evaluation(agent, env, cfg, final, trained, run_keys, rep, path)
-        summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
-                            wall_time_s=time.perf_counter() - t_start, before=before)
-        summary["eval_timings"] = dict(final.timings)
-        write_results(path, agent, trained.state, summary, grids, heatmap_seeds, env.spec)
+            summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
+                                wall_time_s=time.perf_counter() - t_start, before=before)
+            summary["eval_timings"] = dict(final.timings)
+            write_results(path, agent, trained.state, summary, grids, heatmap_seeds, env.spec)
     finally:
         if own:
             lock.release()
