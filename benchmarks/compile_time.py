@@ -86,6 +86,7 @@ def main(argv=None):
     p.add_argument("--backend", default="auto", help="the task's physics (Panda: auto, mjx, mujoco)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="changes to the preset's algo config")
     p.add_argument("--tag", default=None, help="suffix of the result file's name")
+    p.add_argument("--logs", default=None, help="a dir for each child's stderr (XLA's log lines, with TF_CPP_VMODULE)")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -101,6 +102,10 @@ def main(argv=None):
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         row = {"flags": flags, "process_s": time.perf_counter() - t0, "returncode": proc.returncode}
+        if args.logs:
+            log = Path(args.logs) / f"compile_time-{args.algo}-{args.task}-{len(rows)}.log"
+            log.parent.mkdir(parents=True, exist_ok=True)
+            log.write_text(f"XLA_FLAGS={env['XLA_FLAGS']}\n{proc.stderr[-15_000_000:]}")
         try:
             row.update(json.loads(proc.stdout.strip().splitlines()[-1]))
         except (IndexError, ValueError):

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# One device call (~8 min on an H100/H200): where a first run's compilation goes and what
-# cuts it. 1. the PPO Reach chunk's trace/lower and XLA compile under flag sets; 2. XLA's
-# own timers (glog, with timestamps) for the default flags; 3. PPO on 8192 envs x 16 steps
-# (the same samples per rollout); 4. HER's chunk under the two main flag sets; 5. train.py
-# PPO Reach on 8192 x 16 with the flag set of step 1 that compiled fastest at full speed.
+# One device call (~9.5 min on an H100/H200), in order of need, each step with its own limit:
+#  1. where a first run's compilation goes: the PPO and HER Reach chunks' trace/lower and XLA
+#     compile, XLA's defaults against --xla_gpu_autotune_level=0 (XLA's compile timers logged);
+#  2. train.py as typed (cold cache) with the faster flag set: PPO on 8192 envs x 16 steps
+#     (the same samples per rollout as 4096 x 32), HER, MSR-HER;
+#  3. the MSR profile of a SAC step (msr_profile.py);
+#  4. Brax's PPO beside ours on MJX Reach (vs_brax.py), then Brax's SAC beside our HER.
 # Usage (on the GPU machine, with .wheels carried): bash benchmarks/gpu_compile.sh OUT_DIR
 set -u
 out=${1:?out dir}
@@ -13,22 +15,27 @@ tag=$(python -c "import envs; from msr_jax.run import device_tag; print(device_t
 t0=$(date +%s)
 left() { echo $(( ${1} - ($(date +%s) - t0) )); }
 ct=benchmarks/compile_time.py
-timeout 250 python $ct --algo ppo --task reach --out "$out" \
-  --flags "|--xla_gpu_autotune_level=0|--xla_llvm_disable_expensive_passes=true|--xla_gpu_autotune_level=0 --xla_llvm_disable_expensive_passes=true"
-TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1,hlo_pass_pipeline=1,compile_module_to_llvm_ir=1,llvm_gpu_backend=1,nvptx_backend=1,ptx_compiler_impl=1 \
-  timeout "$(left 320)" python $ct --child --algo ppo --task reach --chunks 1 2>&1 | head -c 15000000 > "$out/compile_vlog-ppo-reach.txt"
-[ "$(left 380)" -gt 40 ] && timeout "$(left 380)" python $ct --algo ppo --task reach --set num_envs=8192 n_steps=16 --flags "" --tag 8192x16 --out "$out"
-[ "$(left 470)" -gt 60 ] && timeout "$(left 470)" python $ct --algo her --task reach --flags "|--xla_gpu_autotune_level=0" --out "$out"
+export TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1
+timeout 120 python $ct --algo ppo --task reach --chunks 2 --flags "|--xla_gpu_autotune_level=0" --logs /tmp/ctlogs --out "$out"
+timeout "$(left 220)" python $ct --algo her --task reach --chunks 1 --flags "|--xla_gpu_autotune_level=0" --out "$out"
+unset TF_CPP_VMODULE
+tar czf "$out/compile_logs.tgz" -C /tmp ctlogs 2>/dev/null
 best=$(python - "$out/compile_time-ppo-reach-$tag.json" <<'PY'
 import json, sys
-rows = json.load(open(sys.argv[1]))["rows"]
-ok = [r for r in rows if "compile_s" in r]
-base = next((r for r in ok if r["flags"] == ""), None)
-fast = [r for r in ok if base and r["steps_per_second"] >= 0.95 * base["steps_per_second"]]
+try:
+    rows = [r for r in json.load(open(sys.argv[1]))["rows"] if "compile_s" in r]
+except (OSError, ValueError, KeyError):
+    rows = []
+base = next((r for r in rows if r["flags"] == ""), None)
+fast = [r for r in rows if base and r["steps_per_second"] >= 0.95 * base["steps_per_second"]]
 print(min(fast, key=lambda r: r["lower_s"] + r["compile_s"])["flags"] if fast else "")
 PY
 )
-echo "flags for the train.py run: '$best'"
-[ "$(left 560)" -gt 60 ] && XLA_FLAGS="$best" timeout "$(left 560)" python benchmarks/default_runs.py --task reach \
-  --runs "ppo --num-envs 8192 --algo.n-steps 16" --timeout 120 --tag "$tag-ppo8192x16" --out "$out"
+echo "flags for the train.py runs: '$best'"
+[ "$(left 440)" -gt 60 ] && XLA_FLAGS="$best" timeout "$(left 440)" python benchmarks/default_runs.py --task reach \
+  --runs "ppo --num-envs 8192 --algo.n-steps 16" "her" "her --msr" --timeout 100 --tag "$tag-flags" --out "$out"
+[ "$(left 500)" -gt 40 ] && timeout "$(left 500)" python benchmarks/msr_profile.py --out /tmp/mp \
+  && tar czf "$out/msr_profile.tgz" -C /tmp mp  # at most 8 files come back
+[ "$(left 580)" -gt 60 ] && XLA_FLAGS="$best" timeout "$(left 580)" python benchmarks/vs_brax.py --task reach \
+  --sides ppo,brax-ppo,her,brax-sac --out "$out"
 exit 0
