@@ -75,8 +75,10 @@ class RunConfig:
     target_success: Optional[float] = None
     """Stop once the periodic evaluation's success rate (mean over seeds) reaches this (needs --eval-every)."""
     devices: str = "all"
-    """Local devices the seeds are split over ("all" or a count; the most that divide
-    --num-seeds evenly). Seeds are independent: no communication, the same numbers."""
+    """Local devices the run uses ("all" or a count). Seeds are split over the most of them
+    that divide --num-seeds evenly (independent: no communication, the same numbers); where
+    that is one device, each seed's envs are split over the most that divide --algo.num-envs
+    (data parallel: one program, gradients reduced over devices, equal up to float rounding)."""
     log: str = "tensorboard"
     """Scalars per chunk beside metrics.csv: tensorboard (event files in the run dir), wandb
     (offline unless WANDB_MODE says; the wandb extra) or none."""

@@ -126,6 +126,32 @@ def on_mesh(fn, mesh):
                          check_vma=False)
 
 
+def data_mesh(agent, devices: str = "all"):
+    """A 1-D mesh ("data") of the local devices one seed's envs are split over (data
+    parallel: the same program, its env-batched arrays laid out over the devices, the rest
+    replicated, XLA adding the reductions), or None: the most devices (of `devices`) that
+    divide the envs evenly, for an agent that declares its env axes."""
+    from jax.sharding import Mesh
+
+    if agent.env_axes is None:
+        return None
+    local = jax.local_devices()
+    n = len(local) if devices == "all" else min(int(devices), len(local))
+    d = max(k for k in range(1, n + 1) if agent.num_envs % k == 0)
+    return Mesh(np.array(local[:d]), ("data",)) if d > 1 else None
+
+
+def data_shardings(agent, state, mesh):
+    """Shardings of a (seed-batched) TrainState over `mesh`'s "data" axis: each leaf split on
+    its env axis (`agent.env_axes`), or replicated."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    def one(axis, _):
+        return NamedSharding(mesh, PartitionSpec() if axis is None else PartitionSpec(*[None] * (axis + 1), "data"))
+
+    return jax.tree.map(one, agent.env_axes(state), state, is_leaf=lambda a: a is None)
+
+
 def on_one_device(tree):
     """`tree` gathered onto the first device: the evaluation is compiled for one."""
     return jax.device_put(tree, jax.local_devices()[0])
@@ -338,13 +364,24 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     rep = rep or Reporter(False)
     t_start = time.perf_counter() if t_start is None else t_start
     mesh = seed_mesh(cfg.num_seeds, cfg.devices if env.vmappable else "1")
+    data = data_mesh(agent, cfg.devices) if mesh is None and env.vmappable else None
     chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk, env.vmappable), mesh))
-    init = jax.jit(on_mesh(seed_map(agent.init, env.vmappable), mesh))
+    init_fn = on_mesh(seed_map(agent.init, env.vmappable), mesh)
     keys = run_keys(cfg.seed)
     init_args = (keys,) if msr_hp is None else (keys, msr_hp)
     rep.phase("compiling", info="the training chunk and the evaluation, beside the init")
-    abstract = jax.eval_shape(init, *init_args)
-    chunk = Compiling(jax.jit(chunk_fn, donate_argnums=0), abstract)
+    abstract = jax.eval_shape(init_fn, *init_args)
+    if data is None:
+        init, chunk_jit = jax.jit(init_fn), jax.jit(chunk_fn, donate_argnums=0)
+    else:
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        rep.line(f"data parallel: each seed's {agent.num_envs} envs split over {data.size} devices")
+        shard = data_shardings(agent, abstract, data)
+        init = jax.jit(init_fn, out_shardings=shard)
+        chunk_jit = jax.jit(chunk_fn, donate_argnums=0, in_shardings=(shard,),
+                            out_shardings=(shard, NamedSharding(data, PartitionSpec())))
+    chunk = Compiling(chunk_jit, abstract)
     final.compile_in_background(agent.params_of(abstract))
     try:
         state, start, ckpt = _initial_state(agent, env, cfg, path, init(*init_args), resume, rep.line)

@@ -67,3 +67,38 @@ def test_devices_must_be_all_or_a_count(capsys):
     with pytest.raises(SystemExit) as e:
         train.main(["--devices", "many", "--no-progress", "--run-dir", "/nonexistent/x"])
     assert e.value.code == 2 and "--devices: must be 'all' or a count >= 1" in capsys.readouterr().err
+
+
+SHORT = ["--task", "point", "--total-steps", "8192", "--eval-episodes", "20", "--continuity-goals", "0",
+         "--no-progress", "--log", "none"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("algo, extra", [
+    ("ppo", ["--algo.chunk-steps", "4096"]),
+    ("her", ["--total-steps", "3000", "--algo.chunk-steps", "1000", "--algo.learning-starts", "200",
+             "--algo.hidden", "16", "16"]),
+])
+def test_one_seed_split_over_devices_trains_what_one_device_trains(tmp_path, algo, extra):
+    """Data parallel: one seed's envs (and HER's replay) split over 2 and 4 devices, gradients
+    reduced by XLA; the same global batch, so the same updates up to float rounding."""
+    _train(tmp_path / "one", "--algo", algo, *SHORT, *extra, "--devices", "1")
+    ref = _params(tmp_path / "one")
+    for devices in ((2, 4) if algo == "ppo" else (4,)):
+        _train(tmp_path / str(devices), "--algo", algo, *SHORT, *extra, "--devices", str(devices))
+        got = _params(tmp_path / str(devices))
+        assert len(got) == len(ref)
+        for a, b in zip(ref, got):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_data_parallel_ppo_learns_point(tmp_path):
+    """The fast PPO preset on `point`, its 64 envs split over 4 devices: >= 90 % success."""
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()}
+    p = subprocess.run([sys.executable, str(ROOT / "train.py"), "--algo", "ppo", "--task", "point", "--eval-episodes", "200",
+                        "--continuity-goals", "0", "--no-progress", "--log", "none", "--run-dir", str(tmp_path / "run")],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "data parallel: each seed's 64 envs split over 4 devices" in p.stdout
+    assert json.loads((tmp_path / "run" / "summary.json").read_text())["success_rate"] >= 0.9

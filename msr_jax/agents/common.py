@@ -23,6 +23,17 @@ class Agent(NamedTuple):
     act: Callable  # deterministic: (params, obs, goal) -> action
     params_of: Callable  # TrainState -> the actor's params
     msr: bool = False  # the config adds L_MSR
+    num_envs: int = 1  # parallel envs per seed
+    # TrainState -> the same tree with each leaf's env axis (None: shared by every env):
+    # what a data-parallel run splits over devices (msr_jax.run.data_shardings).
+    env_axes: Callable | None = None
+
+
+def env_axes(ts):
+    """`ts` (a TrainState) as a tree of env axes: 0 for `env_state` and
+    `stats.running_return`, None (shared by every env) everywhere else."""
+    axes = jax.tree.map(lambda _: None, ts)
+    return axes.replace(env_state=jax.tree.map(lambda _: 0, ts.env_state), stats=axes.stats.replace(running_return=0))
 
 
 @struct.dataclass

@@ -24,6 +24,7 @@ from msr_jax.agents.common import (
     check_config,
     check_positive,
     chunk_layout,
+    env_axes,
     fit_chunk,
     add_msr_grad,
     msr_hparams,
@@ -273,5 +274,5 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     return Agent(
         init=partial(init, ppo), train_chunk=partial(train_chunk, ppo), num_chunks=num_chunks,
         steps_per_chunk=rollouts_per_chunk * rollout_steps, policy_dist=ppo.policy_dist, act=ppo.act,
-        params_of=lambda ts: ts.params["actor"], msr=cfg.msr.enabled,
+        params_of=lambda ts: ts.params["actor"], msr=cfg.msr.enabled, num_envs=cfg.num_envs, env_axes=env_axes,
     )

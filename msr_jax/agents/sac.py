@@ -27,6 +27,7 @@ from msr_jax.agents.common import (
     check_config,
     check_positive,
     chunk_layout,
+    env_axes,
     fit_chunk,
     add_msr_grad,
     msr_hparams,
@@ -280,5 +281,11 @@ def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
     return Agent(
         init=partial(init, sac), train_chunk=partial(train_chunk, sac), num_chunks=num_chunks,
         steps_per_chunk=steps_per_chunk * cfg.num_envs, policy_dist=sac.policy_dist, act=sac.act,
-        params_of=lambda ts: ts.actor_params, msr=cfg.msr.enabled,
+        params_of=lambda ts: ts.actor_params, msr=cfg.msr.enabled, num_envs=cfg.num_envs, env_axes=_env_axes,
     )
+
+
+def _env_axes(ts: TrainState):
+    """`common.env_axes`, and the replay storage `[C, E, ...]` split on its env axis."""
+    axes = env_axes(ts)
+    return axes.replace(buffer=axes.buffer.replace(data=jax.tree.map(lambda _: 1, ts.buffer.data)))
