@@ -81,17 +81,19 @@ def _fail(err, code: int):
 
 def main(argv=None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
-    from msr_jax import compile_cache
+    from msr_jax import compile_cache, distributed
     from msr_jax.checkpoint import CheckpointError
     from msr_jax.run import RunIOError, TrainingDiverged, open_run_dir, run
 
     try:
+        distributed.initialize()  # several processes, where a launcher started them (before JAX starts)
         exp, resume = parse(argv)
         compile_cache.enable(exp.run.compile_cache)
         if exp.run.run_dir is None:
             exp = exp.with_run(run_dir=f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         agent, env = ex.build(exp)
-        lock = open_run_dir(exp.run.run_dir, exp.run.overwrite, resume)  # refused if another process holds it
+        # refused if another run holds it; process 0 of several holds it for all
+        lock = open_run_dir(exp.run.run_dir, exp.run.overwrite, resume) if distributed.is_main() else None
     except (ValueError, TypeError) as err:
         _fail(err, 2)
     print(ex.describe(exp, agent))
@@ -102,7 +104,8 @@ def main(argv=None) -> dict:
     except ValueError as err:  # found once the run dir is read (e.g. --total-steps below what it trained)
         _fail(err, 2)
     finally:
-        lock.release()
+        if lock is not None:
+            lock.release()
         env.close()
 
 

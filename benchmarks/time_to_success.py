@@ -48,23 +48,28 @@ def one_row(task: str, key: str, threshold: float, preset: str, total_steps: int
     finally:
         env.close()
     wall = time.perf_counter() - t0
+    return {"row": key, "name": name, **to_threshold(run_dir, threshold, out["summary"]), "wall_s": wall,
+            "config": json.loads(json.dumps(to_json(exp)))["experiment"]["algo"]}
+
+
+def to_threshold(run_dir: Path, threshold: float, s: dict) -> dict:
+    """From a run dir's timing.csv and metrics.csv (and its summary `s`): the wall time to the
+    first periodic evaluation at >= `threshold`, split into setup, training and evaluation."""
     with open(run_dir / "timing.csv") as f:
         timing = list(csv.DictReader(f))
     with open(run_dir / "metrics.csv") as f:
         metrics = list(csv.DictReader(f))
     hit = next((i for i, r in enumerate(metrics) if float(r["eval_success_rate"]) >= threshold), None)
     upto = timing[: (hit + 1) if hit is not None else len(timing)]
-    s = out["summary"]
     return {
-        "row": key, "name": name, "reached": hit is not None, "threshold": threshold,
+        "reached": hit is not None, "threshold": threshold,
         "seconds_to_threshold": float(upto[-1]["wall_time_s"]) if hit is not None else None,
         "steps_to_threshold": int(float(metrics[hit]["env_steps"])) if hit is not None else None,
         "success_at_stop": float(metrics[len(upto) - 1]["eval_success_rate"]),
         "setup_s": s["setup_time_s"], "compile_s": s["compile_time_s"],
         "train_s": sum(float(r["chunk_s"]) for r in upto),
         "eval_s": sum(float(r["eval_s"]) for r in upto),
-        "wall_s": wall, "chunks": len(upto), "steps_per_second": s["steps_per_second"],
-        "config": json.loads(json.dumps(to_json(exp)))["experiment"]["algo"],
+        "chunks": len(upto), "steps_per_second": s["steps_per_second"],
     }
 
 

@@ -26,6 +26,8 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
+from msr_jax import distributed
+
 # Orbax logs every save at INFO; the run loop reports what matters.
 logging.getLogger("absl").setLevel(logging.WARNING)
 
@@ -137,19 +139,25 @@ class Checkpointer:
 
     def save(self, chunk: int, state) -> None:
         """`chunk`: the number of chunks completed when `state` was reached."""
-        self.directory.mkdir(parents=True, exist_ok=True)
-        self.format.ensure([s for s in self.manager.all_steps() if not (self._step_dir(s) / DIGEST).exists()])
+        # With several processes every one saves its shards; process 0 alone keeps the books.
+        main = distributed.is_main()
         # Checkpoints at or past `chunk` belong to a timeline abandoned by a fallback; orbax
         # would refuse the save (or keep the stale one as "latest"), so set them aside.
         stale = [s for s in self.manager.all_steps() if s >= chunk]
-        for s in stale:
-            self._set_aside(s)
+        if main:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            self.format.ensure([s for s in self.manager.all_steps() if not (self._step_dir(s) / DIGEST).exists()])
+            for s in stale:
+                self._set_aside(s)
+        distributed.barrier(f"checkpoint {chunk}: set aside")
         if stale:
             self.manager.reload()
         self.manager.save(chunk, args=ocp.args.StandardSave(state), force=True)
         self.manager.wait_until_finished()
-        step_dir = self._step_dir(chunk)
-        _write_json_atomic(step_dir / DIGEST, _file_digests(step_dir, sync=True))
+        if main:
+            step_dir = self._step_dir(chunk)
+            _write_json_atomic(step_dir / DIGEST, _file_digests(step_dir, sync=True))
+        distributed.barrier(f"checkpoint {chunk}: digest")
 
     def latest(self) -> int | None:
         """The newest checkpoint, verified or not (see `latest_verified`)."""
@@ -254,11 +262,13 @@ class Checkpointer:
 
     def _skip(self, reasons: dict[int, str]) -> None:
         """Record and set aside the checkpoints a fallback passed over (newest first)."""
+        main = distributed.is_main()
         for step, reason in reasons.items():
-            where = self._set_aside(step)
+            where = self._set_aside(step) if main else None
             kept = f"moved to {where}" if where else "left in place"
             self.skipped.append(f"checkpoint {self._step_dir(step)} skipped: {reason}; {kept}, not deleted")
         if reasons:
+            distributed.barrier("checkpoints set aside")
             self.manager.reload()
 
     def _set_aside(self, chunk: int) -> Path | None:

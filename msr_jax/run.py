@@ -18,7 +18,9 @@ import json
 import math
 import os
 import platform
+import shutil
 import signal
+import tempfile
 import threading
 import time
 from contextlib import contextmanager
@@ -29,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
+from msr_jax import distributed
 from msr_jax.evaluator import Evaluator, seed_map
 from msr_jax.experiment import RunConfig, to_jsonable
 from msr_jax.logger import Logger
@@ -103,13 +106,13 @@ class Compiling:
 
 
 def seed_mesh(num_seeds: int, devices: str = "all"):
-    """A 1-D mesh ("seed") of the local devices the seeds are split over, or None for one
-    device: the most devices (of `devices`, "all" or a count) that divide the seeds evenly."""
+    """A 1-D mesh ("seed") of the devices the seeds are split over, or None for one device:
+    the most devices (of `devices`, "all" or a count; of every process) that divide the seeds evenly."""
     from jax.sharding import Mesh
 
-    local = jax.local_devices()
-    n = math.gcd(len(local) if devices == "all" else min(int(devices), len(local)), num_seeds)
-    return Mesh(np.array(local[:n]), ("seed",)) if n > 1 else None
+    every = jax.devices()
+    n = math.gcd(len(every) if devices == "all" else min(int(devices), len(every)), num_seeds)
+    return Mesh(np.array(every[:n]), ("seed",)) if n > 1 else None
 
 
 def on_mesh(fn, mesh):
@@ -127,7 +130,7 @@ def on_mesh(fn, mesh):
 
 
 def data_mesh(agent, devices: str = "all"):
-    """A 1-D mesh ("data") of the local devices one seed's envs are split over (data
+    """A 1-D mesh ("data") of the devices (of every process) one seed's envs are split over (data
     parallel: the same program, its env-batched arrays laid out over the devices, the rest
     replicated, XLA adding the reductions), or None: the most devices (of `devices`) that
     divide the envs evenly, for an agent that declares its env axes."""
@@ -135,10 +138,10 @@ def data_mesh(agent, devices: str = "all"):
 
     if agent.env_axes is None:
         return None
-    local = jax.local_devices()
-    n = len(local) if devices == "all" else min(int(devices), len(local))
+    every = jax.devices()
+    n = len(every) if devices == "all" else min(int(devices), len(every))
     d = max(k for k in range(1, n + 1) if agent.num_envs % k == 0)
-    return Mesh(np.array(local[:d]), ("data",)) if d > 1 else None
+    return Mesh(np.array(every[:d]), ("data",)) if d > 1 else None
 
 
 def data_shardings(agent, state, mesh):
@@ -153,8 +156,9 @@ def data_shardings(agent, state, mesh):
 
 
 def on_one_device(tree):
-    """`tree` gathered onto the first device: the evaluation is compiled for one."""
-    return jax.device_put(tree, jax.local_devices()[0])
+    """`tree` gathered onto this process's first device: the evaluation is compiled for one
+    (every process evaluates the same; with several processes, a collective)."""
+    return jax.device_put(distributed.gathered(tree), jax.local_devices()[0])
 
 
 class TraceCounter:
@@ -310,11 +314,21 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         raise ValueError("run: needs cfg.run_dir")
     if not env.vmappable and cfg.num_seeds != 1:
         raise ValueError("num_seeds: a host-simulated env trains one seed per run")
+    if not env.vmappable and jax.process_count() > 1:
+        raise ValueError("several processes: a host-simulated env (its simulator pool) trains in one process")
     t_start = time.perf_counter()
-    own = lock is None
+    # Several processes: process 0 writes the run dir; the others write their own logs to a
+    # scratch dir and only their shards of each checkpoint to the run dir.
+    main = distributed.is_main()
+    own = lock is None and main
     lock = RunDirLock(cfg.run_dir) if own else lock
+    scratch = None if main else tempfile.mkdtemp(prefix="msr-jax-process-")
+    log = log if main else (lambda *_: None)
     try:
-        path = Path(cfg.run_dir) if resume else prepare_run_dir(cfg.run_dir, cfg.overwrite)
+        if main:
+            path = Path(cfg.run_dir) if resume else prepare_run_dir(cfg.run_dir, cfg.overwrite)
+        distributed.barrier("run dir ready")
+        path = path if main else Path(scratch)
         before = _previous_summary(path) if resume else {}
         if config is not None:
             _write(path / "config.json", json.dumps(to_jsonable(config), indent=2))
@@ -322,10 +336,10 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
                           num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers)
         plotting = _import_in_background("msr_jax.plots")  # matplotlib's import, beside the compilation
-        with Reporter(cfg.progress, log) as rep:
+        with Reporter(cfg.progress and main, log) as rep:
             try:
                 trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume,
-                                     rep=rep, t_start=t_start)
+                                     rep=rep, t_start=t_start, checkpoints=Path(cfg.run_dir))
             finally:
                 final.wait()
                 plotting.join()
@@ -338,6 +352,8 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     finally:
         if own:
             lock.release()
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
     log(_summary_line(summary, cfg, agent, path))
     return {"summary": summary, "state": trained.state}
 
@@ -356,7 +372,8 @@ def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path) -> str:
 
 
 def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
-               resume=False, rep: Reporter | None = None, t_start: float | None = None) -> Trained:
+               resume=False, rep: Reporter | None = None, t_start: float | None = None,
+               checkpoints: Path | None = None) -> Trained:
     """The chunks, each followed by the finiteness check, the CSV rows, the progress, a
     checkpoint when due, and the signal, time-budget and target checks. The chunk and
     `final` compile in background threads from the start, beside the init (XLA compiles
@@ -384,7 +401,7 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     chunk = Compiling(chunk_jit, abstract)
     final.compile_in_background(agent.params_of(abstract))
     try:
-        state, start, ckpt = _initial_state(agent, env, cfg, path, init(*init_args), resume, rep.line)
+        state, start, ckpt = _initial_state(agent, env, cfg, checkpoints or path, init(*init_args), resume, rep.line)
     except BaseException:
         chunk.wait()  # a process must not exit inside a compilation
         raise
@@ -476,11 +493,15 @@ def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, stop
                        and trained_s >= cfg.time_budget_s)
     out.reached_target = (cfg.target_success is not None and out.done < agent.num_chunks
                           and row.get("eval_success_rate", float("nan")) >= cfg.target_success)
-    if (out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or stop["signal"] or out.out_of_time
+    # Several processes stop together: on a signal to any, at the first one out of time.
+    signalled, out.out_of_time, out.reached_target = distributed.agree(stop["signal"] is not None, out.out_of_time,
+                                                                       out.reached_target)
+    if (out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or signalled or out.out_of_time
             or out.reached_target):
         _io(ckpt.save, out.done, out.state, what=f"checkpoint {out.done} in {ckpt.directory}")
-    if stop["signal"]:
-        rep.line(f"{stop['signal']}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
+    if signalled:
+        name = stop["signal"] or "a signal to another process"
+        rep.line(f"{name}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
                  f"continue with: python train.py --resume {path}")
         raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
     if out.out_of_time:
@@ -515,14 +536,14 @@ def _write(path: Path, text: str) -> None:
 
 def _checked(state, metrics, i: int, ckpt) -> dict:
     """The chunk's metrics on the host; TrainingDiverged if a loss or the state is not finite."""
-    bad = [k for k, v in jax.device_get(_nonfinite(state, metrics)).items() if v]
+    bad = [k for k, v in jax.device_get(distributed.gathered(_nonfinite(state, metrics))).items() if v]
     if bad:
         last = ckpt.latest_verified()
         raise TrainingDiverged(
             f"chunk {i}: non-finite {', '.join(bad)}; stopped. Last good checkpoint: "
             + (f"chunk {last} in {ckpt.directory}" if last is not None else "none yet")
         )
-    return jax.device_get(metrics)
+    return jax.device_get(distributed.gathered(metrics))
 
 
 def _periodic_row(periodic: Evaluator, agent, state, keys, due: bool) -> dict:
@@ -611,5 +632,6 @@ def write_results(path: Path, agent, state, summary: dict, grids, heatmap_seeds:
                   spec=None) -> None:
     """summary.json, the final actor parameters, the heatmaps and the training curves."""
     _write(path / "summary.json", json.dumps(to_jsonable(summary), indent=2))
-    _io((path / "params.msgpack").write_bytes, serialization.to_bytes(jax.device_get(agent.params_of(state))))
+    params = jax.device_get(distributed.gathered(agent.params_of(state)))
+    _io((path / "params.msgpack").write_bytes, serialization.to_bytes(params))
     _plots(path, grids, heatmap_seeds, spec)
