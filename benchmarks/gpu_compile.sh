@@ -3,7 +3,7 @@
 #  1. where a first run's compilation goes: the PPO and HER Reach chunks' trace/lower and XLA
 #     compile, XLA's defaults against --xla_gpu_autotune_level=0 (XLA's compile timers logged);
 #  2. train.py as typed (cold cache) with the faster flag set: PPO on 8192 envs x 16 steps
-#     (the same samples per rollout as 4096 x 32), HER, MSR-HER;
+#     (the same samples per rollout as 4096 x 32), HER;
 #  3. the MSR profile of a SAC step (msr_profile.py);
 #  4. Brax's PPO beside ours on MJX Reach (vs_brax.py), then Brax's SAC beside our HER.
 # Usage (on the GPU machine, with .wheels carried): bash benchmarks/gpu_compile.sh OUT_DIR
@@ -32,10 +32,10 @@ print(min(fast, key=lambda r: r["lower_s"] + r["compile_s"])["flags"] if fast el
 PY
 )
 echo "flags for the train.py runs: '$best'"
-[ "$(left 440)" -gt 60 ] && XLA_FLAGS="$best" timeout "$(left 440)" python benchmarks/default_runs.py --task reach \
-  --runs "ppo --num-envs 8192 --algo.n-steps 16" "her" "her --msr" --timeout 100 --tag "$tag-flags" --out "$out"
-[ "$(left 500)" -gt 40 ] && timeout "$(left 500)" python benchmarks/msr_profile.py --out /tmp/mp \
+[ "$(left 390)" -gt 60 ] && XLA_FLAGS="$best" timeout "$(left 390)" python benchmarks/default_runs.py --task reach \
+  --runs "ppo --num-envs 8192 --algo.n-steps 16" "her" --timeout 100 --tag "$tag-flags" --out "$out"
+[ "$(left 450)" -gt 40 ] && timeout "$(left 450)" python benchmarks/msr_profile.py --out /tmp/mp \
   && tar czf "$out/msr_profile.tgz" -C /tmp mp  # at most 8 files come back
 [ "$(left 580)" -gt 60 ] && XLA_FLAGS="$best" timeout "$(left 580)" python benchmarks/vs_brax.py --task reach \
-  --sides ppo,brax-ppo,her,brax-sac --out "$out"
+  --sides ppo,brax-ppo,brax-sac,her --out "$out"
 exit 0

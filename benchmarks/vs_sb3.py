@@ -11,11 +11,15 @@ numbers per side:
   the same window of steps (after `--window-start`, so compilation and warm-up
   are left out on both sides).
 
+`--sb3-env ours` gives the SB3 side our Reach instead, through `envs.adapters.sb3`
+(the same physics on both sides: what is left is the learner and the env loop).
+
 Needs the optional extra: pip install -e '.[baselines]'
 
     python benchmarks/vs_sb3.py --steps 6000
+    python benchmarks/vs_sb3.py --steps 6000 --sb3-env ours
 
-Writes benchmarks/results/vs_sb3-<device>.json.
+Writes benchmarks/results/vs_sb3-<device>[-our-env].json.
 """
 
 from __future__ import annotations
@@ -37,12 +41,32 @@ RESULTS = Path(__file__).resolve().parent / "results"
 SB3_ENV = "PandaReachJointsDense-v3"
 
 
-def sb3_env_steps_per_s(steps: int) -> float:
+def sb3_env(kind: str):
+    """The env SB3 trains on: panda-gym's Reach (PyBullet), or ours as an SB3 VecEnv."""
+    if kind == "ours":
+        from envs.adapters.sb3 import GoalSB3VecEnv
+
+        return GoalSB3VecEnv("reach", num_envs=1)
     import gymnasium as gym
-    import numpy as np
     import panda_gym  # noqa: F401  (registers the envs)
 
-    env = gym.make(SB3_ENV)
+    return gym.make(SB3_ENV)
+
+
+def sb3_env_steps_per_s(steps: int, kind: str = "panda-gym") -> float:
+    import numpy as np
+
+    env = sb3_env(kind)
+    if kind == "ours":  # a VecEnv of one: it resets ended episodes itself
+        env.reset()
+        actions = np.random.default_rng(0).uniform(-1, 1, (steps, 1, env.action_space.shape[0])).astype(np.float32)
+        env.step(actions[0])  # compiles the step
+        t0 = time.perf_counter()
+        for a in actions:
+            env.step(a)
+        rate = steps / (time.perf_counter() - t0)
+        env.close()
+        return rate
     env.reset(seed=0)
     actions = np.random.default_rng(0).uniform(-1, 1, (steps, env.action_space.shape[0])).astype(np.float32)
     t0 = time.perf_counter()
@@ -55,9 +79,7 @@ def sb3_env_steps_per_s(steps: int) -> float:
     return rate
 
 
-def sb3_training_steps_per_s(steps: int, window_start: int) -> dict:
-    import gymnasium as gym
-    import panda_gym  # noqa: F401
+def sb3_training_steps_per_s(steps: int, window_start: int, kind: str = "panda-gym") -> dict:
     import torch
     from stable_baselines3 import SAC, HerReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback
@@ -75,7 +97,7 @@ def sb3_training_steps_per_s(steps: int, window_start: int) -> dict:
             return True
 
     model = SAC(
-        "MultiInputPolicy", gym.make(SB3_ENV), replay_buffer_class=HerReplayBuffer,
+        "MultiInputPolicy", sb3_env(kind), replay_buffer_class=HerReplayBuffer,
         replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"),
         learning_starts=100, batch_size=256, gamma=0.95, buffer_size=200_000, train_freq=1, gradient_steps=1,
         policy_kwargs=dict(net_arch=[256, 256]), device="cpu", seed=0, verbose=0,
@@ -118,13 +140,17 @@ def main(argv=None):
     p.add_argument("--window-start", type=int, default=1000,
                    help="training steps/s are timed from this step on (a divisor of --steps)")
     p.add_argument("--env-steps", type=int, default=2000, help="random-action steps for env steps/s")
+    p.add_argument("--sb3-env", choices=["panda-gym", "ours"], default="panda-gym",
+                   help="the SB3 side's env: panda-gym's Reach (PyBullet) or ours (envs.adapters.sb3)")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
     if args.window_start < 100 or args.steps <= args.window_start or args.steps % args.window_start:
         p.error("need 100 <= --window-start < --steps, and --steps a multiple of --window-start")
     try:
-        import panda_gym  # noqa: F401
         import stable_baselines3
+
+        if args.sb3_env == "panda-gym":
+            import panda_gym  # noqa: F401
     except ImportError as e:
         p.error(f"{e.name} is missing: pip install -e '.[baselines]'")
 
@@ -135,17 +161,19 @@ def main(argv=None):
 
     result = {"benchmark": "vs_sb3", "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "settings": {"steps": args.steps, "window_start": args.window_start, "update_to_data": 1,
-                           "batch_size": 256, "hidden": [256, 256], "sb3_env": SB3_ENV,
+                           "batch_size": 256, "hidden": [256, 256],
+                           "sb3_env": SB3_ENV if args.sb3_env == "panda-gym" else
+                           f"our reach through envs.adapters.sb3 ({resolve_backend('auto')} backend)",
                            "ours_task": f"reach ({resolve_backend('auto')} backend)", "ours_preset": "paper"},
               "versions": {"stable_baselines3": stable_baselines3.__version__, "jax": jax.__version__}}
     print("env steps/s (random actions) ...", flush=True)
-    result["sb3_env_steps_per_s"] = sb3_env_steps_per_s(args.env_steps)
+    result["sb3_env_steps_per_s"] = sb3_env_steps_per_s(args.env_steps, args.sb3_env)
     result["ours_env_steps_per_s"] = ours_env_steps_per_s(1, 200)
     result["ours_env_steps_per_s_16_envs"] = ours_env_steps_per_s(16, 200)
-    print(f"  SB3/PyBullet {result['sb3_env_steps_per_s']:,.0f}   ours 1 env {result['ours_env_steps_per_s']:,.0f}"
+    print(f"  SB3's env {result['sb3_env_steps_per_s']:,.0f}   ours 1 env {result['ours_env_steps_per_s']:,.0f}"
           f"   ours 16 envs {result['ours_env_steps_per_s_16_envs']:,.0f}", flush=True)
     print("training steps/s ...", flush=True)
-    result["sb3_training"] = sb3_training_steps_per_s(args.steps, args.window_start)
+    result["sb3_training"] = sb3_training_steps_per_s(args.steps, args.window_start, args.sb3_env)
     result["ours_training"] = ours_training_steps_per_s(args.steps, args.window_start)
     result["versions"]["torch"] = result["sb3_training"].pop("torch")
     s, o = result["sb3_training"]["training_steps_per_s"], result["ours_training"]["training_steps_per_s"]
@@ -153,7 +181,7 @@ def main(argv=None):
     result["ratio_env_ours_over_sb3"] = result["ours_env_steps_per_s"] / result["sb3_env_steps_per_s"]
     result["ratio_env_ours_16_envs_over_sb3"] = result["ours_env_steps_per_s_16_envs"] / result["sb3_env_steps_per_s"]
     print(f"  SB3 {s:,.1f}   ours {o:,.1f}   ratio {o / s:.2f}x", flush=True)
-    out = Path(args.out) / f"vs_sb3-{device_tag()}.json"
+    out = Path(args.out) / f"vs_sb3-{device_tag()}{'-our-env' if args.sb3_env == 'ours' else ''}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(f"wrote {out}")
