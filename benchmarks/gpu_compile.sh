@@ -43,5 +43,5 @@ echo "flags for the train.py runs: '$best'"
 [ "$(left "$end")" -gt 50 ] && XLA_FLAGS="$best" timeout "$(left "$end")" python benchmarks/default_runs.py --task reach \
   --runs "her" --timeout 80 --tag "$tag-her" --out "$out"
 [ "$(left "$end")" -gt 100 ] && XLA_FLAGS="$best" timeout "$(left "$end")" python benchmarks/vs_brax.py --task reach \
-  --sides ppo,brax-ppo --out "$out"
+  --sides ppo,brax-ppo --out /tmp/vb; [ -d /tmp/vb ] && tar czf "$out/vs_brax.tgz" -C /tmp vb
 exit 0
