@@ -70,19 +70,22 @@ def test_brax_full_reset_gives_a_fresh_goal_where_brax_would_keep_the_first():
 
 
 @pytest.mark.slow
-def test_brax_ppo_trains_on_our_env():
+def test_brax_ppo_learns_our_env():
+    """Brax's own PPO on `point` through the adapter, in the shape of our fast PPO preset
+    (64 envs x 64 steps, 4 minibatches, 5 epochs, tanh 64x64): from the untrained policy's
+    few successes to most goals reached in 131k steps (0.89 seen here)."""
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
 
-    env = brax_adapter.BraxGoalEnv.make("point", obs="flat")
+    env = brax_adapter.BraxGoalEnv.make("point", obs="dict")
     seen = []
-    _, params, metrics = ppo.train(
-        environment=env, num_timesteps=4096, episode_length=env.episode_length, wrap_env_fn=brax_adapter.wrap_env_fn,
-        num_envs=16, batch_size=16, unroll_length=8, num_minibatches=4, num_updates_per_batch=1, num_evals=2,
-        num_eval_envs=16, learning_rate=3e-4, seed=0, progress_fn=lambda step, m: seen.append((step, m)),
-        network_factory=functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=(16, 16),
-                                          value_hidden_layer_sizes=(16, 16)))
-    assert len(seen) == 2 and seen[-1][0] >= 4096
-    success = float(seen[-1][1]["eval/episode_success"])
-    assert 0.0 <= success <= 1.0  # summed over an episode; success ends it, so counted at most once
-    assert np.isfinite(float(metrics["eval/episode_reward"]))
+    ppo.train(
+        environment=env, num_timesteps=131_072, episode_length=env.episode_length, wrap_env_fn=brax_adapter.wrap_env_fn,
+        num_envs=64, unroll_length=64, batch_size=16, num_minibatches=4, num_updates_per_batch=5, learning_rate=3e-4,
+        discounting=0.95, gae_lambda=0.95, clipping_epsilon=0.2, entropy_cost=0.0, max_grad_norm=0.5, num_evals=3,
+        num_eval_envs=100, deterministic_eval=True, seed=0, progress_fn=lambda step, m: seen.append((step, m)),
+        network_factory=functools.partial(ppo_networks.make_ppo_networks, policy_hidden_layer_sizes=(64, 64),
+                                          value_hidden_layer_sizes=(64, 64), activation=jax.nn.tanh))
+    first, last = (float(m["eval/episode_success"]) for _, m in (seen[0], seen[-1]))
+    assert seen[-1][0] >= 131_072 and first < 0.2  # summed over an episode; success ends it: a rate
+    assert last >= 0.6 and last > first + 0.4
