@@ -16,7 +16,6 @@ def sb3():
 
 
 def test_vec_env_follows_sb3_conventions(sb3):
-    from stable_baselines3.common.env_checker import check_env  # noqa: F401  (SB3 importable)
     from stable_baselines3.common.vec_env import VecEnv
 
     from envs.adapters.sb3 import GoalSB3VecEnv
