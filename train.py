@@ -96,7 +96,8 @@ def main(argv=None) -> dict:
         lock = open_run_dir(exp.run.run_dir, exp.run.overwrite, resume) if distributed.is_main() else None
     except (ValueError, TypeError) as err:
         _fail(err, 2)
-    print(ex.describe(exp, agent))
+    if distributed.is_main():
+        print(ex.describe(exp, agent))
     try:
         return run(agent, env, exp.run, config=ex.to_json(exp), resume=resume, lock=lock)
     except (TrainingDiverged, CheckpointError, RunIOError) as err:

@@ -85,7 +85,7 @@ def describe(name: str, instrs: dict, comps: dict) -> tuple[str, bool]:
         return "matmul", msr
     if "threefry" in joined or "random_bits" in joined or "rng-bit-generator" in ops:
         return "rng", msr
-    if {"reduce", "reduce-window", "reduce-precision"} & ops and "reduce" in ops:
+    if {"reduce", "reduce-window"} & ops:
         return "reduction", msr
     if ops <= MOVES | {"fusion"}:
         return "data movement", msr

@@ -12,7 +12,10 @@ from __future__ import annotations
 
 import os
 
-ENV = ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+import jax
+import numpy as np
+from jax.experimental import multihost_utils
+
 # Seconds without a heartbeat after which the survivors stop: a killed process ends the run.
 HEARTBEAT_TIMEOUT_S = 20
 
@@ -32,8 +35,6 @@ def _launched_by_cluster() -> bool:
 def initialize() -> bool:
     """Join the processes the environment names (before anything starts a JAX backend);
     True where there are several. One process (nothing set): a no-op."""
-    import jax
-
     address = os.environ.get("JAX_COORDINATOR_ADDRESS")
     if address is None and not _launched_by_cluster():
         return False
@@ -52,44 +53,29 @@ def initialize() -> bool:
 
 def is_main() -> bool:
     """Whether this process writes the run dir (process 0; the only one without jax.distributed)."""
-    import jax
-
     return jax.process_index() == 0
 
 
 def agree(*flags: bool) -> tuple[bool, ...]:
     """Each flag True on every process if it is True on any (one process: the flags)."""
-    import jax
-    import numpy as np
-
     if jax.process_count() == 1:
         return tuple(bool(f) for f in flags)
-    from jax.experimental import multihost_utils
-
     every = np.asarray(multihost_utils.process_allgather(np.asarray(flags, bool)))
     return tuple(bool(f) for f in every.reshape(-1, len(flags)).any(axis=0))
 
 
 def barrier(name: str) -> None:
     """Wait until every process gets here (one process: nothing)."""
-    import jax
-
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
         multihost_utils.sync_global_devices(name)
 
 
 def gathered(tree):
     """`tree` with every array whole in this process (a seed-sharded array of several
     processes gathered from them; a collective where any is): what the evaluation takes."""
-    import jax
-
     def whole(x):
         if not isinstance(x, jax.Array) or x.is_fully_addressable:
             return x
-        from jax.experimental import multihost_utils
-
         return multihost_utils.process_allgather(x, tiled=True)
 
     return jax.tree.map(whole, tree)

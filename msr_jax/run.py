@@ -105,14 +105,20 @@ class Compiling:
         return self._out
 
 
+def _usable_devices(devices: str = "all") -> list:
+    """The devices (of every process) a run may use: all of them, or the first `devices`."""
+    every = jax.devices()
+    return every if devices == "all" else every[: int(devices)]
+
+
 def seed_mesh(num_seeds: int, devices: str = "all"):
     """A 1-D mesh ("seed") of the devices the seeds are split over, or None for one device:
     the most devices (of `devices`, "all" or a count; of every process) that divide the seeds evenly."""
     from jax.sharding import Mesh
 
-    every = jax.devices()
-    n = math.gcd(len(every) if devices == "all" else min(int(devices), len(every)), num_seeds)
-    return Mesh(np.array(every[:n]), ("seed",)) if n > 1 else None
+    usable = _usable_devices(devices)
+    n = math.gcd(len(usable), num_seeds)
+    return Mesh(np.array(usable[:n]), ("seed",)) if n > 1 else None
 
 
 def on_mesh(fn, mesh):
@@ -138,10 +144,9 @@ def data_mesh(agent, devices: str = "all"):
 
     if agent.env_axes is None:
         return None
-    every = jax.devices()
-    n = len(every) if devices == "all" else min(int(devices), len(every))
-    d = max(k for k in range(1, n + 1) if agent.num_envs % k == 0)
-    return Mesh(np.array(every[:d]), ("data",)) if d > 1 else None
+    usable = _usable_devices(devices)
+    d = max(k for k in range(1, len(usable) + 1) if agent.num_envs % k == 0)
+    return Mesh(np.array(usable[:d]), ("data",)) if d > 1 else None
 
 
 def data_shardings(agent, state, mesh):
@@ -344,11 +349,12 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
                 final.wait()
                 plotting.join()
             t_eval = time.perf_counter()
-            results, grids = final_evaluation(agent, env, cfg, final, trained, run_keys, rep, path)
+            params = on_one_device(agent.params_of(trained.state))
+            results, grids = final_evaluation(agent, env, cfg, final, trained, params, run_keys, rep, path)
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - t_start, before=before)
             summary["eval_timings"] = dict(final.timings)
-            write_results(path, agent, trained.state, summary, grids, heatmap_seeds, env.spec)
+            write_results(path, params, summary, grids, heatmap_seeds, env.spec)
     finally:
         if own:
             lock.release()
@@ -553,9 +559,9 @@ def _periodic_row(periodic: Evaluator, agent, state, keys, due: bool) -> dict:
             for name in PERIODIC}
 
 
-def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trained, run_keys, rep: Reporter,
-                     path: Path):
-    """(results per seed, the adjacent grids) of the deterministic policies, its size and an
+def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trained, params, run_keys,
+                     rep: Reporter, path: Path):
+    """(results per seed, the adjacent grids) of the deterministic policies `params`, its size and an
     estimate of its time shown first; Ctrl-C stops it in one line (the state is saved)."""
     T = env.max_episode_steps
     episodes = cfg.eval_episodes + cfg.continuity_goals * (1 + 121 * len(env.spec.grid_multipliers))
@@ -568,7 +574,7 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trai
                                  f"grids (up to {episodes:,} episodes of {T} steps per seed{est})")
     final.on_call = rep.step
     try:
-        results, grids = jax.device_get(final(on_one_device(agent.params_of(trained.state)),
+        results, grids = jax.device_get(final(params,
                                               run_keys(cfg.seed + 10_000)))
     except KeyboardInterrupt:
         rep.line(f"interrupted during the final evaluation; the trained state is saved: python train.py "
@@ -628,10 +634,9 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
     return summary
 
 
-def write_results(path: Path, agent, state, summary: dict, grids, heatmap_seeds: dict | None = None,
+def write_results(path: Path, params, summary: dict, grids, heatmap_seeds: dict | None = None,
                   spec=None) -> None:
     """summary.json, the final actor parameters, the heatmaps and the training curves."""
     _write(path / "summary.json", json.dumps(to_jsonable(summary), indent=2))
-    params = jax.device_get(distributed.gathered(agent.params_of(state)))
-    _io((path / "params.msgpack").write_bytes, serialization.to_bytes(params))
+    _io((path / "params.msgpack").write_bytes, serialization.to_bytes(jax.device_get(params)))
     _plots(path, grids, heatmap_seeds, spec)

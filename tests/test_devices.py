@@ -69,13 +69,12 @@ def test_devices_must_be_all_or_a_count(capsys):
     assert e.value.code == 2 and "--devices: must be 'all' or a count >= 1" in capsys.readouterr().err
 
 
-SHORT = ["--task", "point", "--total-steps", "8192", "--eval-episodes", "20", "--continuity-goals", "0",
-         "--no-progress", "--log", "none"]
+SHORT = ["--task", "point", "--eval-episodes", "20", "--continuity-goals", "0", "--no-progress", "--log", "none"]
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algo, extra", [
-    ("ppo", ["--algo.chunk-steps", "4096"]),
+    ("ppo", ["--total-steps", "8192", "--algo.chunk-steps", "4096"]),
     ("her", ["--total-steps", "3000", "--algo.chunk-steps", "1000", "--algo.learning-starts", "200",
              "--algo.hidden", "16", "16"]),
 ])
