@@ -93,6 +93,8 @@ class GoalEnv:
     num_envs: int | None = None
     # `step_autoreset` restarts ended episodes itself, more cheaply than `AutoResetGoalEnv`.
     autoresets: bool = False
+    # The "data" mesh a host-simulated env's calls are split over (`split_over`), or None.
+    mesh = None
 
     def reset(self, keys: jax.Array) -> State:
         raise NotImplementedError
@@ -125,6 +127,14 @@ class GoalEnv:
         reward = jnp.where(failed, reward, self.compute_reward(achieved_goal, new_goal))
         return reward, (failed | new_success) if self.terminate_on_success else failed, new_success
 
+    def split_over(self, mesh) -> "GoalEnv":
+        """This env with its batch laid out over `mesh`'s "data" axis (data parallel). A JAX
+        env is one program that XLA lays out itself: `self`. A host-simulated env returns a
+        twin whose host calls are split, each device's envs simulated by the process owning
+        that device; the original still simulates the whole batch here (the evaluation's),
+        and its `close` closes the twin's simulators too."""
+        return self
+
     def close(self) -> None:
         """Release host resources (worker processes); nothing to do for pure-JAX envs."""
 
@@ -145,6 +155,7 @@ class Wrapper(GoalEnv):
     vmappable = property(lambda self: self.env.vmappable)
     num_envs = property(lambda self: self.env.num_envs)
     autoresets = property(lambda self: self.env.autoresets)
+    mesh = property(lambda self: self.env.mesh)
 
     def reset(self, keys):
         return self.env.reset(keys)

@@ -53,11 +53,11 @@ import time
 import traceback
 import weakref
 from multiprocessing.connection import Connection, Pipe, wait
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["HostPool", "HostSimError", "split_slices"]
+__all__ = ["HostPool", "HostSimError", "split_jax_step", "split_slices"]
 
 _ALIGN = 64
 _INPUTS = ("actions", "seeds", "reset_mask", "step_mask")
@@ -626,36 +626,42 @@ class HostPool:
         the simulators are one shared, stateful batch.
         """
         import jax
-        import jax.numpy as jnp
         from jax.experimental import io_callback
 
-        B = self.num_envs
-        if step_mask is None:
-            step_mask = jnp.ones((B,), bool)
-        actions = jnp.asarray(actions, self.action_dtype).reshape((B, *self.action_shape))
-        reset_mask = jnp.asarray(reset_mask, bool).reshape(B)
-        seeds = jnp.asarray(seeds).astype(jnp.uint32).reshape(B)
-        step_mask = jnp.asarray(step_mask, bool).reshape(B)
-        packing = self._packing()
+        packed_in = self._pack(actions, reset_mask, seeds, step_mask, self.num_envs)
+        shape = jax.ShapeDtypeStruct((self.num_envs, self._width()), np.uint32)
+        return self._unpack(io_callback(self._packed_callback, shape, packed_in, ordered=True))
+
+    def _width(self) -> int:
+        return self._packing()[-1][1].stop
+
+    def _pack(self, actions, reset_mask, seeds, step_mask, B: int):
+        """The inputs of a batch of B envs as one uint32 [B, A + 3] array (JAX)."""
+        import jax
+        import jax.numpy as jnp
+
         u32 = jnp.uint32
-        packed_in = jnp.concatenate(
+        step_mask = jnp.ones((B,), bool) if step_mask is None else step_mask
+        actions = jnp.asarray(actions, self.action_dtype).reshape((B, *self.action_shape))
+        return jnp.concatenate(
             [
                 jax.lax.bitcast_convert_type(actions, u32).reshape(B, -1),
-                reset_mask.astype(u32)[:, None],
-                step_mask.astype(u32)[:, None],
-                seeds[:, None],
+                jnp.asarray(reset_mask, bool).reshape(B).astype(u32)[:, None],
+                jnp.asarray(step_mask, bool).reshape(B).astype(u32)[:, None],
+                jnp.asarray(seeds).astype(u32).reshape(B)[:, None],
             ],
             axis=1,
         )
-        width = packing[-1][1].stop
-        packed = io_callback(self._packed_callback, jax.ShapeDtypeStruct((B, width), u32), packed_in, ordered=True)
+
+    def _unpack(self, packed) -> dict:
+        """The packed results of a batch (JAX) as {name: array}."""
+        import jax
+
+        B = packed.shape[0]
         out = {}
-        for name, cols, shape, dtype in packing:
+        for name, cols, shape, dtype in self._packing():
             block = packed[:, cols]
-            if dtype == np.bool_:
-                value = block != 0
-            else:
-                value = jax.lax.bitcast_convert_type(block, dtype)
+            value = block != 0 if dtype == np.bool_ else jax.lax.bitcast_convert_type(block, dtype)
             out[name] = value.reshape((B, *shape))
         return out
 
@@ -670,3 +676,29 @@ class HostPool:
             value = np.asarray(out[name]).reshape(B, -1)
             packed[:, cols] = value.astype(np.uint32) if dtype == np.bool_ else value.astype(dtype).view(np.uint32)
         return packed
+
+
+def split_jax_step(pools: Sequence[HostPool | None], mesh, actions, reset_mask, seeds, step_mask=None) -> dict:
+    """`HostPool.jax_step` over a batch split on `mesh`'s "data" axis: the envs of the i-th
+    device are one callback into `pools[i]`, run by the process that owns that device, so
+    each process flies its own devices' envs (`pools[i]` is None for another process's).
+    The pools are alike (same factory), each of batch / mesh size envs."""
+    import jax
+    from jax.experimental import io_callback
+    from jax.sharding import PartitionSpec as P
+
+    like = next(p for p in pools if p is not None)
+
+    def one_device(actions, reset_mask, seeds, step_mask):
+        B = actions.shape[0]
+        i = jax.lax.axis_index("data")
+        shape = jax.ShapeDtypeStruct((B, like._width()), np.uint32)
+        packed = io_callback(lambda i, x: pools[int(i)]._packed_callback(x), shape, i,
+                             like._pack(actions, reset_mask, seeds, step_mask, B), ordered=True)
+        return like._unpack(packed)
+
+    B = actions.shape[0]
+    step_mask = jax.numpy.ones((B,), bool) if step_mask is None else step_mask
+    split = P("data")
+    return jax.shard_map(one_device, mesh=mesh, in_specs=(split,) * 4, out_specs=split)(
+        actions, reset_mask, seeds, step_mask)

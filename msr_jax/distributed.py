@@ -32,11 +32,16 @@ def _launched_by_cluster() -> bool:
     return int(os.environ.get("SLURM_NTASKS", "1")) > 1 or int(os.environ.get("OMPI_COMM_WORLD_SIZE", "1")) > 1
 
 
+def requested() -> bool:
+    """Whether the environment names several processes (a launcher started this one)."""
+    return "JAX_COORDINATOR_ADDRESS" in os.environ or _launched_by_cluster()
+
+
 def initialize() -> bool:
     """Join the processes the environment names (before anything starts a JAX backend);
     True where there are several. One process (nothing set): a no-op."""
     address = os.environ.get("JAX_COORDINATOR_ADDRESS")
-    if address is None and not _launched_by_cluster():
+    if not requested():
         return False
     if address is not None:
         n, pid = _int("JAX_NUM_PROCESSES"), _int("JAX_PROCESS_ID")

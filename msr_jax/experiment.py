@@ -227,10 +227,18 @@ def resumed(saved: Experiment, given: Experiment) -> Experiment:
 def build(exp: Experiment):
     """(agent, env) of an experiment; nothing compiles yet."""
     from envs import make_env
-    from msr_jax.agents import make_train
 
     env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs)
-    return make_train(exp.algo, env), env
+    return make_agent(exp, env), env
+
+
+def make_agent(exp: Experiment, env):
+    """The agent of `exp` on `env`. A host-simulated env's calls are split over the devices the
+    run lays its envs out on (`run.data_mesh`), each process simulating its own devices' envs."""
+    from msr_jax.agents import make_train
+    from msr_jax.run import data_mesh
+
+    return make_train(exp.algo, env if env.vmappable else env.split_over(data_mesh(exp.algo.num_envs, exp.run.devices)))
 
 
 # --------------------------------------------------------------------------- config.json

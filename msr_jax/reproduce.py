@@ -34,6 +34,7 @@ import tyro
 
 import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
 from envs.registry import TASKS, task_info
+from msr_jax import distributed
 from msr_jax.presets import PRESETS
 
 # Row id -> (algorithm, MSR on, the paper's name).
@@ -554,14 +555,13 @@ def _summary(run: RunPlan) -> dict:
 
 
 def train_run(run: RunPlan, status: str, force: bool) -> None:
-    from msr_jax.agents import make_train
-    from msr_jax.experiment import to_json
+    from msr_jax.experiment import make_agent, to_json
     from msr_jax.run import run as run_loop
 
     resume = status == "partial" and not force
     exp = run.exp.with_run(overwrite=not resume)
     try:
-        run_loop(make_train(exp.algo, run.env), run.env, exp.run, config=to_json(exp, reproduce=run.spec),
+        run_loop(make_agent(exp, run.env), run.env, exp.run, config=to_json(exp, reproduce=run.spec),
                  resume=resume, msr_hp=run.msr_hp, seed_index=run.seed_index, heatmap_seeds=run.heatmap_seeds)
     finally:
         run.env.close()
@@ -645,6 +645,9 @@ def main(argv=None) -> dict:
     a = tyro.cli(Args, args=argv, prog="python -m msr_jax.reproduce")
     try:
         validate(a)
+        if distributed.requested():
+            raise ValueError("reproduce runs in one process (its runs use every local device); to train on "
+                             "several processes, launch train.py in each")
         out = Path(a.out) if a.out else default_out(a)
         plan = plan_ablation(a, out) if a.ablate else plan_rows(a, out)
         statuses = [run_status(r, a.force) for r in plan.runs]

@@ -135,17 +135,18 @@ def on_mesh(fn, mesh):
                          check_vma=False)
 
 
-def data_mesh(agent, devices: str = "all"):
-    """A 1-D mesh ("data") of the devices (of every process) one seed's envs are split over (data
-    parallel: the same program, its env-batched arrays laid out over the devices, the rest
-    replicated, XLA adding the reductions), or None: the most devices (of `devices`) that
-    divide the envs evenly, for an agent that declares its env axes."""
+def data_mesh(num_envs: int, devices: str = "all"):
+    """A 1-D mesh ("data") of the devices (of every process) one seed's `num_envs` envs are
+    split over (data parallel: the same program, its env-batched arrays laid out over the
+    devices, the rest replicated, XLA adding the reductions), or None: the most devices (of
+    `devices`) that divide the envs evenly. With several processes, every one must hold some."""
     from jax.sharding import Mesh
 
-    if agent.env_axes is None:
-        return None
     usable = _usable_devices(devices)
-    d = max(k for k in range(1, len(usable) + 1) if agent.num_envs % k == 0)
+    d = max(k for k in range(1, len(usable) + 1) if num_envs % k == 0)
+    if len({dev.process_index for dev in usable[:d]}) < jax.process_count():
+        raise ValueError(f"--algo.num-envs: {num_envs} envs split over {d} of the {len(usable)} devices, leaving "
+                         "a process without any; give a multiple of the device count")
     return Mesh(np.array(usable[:d]), ("data",)) if d > 1 else None
 
 
@@ -319,8 +320,9 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         raise ValueError("run: needs cfg.run_dir")
     if not env.vmappable and cfg.num_seeds != 1:
         raise ValueError("num_seeds: a host-simulated env trains one seed per run")
-    if not env.vmappable and jax.process_count() > 1:
-        raise ValueError("several processes: a host-simulated env (its simulator pool) trains in one process")
+    if not env.vmappable and jax.process_count() > 1 and agent.host_mesh is None:
+        raise ValueError("several processes: a host-simulated env needs its simulators split over them; build the "
+                         "agent with msr_jax.experiment.make_agent")
     t_start = time.perf_counter()
     # Several processes: process 0 writes the run dir; the others write their own logs to a
     # scratch dir and only their shards of each checkpoint to the run dir.
@@ -387,7 +389,9 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     rep = rep or Reporter(False)
     t_start = time.perf_counter() if t_start is None else t_start
     mesh = seed_mesh(cfg.num_seeds, cfg.devices if env.vmappable else "1")
-    data = data_mesh(agent, cfg.devices) if mesh is None and env.vmappable else None
+    # A host-simulated env's calls are split where the agent was built (`experiment.make_agent`).
+    data = None if mesh is not None or agent.env_axes is None else (
+        data_mesh(agent.num_envs, cfg.devices) if env.vmappable else agent.host_mesh)
     chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk, env.vmappable), mesh))
     init_fn = on_mesh(seed_map(agent.init, env.vmappable), mesh)
     keys = run_keys(cfg.seed)

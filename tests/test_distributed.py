@@ -28,13 +28,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start(*argv):
+def _start(*argv, devices=2):
     port = _free_port()
     procs = []
     for pid in (0, 1):
         env = {**os.environ, "JAX_COORDINATOR_ADDRESS": f"localhost:{port}", "JAX_NUM_PROCESSES": "2",
-               "JAX_PROCESS_ID": str(pid),
-               "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()}
+               "JAX_PROCESS_ID": str(pid), "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") +
+                                                         f" --xla_force_host_platform_device_count={devices}").strip()}
         procs.append(subprocess.Popen([sys.executable, str(ROOT / "train.py"), *argv], cwd=ROOT, env=env,
                                       stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     return procs
@@ -75,6 +75,37 @@ def test_two_processes_train_one_run_survive_a_kill_and_resume(tmp_path):
     assert one["success_rate"] == pytest.approx(summary["success_rate"], abs=0.05)
     for a, b in zip(_params(tmp_path / "one"), _params(run)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+VVC = ["--algo", "ppo", "--task", "vvc", "--num-envs", "4", "--total-steps", "256", "--algo.chunk-steps", "128",
+       "--algo.n-steps", "32", "--algo.minibatch-size", "32", "--algo.hidden", "16", "16", "--eval-episodes", "4",
+       "--continuity-goals", "0", "--no-progress", "--log", "none"]
+
+
+@pytest.mark.slow
+def test_two_processes_fly_each_their_own_aircraft_on_vvc(tmp_path):
+    """VVC's simulators split per process: two processes of one device each, each flying its
+    device's 2 of the 4 aircraft in its own pool, train what one process does with a pool per
+    device, and what one process does with one pool of all 4 (to float rounding)."""
+    procs = _start(*VVC, "--run-dir", str(tmp_path / "two"), devices=1)
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs[0][1][-3000:] + outs[1][1][-3000:]
+    assert "data parallel: each seed's 4 envs split over 2 devices" in outs[0][0]
+    _train(tmp_path / "one", *VVC, devices=2)
+    _train(tmp_path / "unsplit", *VVC, "--devices", "1", devices=2)
+    two = _params(tmp_path / "two")
+    for other in ("one", "unsplit"):
+        for a, b in zip(_params(tmp_path / other), two):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+def test_reproduce_refuses_several_processes(monkeypatch, capsys):
+    from msr_jax import reproduce
+
+    monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "localhost:1")
+    with pytest.raises(SystemExit) as e:
+        reproduce.main(["--task", "point", "--out", "/nonexistent/x"])
+    assert e.value.code == 2 and "reproduce runs in one process" in capsys.readouterr().err
 
 
 def test_distributed_environment_is_checked(monkeypatch):

@@ -1,7 +1,9 @@
 """`VVCEnv`: the batched VVC goal env (GoalEnv interface) on a pool of JSBSim F-16s.
 
 Every `reset`, `step` and `step_autoreset` is exactly ONE ordered host callback
-(`HostPool.jax_step`), so the env runs inside jit / lax.scan like any JAX env.
+(`HostPool.jax_step`), so the env runs inside jit / lax.scan like any JAX env. Split
+over a mesh (`split_over`, data parallel), it is one callback per device, into a pool
+of that device's aircraft in the process owning the device.
 The host only flies the aircraft; goals, reward, success and the termination
 rules are JAX (`envs.vvc.task`), and goals are sampled from the jax keys, so a
 run is a deterministic function of its keys whatever the worker count.
@@ -90,8 +92,9 @@ class VVCEnv(GoalEnv):
     vmappable = False  # one ordered host callback per step
     autoresets = True  # `step_autoreset` restarts episodes without a second callback
 
-    def __init__(self, config: VVCConfig = VVCConfig()):
+    def __init__(self, config: VVCConfig = VVCConfig(), mesh=None):
         self.config = config
+        self.mesh = mesh  # the "data" mesh the batch is split over (`split_over`), or None
         self.num_envs = config.num_envs
         self.max_episode_steps = config.max_episode_steps
         self.rules = config.rules
@@ -104,7 +107,9 @@ class VVCEnv(GoalEnv):
             grid_multipliers=(0.01, 0.1, 1.0),
         )
         self._pool = None
+        self._shards = None  # with a mesh: one pool per device of this process, None for the others'
         self._initial = None
+        self._twins = []  # from `split_over`; closed with this env
 
     # -- resources
 
@@ -123,6 +128,39 @@ class VVCEnv(GoalEnv):
             )
         return self._pool
 
+    def split_over(self, mesh) -> "VVCEnv":
+        """A twin whose batch is split over `mesh`'s devices: each process flies its own devices'
+        aircraft, in a pool per device (this process's workers shared among them)."""
+        if mesh is None or mesh.size == 1:
+            return self
+        if self.num_envs % mesh.size:
+            raise ValueError(f"vvc: num_envs={self.num_envs} does not split over {mesh.size} devices")
+        self._twins.append(VVCEnv(self.config, mesh))
+        return self._twins[-1]
+
+    def _shard_pools(self) -> list:
+        """The pool of each mesh device this process owns (None for another process's), started
+        on first use."""
+        if self._shards is None or any(p is not None and p.closed for p in self._shards):
+            import os
+
+            from envs.hostpool import HostPool
+
+            mine = [d.process_index == jax.process_index() for d in self.mesh.devices.flat]
+            workers = max(1, (self.config.num_workers or os.cpu_count() or 1) // sum(mine))
+            self._shards = [HostPool(F16SimFactory(self.config.sim), self.num_envs // self.mesh.size,
+                                     num_workers=workers, step_timeout=self.config.step_timeout,
+                                     worker_env={"JSBSIM_DEBUG": "0"}) if m else None for m in mine]
+        return self._shards
+
+    def _host_call(self, actions, reset_mask, seeds, step_mask=None) -> dict:
+        """The pool's batched step: one callback, or one per device of the mesh (`split_over`)."""
+        if self.mesh is None:
+            return self.pool.jax_step(actions, reset_mask, seeds, step_mask)
+        from envs.hostpool import split_jax_step
+
+        return split_jax_step(self._shard_pools(), self.mesh, actions, reset_mask, seeds, step_mask)
+
     @property
     def initial(self) -> dict:
         """Host result of a reset (the trimmed start), computed once in this process."""
@@ -131,8 +169,11 @@ class VVCEnv(GoalEnv):
         return self._initial
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.close()
+        for pool in [self._pool, *(self._shards or [])]:
+            if pool is not None:
+                pool.close()
+        for twin in self._twins:
+            twin.close()
 
     def __enter__(self):
         return self
@@ -170,14 +211,12 @@ class VVCEnv(GoalEnv):
     def reset(self, keys: jax.Array) -> State:
         goals, seeds = self._goals_and_seeds(keys)
         B = self.num_envs
-        host = self.pool.jax_step(
-            jnp.zeros((B, 3), jnp.float32), jnp.ones((B,), bool), seeds, jnp.zeros((B,), bool)
-        )
+        host = self._host_call(jnp.zeros((B, 3), jnp.float32), jnp.ones((B,), bool), seeds, jnp.zeros((B,), bool))
         return task.initial_state(self.rules, host["raw"], host["nz"], goals, seeds)
 
     def _host_step(self, state: State, action):
         self._check_batch(action.shape[0])
-        host = self.pool.jax_step(action, state.sim.needs_reset, state.sim.reset_seed)
+        host = self._host_call(action, state.sim.needs_reset, state.sim.reset_seed)
         nxt = task.transition(self.rules, state, host["raw"], host["nz"], host["crashed"], host["ok"])
         return host, nxt
 

@@ -27,6 +27,9 @@ class Agent(NamedTuple):
     # TrainState -> the same tree with each leaf's env axis (None: shared by every env):
     # what a data-parallel run splits over devices (msr_jax.run.data_shardings).
     env_axes: Callable | None = None
+    # The mesh its host-simulated env's calls are split over (`GoalEnv.split_over`): the run's
+    # data layout must be that one. None for JAX envs, which XLA lays out on any mesh.
+    host_mesh: object = None
 
 
 def env_axes(ts):
