@@ -204,11 +204,11 @@ def _counted_env(task, **options):
     host = env.task.sim.host
     calls, inner = [], host.host_step
 
-    def counting(packed):
+    def counting(packed, out=None):
         calls.append(int(np.prod(np.shape(packed)[:-1])))
-        return inner(packed)
+        return inner(packed, out)
 
-    host.host_step = counting  # looked up when the callback is traced
+    host.host_step = counting  # looked up at each call
     return env, calls
 
 

@@ -1,5 +1,5 @@
 """C MuJoCo physics for the Panda tasks: a batch of scenes stepped on host
-threads behind ONE `jax.pure_callback` per control step.
+threads behind ONE host call per control step (an FFI target, `envs.host_ffi`).
 
 The simulation state stays in JAX (`State.sim`: ``qpos``, ``qvel``,
 ``qacc_warmstart``, float32), so the env is as pure, checkpointable and
@@ -18,8 +18,10 @@ simulations with the GIL released, and is bit-identical to a loop over one
 rollout's does; the position stage adds ~10 % (1024 envs, 2-core CPU).
 
 Under `jax.vmap` (one env lifted to a batch, then maybe over seeds) the
-callback is called once with every leading axis (``vmap_method="broadcast_all"``)
-and flattens them into one batch of simulations.
+call is made once with every leading axis (``vmap_method="broadcast_all"``) and
+flattens them into one batch of simulations. It reads XLA's input buffer and
+writes the output buffer in place: `jax.pure_callback` would cost ~300 µs more
+per control step on a 2-core CPU (its arguments are made JAX arrays first).
 """
 
 from __future__ import annotations
@@ -33,6 +35,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from envs import host_ffi
 
 # Batches kept per simulation count (training, evaluation and tests use a few sizes).
 _MAX_CACHED = 8
@@ -110,8 +114,9 @@ class HostPhysics:
         self.layout = _Layout(m.nq, m.nv, m.nu, m.nsite, m.njnt)
         self._sims: collections.OrderedDict[int, _Sims] = collections.OrderedDict()
         # A Batch must not be called from two threads at once; XLA may run
-        # independent callbacks concurrently.
+        # independent calls concurrently.
         self._lock = threading.Lock()
+        self._target = host_ffi.register(lambda packed, out: self.host_step(packed, out))
 
     def _get(self, n: int) -> _Sims:
         sims = self._sims.get(n)
@@ -122,15 +127,16 @@ class HostPhysics:
         self._sims.move_to_end(n)
         return sims
 
-    def host_step(self, packed: np.ndarray) -> np.ndarray:
-        """[..., n_in] float32 -> [..., n_out] float32, any leading axes."""
+    def host_step(self, packed: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """[..., n_in] float32 -> [..., n_out] float32, any leading axes (into `out` if given)."""
         packed = np.asarray(packed)
         lead = packed.shape[:-1]
         flat = packed.reshape(-1, self.layout.n_in)
         n = flat.shape[0]
-        out = np.empty((n, self.layout.n_out), np.float32)
+        result = np.empty((*lead, self.layout.n_out), np.float32) if out is None else out
+        out = result.reshape(n, self.layout.n_out)  # a view: rows are written in place
         if n == 0:
-            return out.reshape((*lead, self.layout.n_out))
+            return result
         with self._lock:
             sims = self._get(n)
             for view, value in zip(sims.inputs, self.layout.split_in(flat)):
@@ -142,18 +148,13 @@ class HostPhysics:
                 w = int(np.prod(view.shape[1:]))
                 out[:, c : c + w] = view.reshape(n, w)
                 c += w
-        return out.reshape((*lead, self.layout.n_out))
+        return result
 
     def advance(self, sim: dict, ctrl: jax.Array):
         """One env's (vmappable) control step: returns (new sim, `HostKinematics`)."""
         L = self.layout
         packed = jnp.concatenate([sim["qpos"], sim["qvel"], sim["qacc_warmstart"], ctrl]).astype(jnp.float32)
-        result = jax.pure_callback(
-            self.host_step,
-            jax.ShapeDtypeStruct((L.n_out,), jnp.float32),
-            packed,
-            vmap_method="broadcast_all",
-        )
+        result = host_ffi.call(self._target, packed, (L.n_out,))
         qpos, qvel, warm, site, axis, anchor = L.split_out(result)
         new = {"qpos": qpos, "qvel": qvel, "qacc_warmstart": warm}
         kin = HostKinematics(qpos, qvel, site.reshape(L.nsite, 3), axis.reshape(L.njnt, 3), anchor.reshape(L.njnt, 3))
