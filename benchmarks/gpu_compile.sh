@@ -6,7 +6,9 @@
 #     (the same samples per rollout as 4096 x 32);
 #  3. the HER Reach chunk under the same two flag sets;
 #  4. the MSR profile of a SAC step (msr_profile.py);
-#  5. train.py HER Reach with the faster flag set; then Brax's PPO beside ours (vs_brax.py).
+#  5. C MuJoCo on 1-16 of the host's threads (the FFI step on this jaxlib, and its parallel efficiency);
+#  6. train.py HER Reach with the faster flag set; then Brax's PPO beside ours (vs_brax.py).
+# Archives and logs go into one extras.tgz at the end (few files come back).
 # Usage (on the GPU machine, with .wheels carried): bash benchmarks/gpu_compile.sh OUT_DIR
 # END=seconds (default 420) is where the last step must end.
 set -u
@@ -21,7 +23,6 @@ ct=benchmarks/compile_time.py
 export TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1
 timeout 120 python $ct --algo ppo --task reach --chunks 2 --flags "|--xla_gpu_autotune_level=0" --logs /tmp/ctlogs --out "$out"
 unset TF_CPP_VMODULE
-tar czf "$out/compile_logs.tgz" -C /tmp ctlogs 2>/dev/null
 best=$(python - "$out/compile_time-ppo-reach-$tag.json" <<'PY'
 import json, sys
 try:
@@ -38,10 +39,12 @@ echo "flags for the train.py runs: '$best'"
   --runs "ppo --num-envs 8192 --algo.n-steps 16" --timeout 90 --tag "$tag-ppo8192" --out "$out"
 [ "$(left 300)" -gt 50 ] && timeout "$(left 300)" python $ct --algo her --task reach --chunks 1 \
   --flags "|--xla_gpu_autotune_level=0" --out "$out"
-[ "$(left 350)" -gt 30 ] && timeout "$(left 350)" python benchmarks/msr_profile.py --repeats 3 --chunks 3 --out /tmp/mp \
-  && tar czf "$out/msr_profile.tgz" -C /tmp mp  # at most 8 files come back
+[ "$(left 350)" -gt 30 ] && timeout "$(left 350)" python benchmarks/msr_profile.py --repeats 3 --chunks 3 --out /tmp/mp
+[ "$(left 350)" -gt 60 ] && timeout "$(left 350)" python benchmarks/throughput.py --task reach --backend mujoco --raw \
+  --batches 1024 --threads 1 2 4 8 16 --steps 50 --repeats 2 --tag "$tag-mujoco-threads" --out /tmp/tp
 [ "$(left "$end")" -gt 50 ] && XLA_FLAGS="$best" timeout "$(left "$end")" python benchmarks/default_runs.py --task reach \
   --runs "her" --timeout 80 --tag "$tag-her" --out "$out"
 [ "$(left "$end")" -gt 100 ] && XLA_FLAGS="$best" timeout "$(left "$end")" python benchmarks/vs_brax.py --task reach \
-  --sides ppo,brax-ppo --out /tmp/vb; [ -d /tmp/vb ] && tar czf "$out/vs_brax.tgz" -C /tmp vb
+  --sides ppo,brax-ppo --out /tmp/vb
+tar czf "$out/extras.tgz" -C /tmp $(cd /tmp && ls -d ctlogs mp tp vb 2>/dev/null)
 exit 0
