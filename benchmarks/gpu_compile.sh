@@ -40,7 +40,7 @@ echo "flags for the train.py runs: '$best'"
 [ "$(left 300)" -gt 50 ] && timeout "$(left 300)" python $ct --algo her --task reach --chunks 1 \
   --flags "|--xla_gpu_autotune_level=0" --out "$out"
 [ "$(left 350)" -gt 30 ] && timeout "$(left 350)" python benchmarks/msr_profile.py --repeats 3 --chunks 3 --out /tmp/mp
-[ "$(left 350)" -gt 60 ] && timeout "$(left 350)" python benchmarks/throughput.py --task reach --backend mujoco --raw \
+[ "$(left 350)" -gt 60 ] && JAX_PLATFORMS=cpu timeout "$(left 350)" python benchmarks/throughput.py --task reach --backend mujoco --raw \
   --batches 1024 --threads 1 2 4 8 16 --steps 50 --repeats 2 --tag "$tag-mujoco-threads" --out /tmp/tp
 [ "$(left "$end")" -gt 50 ] && XLA_FLAGS="$best" timeout "$(left "$end")" python benchmarks/default_runs.py --task reach \
   --runs "her" --timeout 80 --tag "$tag-her" --out "$out"

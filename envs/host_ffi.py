@@ -6,6 +6,7 @@ makes them costs ~310 of the ~365 µs a trivial callback takes on a 2-core CPU (
 output in place, for ~35 µs a call. XLA's FFI C API is versioned and stable across
 releases; only the structs below (from `xla/ffi/api/c_api.h`) are used.
 
+Targets are registered for XLA:CPU only: a program on an accelerator needs `pure_callback`.
 The function must be pure (XLA may drop or merge calls like any op) and thread-safe (XLA
 may run independent calls at once). A Python exception inside it fails the computation
 with its message.
@@ -16,12 +17,13 @@ from __future__ import annotations
 import ctypes
 import itertools
 import traceback
+import warnings
 from typing import Callable
 
 import jax
 import numpy as np
 
-__all__ = ["register", "call"]
+__all__ = ["available", "register", "call"]
 
 _F32 = 11  # XLA_FFI_DataType_F32
 _EXECUTE = 3  # XLA_FFI_ExecutionStage_EXECUTE
@@ -134,6 +136,25 @@ def register(fn: Callable[[np.ndarray, np.ndarray], None]) -> str:
     _alive.append(handler)
     jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform="cpu")
     return name
+
+
+_works: list[bool] = []
+
+
+def available() -> bool:
+    """Whether this jaxlib runs such targets: checked once per process, on a probe that must
+    give back its input plus one (False, with a warning, where registering or running fails)."""
+    if not _works:
+        try:
+            name = register(lambda inp, out: np.add(inp, 1.0, out=out))
+            x = jax.device_put(np.zeros((2, 3), np.float32), jax.local_devices(backend="cpu")[0])
+            got = np.asarray(jax.jit(lambda x: call(name, x, (2, 3)))(x))
+            _works.append(bool((got == 1.0).all()))
+        except Exception as err:  # noqa: BLE001  (any failure means: use jax.pure_callback instead)
+            warnings.warn(f"host_ffi: this jaxlib does not run ctypes FFI targets ({err}); host physics falls "
+                          "back to jax.pure_callback, ~0.3 ms slower per call", RuntimeWarning, stacklevel=2)
+            _works.append(False)
+    return _works[0]
 
 
 def call(name: str, x: jax.Array, out_shape: tuple[int, ...]) -> jax.Array:

@@ -116,7 +116,11 @@ class HostPhysics:
         # A Batch must not be called from two threads at once; XLA may run
         # independent calls concurrently.
         self._lock = threading.Lock()
-        self._target = host_ffi.register(lambda packed, out: self.host_step(packed, out))
+        # How XLA calls the step: an FFI target in CPU programs (where this jaxlib runs them);
+        # pure_callback, which moves the data to the host and back, under an accelerator.
+        self.host_call = "ffi" if jax.default_backend() == "cpu" and host_ffi.available() else "pure_callback"
+        if self.host_call == "ffi":
+            self._target = host_ffi.register(lambda packed, out: self.host_step(packed, out))
 
     def _get(self, n: int) -> _Sims:
         sims = self._sims.get(n)
@@ -154,7 +158,11 @@ class HostPhysics:
         """One env's (vmappable) control step: returns (new sim, `HostKinematics`)."""
         L = self.layout
         packed = jnp.concatenate([sim["qpos"], sim["qvel"], sim["qacc_warmstart"], ctrl]).astype(jnp.float32)
-        result = host_ffi.call(self._target, packed, (L.n_out,))
+        if self.host_call == "ffi":
+            result = host_ffi.call(self._target, packed, (L.n_out,))
+        else:
+            result = jax.pure_callback(self.host_step, jax.ShapeDtypeStruct((L.n_out,), jnp.float32), packed,
+                                       vmap_method="broadcast_all")
         qpos, qvel, warm, site, axis, anchor = L.split_out(result)
         new = {"qpos": qpos, "qvel": qvel, "qacc_warmstart": warm}
         kin = HostKinematics(qpos, qvel, site.reshape(L.nsite, 3), axis.reshape(L.njnt, 3), anchor.reshape(L.njnt, 3))
