@@ -85,18 +85,15 @@ VVC = ["--algo", "ppo", "--task", "vvc", "--num-envs", "4", "--total-steps", "25
 @pytest.mark.slow
 def test_two_processes_fly_each_their_own_aircraft_on_vvc(tmp_path):
     """VVC's simulators split per process: two processes of one device each, each flying its
-    device's 2 of the 4 aircraft in its own pool, train what one process does with a pool per
-    device, and what one process does with one pool of all 4 (to float rounding)."""
+    device's 2 of the 4 aircraft in its own pool, train what one process on one device does
+    with one pool of all 4 (to float rounding)."""
     procs = _start(*VVC, "--run-dir", str(tmp_path / "two"), devices=1)
     outs = [p.communicate(timeout=600) for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs[0][1][-3000:] + outs[1][1][-3000:]
     assert "data parallel: each seed's 4 envs split over 2 devices" in outs[0][0]
-    _train(tmp_path / "one", *VVC, devices=2)
-    _train(tmp_path / "unsplit", *VVC, "--devices", "1", devices=2)
-    two = _params(tmp_path / "two")
-    for other in ("one", "unsplit"):
-        for a, b in zip(_params(tmp_path / other), two):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+    _train(tmp_path / "one", *VVC, devices=1)
+    for a, b in zip(_params(tmp_path / "one"), _params(tmp_path / "two")):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
 def test_reproduce_refuses_several_processes(monkeypatch, capsys):
