@@ -5,7 +5,8 @@
 #  2. train.py as typed (cold cache) with the faster flag set: PPO on 8192 envs x 16 steps
 #     (the same samples per rollout as 4096 x 32);
 #  3. the HER Reach chunk under the same two flag sets;
-#  4. the MSR profile of a SAC step (msr_profile.py);
+#  4. the MSR profile of a SAC step (msr_profile.py), and MSR-SAC's cost at N = 16 with its
+#     perturbed passes in float32 and in bfloat16 (msr_overhead.py --precision);
 #  5. C MuJoCo on 1-16 of the host's threads (the FFI step on this jaxlib, and its parallel efficiency);
 #  6. train.py HER Reach with the faster flag set; then Brax's PPO beside ours (vs_brax.py).
 # Archives and logs go into one extras.tgz at the end (few files come back).
@@ -40,6 +41,8 @@ echo "flags for the train.py runs: '$best'"
 [ "$(left 300)" -gt 50 ] && timeout "$(left 300)" python $ct --algo her --task reach --chunks 1 \
   --flags "|--xla_gpu_autotune_level=0" --out "$out"
 [ "$(left 350)" -gt 30 ] && timeout "$(left 350)" python benchmarks/msr_profile.py --repeats 3 --chunks 3 --out /tmp/mp
+[ "$(left 350)" -gt 60 ] && timeout "$(left 350)" python benchmarks/msr_overhead.py --algos sac --n 16 --repeats 3 \
+  --precision float32 bfloat16 --tag "$tag-precision" --out "$out"
 [ "$(left 350)" -gt 60 ] && JAX_PLATFORMS=cpu timeout "$(left 350)" python benchmarks/throughput.py --task reach --backend mujoco --raw \
   --batches 1024 --threads 1 2 4 8 16 --steps 50 --repeats 2 --tag "$tag-mujoco-threads" --out /tmp/tp
 [ "$(left "$end")" -gt 50 ] && XLA_FLAGS="$best" timeout "$(left "$end")" python benchmarks/default_runs.py --task reach \

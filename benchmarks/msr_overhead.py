@@ -33,7 +33,7 @@ from envs import make_env  # noqa: E402
 from msr_jax.agents import make_train  # noqa: E402
 from msr_jax.agents.ppo import PPOConfig  # noqa: E402
 from msr_jax.agents.sac import SACConfig  # noqa: E402
-from msr_jax.msr import MSRConfig  # noqa: E402
+from msr_jax.msr import PRECISIONS, MSRConfig  # noqa: E402
 from msr_jax.run import device_tag, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -81,9 +81,12 @@ def build(algo: str, msr: MSRConfig, size: int, count_flops: bool = True):
             "flops": step_flops, "flops_steps": one.steps_per_chunk}
 
 
-def measure(algo: str, ns: list[int], repeats: int, size: int, count_flops: bool = True) -> dict:
+def measure(algo: str, ns: list[int], repeats: int, size: int, count_flops: bool = True,
+            precisions=("float32",)) -> dict:
     variants = {"off": MSRConfig(enabled=False)}
-    variants.update({f"N={n}": MSRConfig(enabled=True, num_perturbations=n) for n in ns})
+    variants.update({f"N={n}" + ("" if p == "float32" else f" {p}"): MSRConfig(enabled=True, num_perturbations=n,
+                                                                              precision=p)
+                     for p in precisions for n in ns})
     built = {k: build(algo, v, size, count_flops) for k, v in variants.items()}
     times = {k: [] for k in variants}
     for _ in range(repeats):  # round-robin: noise lands on every variant
@@ -108,7 +111,7 @@ def measure(algo: str, ns: list[int], repeats: int, size: int, count_flops: bool
             "ratio_over_floor": ratio / floor,
             "compile_s": b["compile_s"],
         }
-        print(f"{algo} {k:>5}: {med * 1e6:9.1f} µs/step  ratio {ratio:5.2f}  floor {floor:5.2f}  "
+        print(f"{algo} {k:>14}: {med * 1e6:9.1f} µs/step  ratio {ratio:5.2f}  floor {floor:5.2f}  "
               f"ratio/floor {ratio / floor:4.2f}", flush=True)
     return out
 
@@ -124,6 +127,8 @@ def main(argv=None):
                    help="skip the FLOP count (a second compile per variant); the floor is then NaN. "
                         "XLA's FLOP count is the program's, so a CPU run's floor holds for a GPU too")
     p.add_argument("--tag", default=None, help="name in the output file (default: the backend)")
+    p.add_argument("--precision", nargs="+", default=["float32"], choices=PRECISIONS,
+                   help="arithmetic of MSR's perturbed passes, one set of N per value")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
     if args.repeats < 1 or any(n < 1 for n in args.n):
@@ -133,7 +138,7 @@ def main(argv=None):
               "task": "point", "repeats": args.repeats, "results": {}}
     for algo in args.algos:
         size = args.sac_steps if algo == "sac" else args.ppo_rollouts
-        result["results"][algo] = measure(algo, args.n, args.repeats, size, not args.no_flops)
+        result["results"][algo] = measure(algo, args.n, args.repeats, size, not args.no_flops, args.precision)
     tag = args.tag or device_tag()
     out = Path(args.out) / f"msr_overhead-{tag}.json"
     out.parent.mkdir(parents=True, exist_ok=True)

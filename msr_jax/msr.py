@@ -40,6 +40,9 @@ __all__ = [
 ]
 
 MARGINS = ("sample", "batch")
+# The arithmetic of the perturbed passes: float32 (the loss as defined), or bfloat16 inputs and
+# weights (tensor-core matmuls on GPUs; the clean pass and the KL stay float32).
+PRECISIONS = ("float32", "bfloat16")
 INDEX_MAX = 2**31 - 1  # XLA indexes the policy's rows with int32
 
 
@@ -213,6 +216,7 @@ def msr_loss(
     perturbations: jax.Array | None = None,
     stop_gradient_clean: bool = False,
     clean: tuple[jax.Array, jax.Array] | None = None,
+    precision: str = "float32",
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """MSR loss: hinge on KL(pi(.|s, g) || pi(.|s, g + eps)) over N goal perturbations.
 
@@ -240,6 +244,9 @@ def msr_loss(
       clean: optional ``(mean, log_std)`` ``[M, A]`` of pi(.|s, g), already computed by the
         caller (with its gradient): its RL loss and MSR then share one clean forward pass, and
         with strength 0 the gradient is exactly that of the RL loss alone.
+      precision: ``"float32"`` (default), or ``"bfloat16"``: the N*M perturbed rows go through
+        the policy with its inputs and weights in bfloat16 (their outputs, the clean pass and
+        the KL in float32), an approximation of the loss (tests/test_msr.py bounds its error).
 
     Returns:
       ``(loss, info)``, ``info`` = ``kl_mean``, ``kl_max``, ``active_fraction`` (share of (i, j)
@@ -249,6 +256,8 @@ def msr_loss(
     """
     if margin not in MARGINS:
         raise ValueError(f"margin must be one of {MARGINS}, got {margin!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     _check_nonneg("beta", beta)
     _check_nonneg("strength", strength)
     _check_nonneg("epsilon", epsilon)
@@ -256,10 +265,13 @@ def msr_loss(
     _check_box(goal_low, goal_high)
     eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
     perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, goal_low, goal_high, g_dim)
-    if clean is None:
+    if clean is None and precision == "float32":
         (mean_c, log_std_c), (mean_p, log_std_p) = _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
     else:
-        mean_p, log_std_p = _perturbed(policy_fn, params, obs, perturbed_goal)
+        if clean is None:  # the clean pass stays float32
+            clean = _policy_output(policy_fn(params, obs, goal), m)
+        perturbed_fn = policy_fn if precision == "float32" else _in_bfloat16(policy_fn)
+        mean_p, log_std_p = _perturbed(perturbed_fn, params, obs, perturbed_goal)
         mean_c, log_std_c = _check_clean(clean, m, mean_p.shape[-1])
     clean = {"clean_mean": mean_c, "clean_log_std": log_std_c}  # with their gradient, for reuse
     if stop_gradient_clean:
@@ -358,6 +370,19 @@ def _perturbed(policy_fn, params, obs, perturbed_goal):
     return tuple(x.reshape((n, m) + x.shape[1:]) for x in (mean, log_std))
 
 
+def _in_bfloat16(policy_fn):
+    """`policy_fn` on bfloat16 params and inputs, giving float32 (mean, log_std)."""
+    def cast(x):
+        x = jnp.asarray(x)
+        return x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+    def fn(params, obs, goal):
+        mean, log_std = _to_mean_log_std(policy_fn(jax.tree.map(cast, params), jax.tree.map(cast, obs), cast(goal)))
+        return mean.astype(jnp.float32), log_std.astype(jnp.float32)
+
+    return fn
+
+
 def _check_clean(clean, m: int, a: int):
     """The caller's clean (mean, log_std), which must be `[M, A]` with the policy's A."""
     mean, log_std = _policy_output(clean, m, "clean")
@@ -396,6 +421,7 @@ class MSRConfig:
     margin: str = "sample"
     stop_gradient_clean: bool = False
     clip_to_goal_box: bool = True
+    precision: str = "float32"  # of the perturbed passes: "float32" or "bfloat16" (msr_loss)
 
     def __post_init__(self):
         def real(x):  # finite: an inf eps', beta or lambda only shows up as a NaN loss later
@@ -436,3 +462,5 @@ class MSRConfig:
             raise ValueError(
                 f"MSRConfig.clip_to_goal_box must be True or False, got {self.clip_to_goal_box!r}"
             )
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"MSRConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")

@@ -28,6 +28,7 @@ BAD_OPTIONS = [
     (["--msr", "--algo.msr.num-perturbations", "0"], "num_perturbations"),
     (["--msr", "--algo.msr.beta", "-1"], "beta"),
     (["--msr", "--algo.msr.strength", "-0.5"], "strength"),
+    (["--msr", "--algo.msr.precision", "float16"], "precision"),
     (["--msr", "--algo.msr.epsilon", "0.1", "0.1", "0.1"], "epsilon"),
     (["--msr", "--algo.msr.epsilon", "-0.1"], "epsilon"),
     (["--num-seeds", "0"], "num_seeds"),

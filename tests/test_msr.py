@@ -191,6 +191,38 @@ def test_linear_policy_hand_computed_both_margins():
     assert float(info_s2["active_fraction"]) == pytest.approx(0.25)
 
 
+def test_bfloat16_perturbed_passes_stay_near_the_float32_loss():
+    """precision="bfloat16": the perturbed rows in bfloat16 (8 bits of mantissa, a relative
+    rounding of 2^-9 per input and weight). On the linear case the KL comes from mean
+    differences of 0.1-0.4 against rounding of ~2e-3 in each mean, so within 2 %
+    of the hand values; the clean outputs stay exactly float32."""
+    obs = jnp.zeros((2, 3))
+    goal = jnp.array([[0.2, -0.4], [0.5, 0.1]])
+    loss, info = msr_loss(linear_policy, lin_params(), obs, goal, None, perturbations=PERT, beta=0.0,
+                          precision="bfloat16")
+    np.testing.assert_allclose(loss, np.mean(KL_HAND), rtol=0.02)
+    np.testing.assert_allclose(info["kl_max"], 0.18, rtol=0.02)
+    np.testing.assert_array_equal(np.asarray(info["clean_mean"]), np.asarray(goal @ W_LIN.T))
+    # An MLP at N = 16: the loss within 2 %, its gradient pointing the same way (cosine > 0.99),
+    # and not the float32 numbers (the option changes the arithmetic).
+    params, obs, goal = _mlp_setup()
+    key = jax.random.PRNGKey(5)
+
+    def loss_of(p, precision):
+        return msr_loss(mlp_policy, p, obs, goal, key, epsilon=0.3, beta=0.0, num_perturbations=16,
+                        precision=precision)[0]
+
+    (f32, g32), (b16, g16) = (jax.value_and_grad(loss_of)(params, p) for p in ("float32", "bfloat16"))
+    assert float(f32) > 0 and float(b16) != float(f32)
+    np.testing.assert_allclose(b16, f32, rtol=0.02)
+    u, v = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)]) for g in (g32, g16))
+    assert u @ v / (np.linalg.norm(u) * np.linalg.norm(v)) > 0.99
+    with pytest.raises(ValueError, match="precision must be one of"):
+        msr_loss(linear_policy, lin_params(), obs, goal, None, perturbations=PERT, precision="fp8")
+    with pytest.raises(ValueError, match="MSRConfig.precision must be one of"):
+        MSRConfig(precision="float16")
+
+
 def _mlp_setup():
     params = init_mlp(jax.random.PRNGKey(0))
     obs, goal = batch(jax.random.PRNGKey(1))
