@@ -62,11 +62,14 @@ def interleaved(runners: dict, batch: int, steps: int, repeats: int) -> list[dic
     return [_row(batch, steps, first[n], times[n], backend=n, load_average_1min=os.getloadavg()[0]) for n in runners]
 
 
-def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads: int = 0):
+def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads: int = 0, host_call: str = ""):
     """(backend name, call(i)): `steps` auto-reset env steps of random actions in one jitted scan
-    (`threads`: the C MuJoCo backend's host threads, 0 for one per CPU)."""
+    (`threads`: the C MuJoCo backend's host threads, 0 for one per CPU; `host_call`: how XLA
+    calls its step, "" for the backend's own choice, named in the result as "mujoco-<host_call>")."""
     options = {"mujoco_threads": threads} if threads and task in PANDA else {}
     env = AutoResetGoalEnv(make_env(task, backend=backend, **options))
+    if host_call:
+        env.env.task.sim.host.host_call = host_call  # read when the rollout is traced
 
     def rollout(state, key):
         def body(carry, k):
@@ -85,7 +88,8 @@ def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads
         state, r = run(state, jax.random.PRNGKey(1 + i))
         jax.block_until_ready(r)
 
-    return (env.env.task.sim.backend if task in PANDA else "jax"), call
+    name = env.env.task.sim.backend if task in PANDA else "jax"
+    return (f"{name}-{host_call}" if host_call else name), call
 
 
 def measure(task: str, batch: int, steps: int, repeats: int, backend: str = "auto") -> dict:
@@ -136,7 +140,8 @@ def ratios(rows: list[dict]) -> list[dict]:
     out = []
     for (b, t), speeds in sorted(by.items(), key=lambda kv: (kv[0][0], kv[0][1] or 0)):
         row = {"batch": b, **({} if t is None else {"threads": t})}
-        for num, den in (("mujoco", "mjx"), ("mujoco", "raw-rollout"), ("mjx", "raw-rollout")):
+        for num, den in (("mujoco", "mjx"), ("mujoco", "raw-rollout"), ("mjx", "raw-rollout"),
+                         ("mujoco-pure_callback", "raw-rollout"), ("mujoco", "mujoco-pure_callback")):
             if num in speeds and den in speeds:
                 row[f"{num}/{den}"] = speeds[num] / speeds[den]
         out.append(row)
@@ -188,6 +193,8 @@ def main(argv=None):
     p.add_argument("--raw", action="store_true", help="also time bare mujoco.rollout physics (reach/push)")
     p.add_argument("--threads", type=int, nargs="+", default=None,
                    help="host threads of the C MuJoCo backend and the raw physics, one run per count")
+    p.add_argument("--host-call", nargs="+", default=[""], choices=["", "ffi", "pure_callback"],
+                   help="how XLA calls C MuJoCo's step, one runner each ('': the backend's choice)")
     p.add_argument("--tag", default=None, help="name in the output file (default: the device)")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
@@ -201,7 +208,8 @@ def main(argv=None):
     rows = []
     for b in args.batches:
         for threads in args.threads or [0]:
-            runners = dict(jax_runner(args.task, b, args.steps, be, threads) for be in args.backend)
+            runners = dict(jax_runner(args.task, b, args.steps, be, threads, hc) for be in args.backend
+                           for hc in (args.host_call if be == "mujoco" else [""]))
             close = None
             if args.raw:
                 runners["raw-rollout"], close = raw_runner(args.task, b, args.steps, threads)

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -41,6 +42,19 @@ def goal_inputs(obs, goal, goal_box=None):
     return jnp.concatenate([obs, goal], axis=-1)
 
 
+def orthogonal(scale):
+    """flax's orthogonal initializer, drawn one matrix at a time under `vmap` (seeds, twin
+    runs): batched, jaxlib's CPU QR splits each batch over XLA's thread pool and waits for
+    it, and two such QRs at once deadlock a pool of two threads (seen on 2 cores). The
+    values are flax's, matrix for matrix."""
+    draw = nn.initializers.orthogonal(scale)
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.custom_batching.sequential_vmap(lambda k: draw(k, shape, dtype))(key)
+
+    return init
+
+
 class MLP(nn.Module):
     hidden: Sequence[int]
     out_dim: int
@@ -51,8 +65,8 @@ class MLP(nn.Module):
     def __call__(self, x):
         act = _activation(self.activation)
         for width in self.hidden:
-            x = act(nn.Dense(width, kernel_init=nn.initializers.orthogonal(jnp.sqrt(2.0)))(x))
-        return nn.Dense(self.out_dim, kernel_init=nn.initializers.orthogonal(self.out_scale))(x)
+            x = act(nn.Dense(width, kernel_init=orthogonal(jnp.sqrt(2.0)))(x))
+        return nn.Dense(self.out_dim, kernel_init=orthogonal(self.out_scale))(x)
 
 
 class SquashedGaussianActor(nn.Module):

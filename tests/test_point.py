@@ -103,3 +103,18 @@ def test_a_push_actor_is_smooth_in_the_goals_fixed_dimension():
     params = actor.init(jax.random.PRNGKey(0), obs, goals)
     mean, _ = actor.apply(params, obs, goals)
     assert float(jnp.abs(mean[0] - mean[1]).max()) < 1e-4
+
+
+def test_orthogonal_init_draws_flaxs_matrices_one_qr_at_a_time_under_vmap():
+    """Seeds vmapped: the same matrices as flax's initializer, but through unbatched QRs
+    (jaxlib's batched CPU QR waits on XLA's thread pool, and two at once deadlock 2 cores)."""
+    import flax.linen as nn
+
+    from msr_jax.networks import orthogonal
+
+    keys = jax.random.split(jax.random.PRNGKey(0), 5)
+    ours = jax.jit(jax.vmap(lambda k: orthogonal(1.4)(k, (16, 8))))
+    for i, k in enumerate(keys):
+        np.testing.assert_array_equal(np.asarray(ours(keys)[i]), np.asarray(nn.initializers.orthogonal(1.4)(k, (16, 8))))
+    qr = [line for line in ours.lower(keys).as_text().splitlines() if "geqrf" in line]
+    assert qr and all('num_batch_dims = "0"' in line for line in qr)
