@@ -238,7 +238,8 @@ def make_agent(exp: Experiment, env):
     from msr_jax.agents import make_train
     from msr_jax.run import data_mesh
 
-    return make_train(exp.algo, env if env.vmappable else env.split_over(data_mesh(exp.algo.num_envs, exp.run.devices)))
+    split = env if env.vmappable else env.split_over(data_mesh(exp.algo.num_envs, exp.run.devices))
+    return make_train(exp.algo, split)
 
 
 # --------------------------------------------------------------------------- config.json

@@ -265,14 +265,8 @@ def msr_loss(
     _check_box(goal_low, goal_high)
     eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
     perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, goal_low, goal_high, g_dim)
-    if clean is None and precision == "float32":
-        (mean_c, log_std_c), (mean_p, log_std_p) = _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
-    else:
-        if clean is None:  # the clean pass stays float32
-            clean = _policy_output(policy_fn(params, obs, goal), m)
-        perturbed_fn = policy_fn if precision == "float32" else _in_bfloat16(policy_fn)
-        mean_p, log_std_p = _perturbed(perturbed_fn, params, obs, perturbed_goal)
-        mean_c, log_std_c = _check_clean(clean, m, mean_p.shape[-1])
+    (mean_c, log_std_c), (mean_p, log_std_p) = _policy_passes(policy_fn, params, obs, goal, perturbed_goal,
+                                                               clean, precision)
     clean = {"clean_mean": mean_c, "clean_log_std": log_std_c}  # with their gradient, for reuse
     if stop_gradient_clean:
         mean_c, log_std_c = jax.lax.stop_gradient(mean_c), jax.lax.stop_gradient(log_std_c)
@@ -340,6 +334,20 @@ def _clip(goals, goal, low, high, g_dim: int):
     if high is not None:
         goals = jnp.minimum(goals, jnp.maximum(_as_goal_vector("goal_high", high, g_dim), goal))
     return goals
+
+
+def _policy_passes(policy_fn, params, obs, goal, perturbed_goal, clean, precision: str):
+    """((mean, log_std) `[M, A]` at the clean goals, (mean, log_std) `[N, M, A]` at the perturbed
+    ones): one call over (N+1)*M rows, or the caller's `clean` beside one call over N*M rows;
+    in bfloat16 the perturbed call is its own, and the clean pass stays float32."""
+    m = goal.shape[0]
+    if clean is None and precision == "float32":
+        return _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
+    if clean is None:
+        clean = _policy_output(policy_fn(params, obs, goal), m)
+    perturbed_fn = policy_fn if precision == "float32" else _in_bfloat16(policy_fn)
+    mean_p, log_std_p = _perturbed(perturbed_fn, params, obs, perturbed_goal)
+    return _check_clean(clean, m, mean_p.shape[-1]), (mean_p, log_std_p)
 
 
 def _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal):

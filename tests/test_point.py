@@ -114,7 +114,8 @@ def test_orthogonal_init_draws_flaxs_matrices_one_qr_at_a_time_under_vmap():
 
     keys = jax.random.split(jax.random.PRNGKey(0), 5)
     ours = jax.jit(jax.vmap(lambda k: orthogonal(1.4)(k, (16, 8))))
+    drawn = np.asarray(ours(keys))
     for i, k in enumerate(keys):
-        np.testing.assert_array_equal(np.asarray(ours(keys)[i]), np.asarray(nn.initializers.orthogonal(1.4)(k, (16, 8))))
+        np.testing.assert_array_equal(drawn[i], np.asarray(nn.initializers.orthogonal(1.4)(k, (16, 8))))
     qr = [line for line in ours.lower(keys).as_text().splitlines() if "geqrf" in line]
     assert qr and all('num_batch_dims = "0"' in line for line in qr)

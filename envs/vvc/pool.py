@@ -24,6 +24,7 @@ goal in `step_autoreset`, the same goal in `step`).
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -142,8 +143,6 @@ class VVCEnv(GoalEnv):
         """The pool of each mesh device this process owns (None for another process's), started
         on first use."""
         if self._shards is None or any(p is not None and p.closed for p in self._shards):
-            import os
-
             from envs.hostpool import HostPool
 
             mine = [d.process_index == jax.process_index() for d in self.mesh.devices.flat]

@@ -274,5 +274,6 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     return Agent(
         init=partial(init, ppo), train_chunk=partial(train_chunk, ppo), num_chunks=num_chunks,
         steps_per_chunk=rollouts_per_chunk * rollout_steps, policy_dist=ppo.policy_dist, act=ppo.act,
-        params_of=lambda ts: ts.params["actor"], msr=cfg.msr.enabled, num_envs=cfg.num_envs, env_axes=env_axes, host_mesh=env.mesh,
+        params_of=lambda ts: ts.params["actor"], msr=cfg.msr.enabled, num_envs=cfg.num_envs, env_axes=env_axes,
+        host_mesh=env.mesh,
     )

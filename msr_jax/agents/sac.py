@@ -281,7 +281,8 @@ def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
     return Agent(
         init=partial(init, sac), train_chunk=partial(train_chunk, sac), num_chunks=num_chunks,
         steps_per_chunk=steps_per_chunk * cfg.num_envs, policy_dist=sac.policy_dist, act=sac.act,
-        params_of=lambda ts: ts.actor_params, msr=cfg.msr.enabled, num_envs=cfg.num_envs, env_axes=_env_axes, host_mesh=env.mesh,
+        params_of=lambda ts: ts.actor_params, msr=cfg.msr.enabled, num_envs=cfg.num_envs, env_axes=_env_axes,
+        host_mesh=env.mesh,
     )
 
 
