@@ -65,10 +65,16 @@ class GoalSpec:
     grid_dims: tuple[int, int] = (0, 1)
     # ε = multiplier·δ for the adjacent grid (the paper: 1 for Reach/Push; 0.01, 0.1, 1 for VVC).
     grid_multipliers: tuple[float, ...] = (1.0,)
+    # (low, high) the networks map goals from to [-1, 1]; None: the goal box.
+    input_box: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
     @property
     def goal_dim(self) -> int:
         return len(self.goal_low)
+
+    @property
+    def network_goal_box(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        return (self.goal_low, self.goal_high) if self.input_box is None else self.input_box
 
 
 class GoalEnv:

@@ -25,6 +25,7 @@ from typing import Annotated, Literal, Optional, Union
 import tyro
 
 from envs.registry import BACKENDS, TASKS, check_backend, task_info
+from envs.vvc.pool import FLYCRAFT, VVCSemantics
 from msr_jax import logger, presets
 from msr_jax.agents.ppo import PPOConfig
 from msr_jax.agents.sac import SACConfig
@@ -61,6 +62,9 @@ class RunConfig:
     continuity_goals: int = 100
     """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success (0: skip;
     vvc's default: 2, each 3 grids of 121 episodes in the simulator pool)."""
+    kl_direction: Literal["perturbed||clean", "clean||perturbed"] = "perturbed||clean"
+    """The grid's D_KL: KL(π_{g+ε} ‖ π_g), the paper's notation, or KL(π_g ‖ π_{g+ε}), what the authors'
+    evaluation code computes."""
     eval_every: int = 0
     """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
     time_budget: Optional[float] = None
@@ -131,6 +135,9 @@ class Experiment:
     backend when the defaults are built, and config.json records the choice."""
     algo: AlgoConfig = SACConfig(her=True)
     run: Annotated[RunConfig, tyro.conf.OmitArgPrefixes] = RunConfig()
+    vvc: VVCSemantics = VVCSemantics()
+    """The vvc task's rules where ours and the authors' FlyCraft code differ (docs/tasks.md); the paper
+    preset takes the authors'."""
 
     def __post_init__(self):
         info = task_info(self.task)
@@ -140,6 +147,12 @@ class Experiment:
         if not info.vmappable and self.run.num_seeds != 1:
             raise ValueError(f"num_seeds: the {self.task} task runs in a host simulator pool and trains one "
                              "seed per run")
+        if self.task != "vvc" and self.vvc != VVCSemantics():
+            raise ValueError(f"--vvc.*: options of the vvc task, not of {self.task}")
+
+    def env_options(self) -> dict:
+        """The task's own options for `make_env`."""
+        return {"semantics": self.vvc} if self.task == "vvc" else {}
 
     @property
     def algo_name(self) -> str:
@@ -167,7 +180,8 @@ class Experiment:
         cfg = presets.preset(algo, info.family, task, preset, msr, shape=shape)
         if run is None:
             run = RunConfig(eval_episodes=info.eval_size[0], continuity_goals=info.eval_size[1])
-        return cls(task=task, backend=backend, preset=preset, shape=shape, algo=cfg, run=run)
+        vvc = FLYCRAFT if task == "vvc" and preset == "paper" else VVCSemantics()
+        return cls(task=task, backend=backend, preset=preset, shape=shape, algo=cfg, run=run, vvc=vvc)
 
     def with_algo(self, **changes) -> "Experiment":
         return dataclasses.replace(self, algo=dataclasses.replace(self.algo, **changes))
@@ -188,7 +202,7 @@ class Experiment:
 # on, is then stretched over the new total).
 RESUMABLE = ("algo.total_steps", "run.progress", "run.time_budget", "run.compile_cache", "run.eval_episodes",
              "run.continuity_goals", "run.eval_every", "run.checkpoint_every", "run.keep_checkpoints",
-             "run.target_success", "run.log", "run.devices")
+             "run.target_success", "run.log", "run.devices", "run.kl_direction")
 
 
 def describe(exp: "Experiment", agent) -> str:
@@ -228,7 +242,7 @@ def build(exp: Experiment):
     """(agent, env) of an experiment; nothing compiles yet."""
     from envs import make_env
 
-    env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs)
+    env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs, **exp.env_options())
     return make_agent(exp, env), env
 
 
@@ -301,8 +315,9 @@ def from_json(data: dict) -> Experiment:
     if data["version"] != CONFIG_VERSION:
         raise ValueError(f"config version {data['version']} is newer than this msr-jax ({CONFIG_VERSION})")
     e = dict(data["experiment"])
+    vvc = _dataclass_from(VVCSemantics, e["vvc"]) if "vvc" in e else VVCSemantics()  # runs before it: ours
     return Experiment(task=e["task"], backend=e["backend"], preset=e["preset"], shape=e.get("shape", "cpu"),
-                      algo=_algo_from(data["algo"], e["algo"]), run=_dataclass_from(RunConfig, e["run"]))
+                      algo=_algo_from(data["algo"], e["algo"]), run=_dataclass_from(RunConfig, e["run"]), vvc=vvc)
 
 
 def load(run_dir: str | Path, for_resume: bool = False) -> Experiment:

@@ -217,6 +217,7 @@ def msr_loss(
     stop_gradient_clean: bool = False,
     clean: tuple[jax.Array, jax.Array] | None = None,
     precision: str = "float32",
+    widen_box: bool = True,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """MSR loss: hinge on KL(pi(.|s, g) || pi(.|s, g + eps)) over N goal perturbations.
 
@@ -237,7 +238,8 @@ def msr_loss(
       beta: the margin; strength: lambda; num_perturbations: N, a positive Python int.
       goal_low, goal_high: optional goal box the perturbed goals are clipped to, widened per
         sample to take in its own goal: a goal outside the box (a relabelled one) is never
-        moved further than its perturbation.
+        moved further than its perturbation. ``widen_box=False`` clips to the box itself, as the
+        authors' code does: a goal outside the box is then moved onto it, possibly by far more than eps'.
       perturbations: optional ``[N, M, G]`` (broadcastable) offsets used instead of sampling.
       stop_gradient_clean: no gradient through the clean branch pi(.|s, g) (default: both
         branches, as the reference code).
@@ -264,7 +266,7 @@ def msr_loss(
     goal, m, g_dim = _check_batch(obs, goal)
     _check_box(goal_low, goal_high)
     eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
-    perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, goal_low, goal_high, g_dim)
+    perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, goal_low, goal_high, g_dim, widen_box)
     (mean_c, log_std_c), (mean_p, log_std_p) = _policy_passes(policy_fn, params, obs, goal, perturbed_goal,
                                                                clean, precision)
     clean = {"clean_mean": mean_c, "clean_log_std": log_std_c}  # with their gradient, for reuse
@@ -326,13 +328,15 @@ def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int)
                          f"[N, M, G] = [{n}, {m}, {g_dim}]") from exc
 
 
-def _clip(goals, goal, low, high, g_dim: int):
-    """`goals` (the perturbed `goal`) clipped to the box widened to take in `goal` itself,
-    so a goal outside the box (a relabelled one) never moves further than its perturbation."""
+def _clip(goals, goal, low, high, g_dim: int, widen: bool = True):
+    """`goals` (the perturbed `goal`) clipped to the box, widened (`widen`) to take in `goal`
+    itself, so a goal outside the box (a relabelled one) never moves further than its perturbation."""
     if low is not None:
-        goals = jnp.maximum(goals, jnp.minimum(_as_goal_vector("goal_low", low, g_dim), goal))
+        low = _as_goal_vector("goal_low", low, g_dim)
+        goals = jnp.maximum(goals, jnp.minimum(low, goal) if widen else low)
     if high is not None:
-        goals = jnp.minimum(goals, jnp.maximum(_as_goal_vector("goal_high", high, g_dim), goal))
+        high = _as_goal_vector("goal_high", high, g_dim)
+        goals = jnp.minimum(goals, jnp.maximum(high, goal) if widen else high)
     return goals
 
 
@@ -418,7 +422,8 @@ class MSRConfig:
     ``margin="sample"`` is the per-sample hinge of Algorithm 1 / the authors' code;
     ``"batch"`` is Eq. 6. ``clip_to_goal_box`` clips perturbed goals to the task's goal box,
     widened per sample to take in its own goal (a relabelled goal outside the box is never
-    moved further than its perturbation).
+    moved further than its perturbation); ``widen_goal_box=False`` clips to the box itself,
+    as the authors' code does (a relabelled goal outside it is moved onto it).
     """
 
     enabled: bool = False
@@ -429,6 +434,7 @@ class MSRConfig:
     margin: str = "sample"
     stop_gradient_clean: bool = False
     clip_to_goal_box: bool = True
+    widen_goal_box: bool = True
     precision: str = "float32"  # of the perturbed passes: "float32" or "bfloat16" (msr_loss)
 
     def __post_init__(self):
@@ -466,9 +472,8 @@ class MSRConfig:
             raise ValueError(
                 f"MSRConfig.stop_gradient_clean must be True or False, got {self.stop_gradient_clean!r}"
             )
-        if not isinstance(self.clip_to_goal_box, (bool, np.bool_)):
-            raise ValueError(
-                f"MSRConfig.clip_to_goal_box must be True or False, got {self.clip_to_goal_box!r}"
-            )
+        for name in ("clip_to_goal_box", "widen_goal_box"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError(f"MSRConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"MSRConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")

@@ -385,7 +385,7 @@ def _run_plan(a: Args, run_dir: Path, algo: str, msr: dict | None, seed: int, nu
     steps = {k: v for k, v in (("total_steps", a.total_steps), ("chunk_steps", a.chunk_steps)) if v is not None}
     exp = exp.with_algo(**steps) if steps else exp
     exp = exp if a.num_envs is None else exp.with_num_envs(a.num_envs)
-    env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs)  # starts no simulator
+    env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs, **exp.env_options())  # no simulator yet
     spec = {**spec, "task": a.task, "backend": a.backend, "preset": a.preset, "seed": seed, "num_seeds": num_seeds,
             "eval_episodes": a.eval_episodes, "continuity_goals": a.continuity_goals}
     return RunPlan(exp, env, spec, msr_hp, seed_index)

@@ -341,7 +341,8 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
             _write(path / "config.json", json.dumps(to_jsonable(config), indent=2))
         run_keys = _run_keys(cfg.num_seeds, seed_index)
         final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
-                          num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers)
+                          num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers,
+                          kl_direction=cfg.kl_direction)
         plotting = _import_in_background("msr_jax.plots")  # matplotlib's import, beside the compilation
         with Reporter(cfg.progress and main, log) as rep:
             try:

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -33,13 +34,43 @@ from envs.core import GoalEnv, GoalSpec, State
 from envs.vvc import task
 from envs.vvc.jsbsim_sim import F16Config, F16SimFactory, initial_result
 
-__all__ = ["VVCConfig", "VVCEnv"]
+__all__ = ["FLYCRAFT", "VVCConfig", "VVCEnv", "VVCSemantics"]
+
+
+# The box the networks map goals from to [-1, 1]: the goal box itself, or FlyCraft's bounds
+# (v [0, 1000] m/s, μ ±90°, χ ±180°), where one ε' step is 10-20× smaller as the network sees it.
+GOAL_INPUTS = {"goal_box": (task.GOAL_LOW, task.GOAL_HIGH), "flycraft": (task.FLYCRAFT_GOAL_LOW, task.FLYCRAFT_GOAL_HIGH)}
+
+
+@dataclasses.dataclass(frozen=True)
+class VVCSemantics:
+    """Where our VVC and the authors' FlyCraft + SB3 code differ in what is learnt (docs/tasks.md
+    measures each): the defaults are ours, `FLYCRAFT` the authors'."""
+
+    timeout: Literal["truncate", "terminate"] = "truncate"
+    """The time limit: truncate at step 400 (bootstrapped), or terminate at step 399 as FlyCraft does."""
+    relabel: Literal["task", "sb3", "sb3_scaled"] = "task"
+    """HER's relabelled rows: the task's rules for the new goal, SB3's (dense reward, stored done), or
+    SB3's on FlyCraft's [0, 1]-scaled goals, as the authors' runs computed them (a bug, kept to reproduce)."""
+    goal_input: Literal["goal_box", "flycraft"] = "goal_box"
+    """The box the networks map goals from to [-1, 1]: the goal box, or FlyCraft's goal bounds."""
+
+    def __post_init__(self):
+        for name, allowed in (("timeout", task.TIMEOUTS), ("relabel", task.RELABELS), ("goal_input", GOAL_INPUTS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"--vvc.{name.replace('_', '-')}: must be one of {', '.join(allowed)}, "
+                                 f"got {getattr(self, name)!r}")
+
+
+FLYCRAFT = VVCSemantics(timeout="terminate", relabel="sb3", goal_input="flycraft")
 
 
 @dataclasses.dataclass(frozen=True)
 class VVCConfig:
     num_envs: int = 16
-    num_workers: int | None = None  # worker processes; None = os.cpu_count() (at most num_envs)
+    # worker processes; None = $VVC_WORKERS where set (a machine's choice, e.g. for several runs
+    # sharing its cores), else os.cpu_count(); at most num_envs
+    num_workers: int | None = None
     step_timeout: float = 60.0  # s before a silent worker counts as hung and is restarted
     # flight
     altitude_m: float = 5000.0
@@ -51,8 +82,16 @@ class VVCConfig:
     max_episode_steps: int = 400
     gamma: float = 0.995
     termination_reward: str = "add"  # "add" to the dense reward (FlyCraft) or "replace" it
+    semantics: "VVCSemantics" = None  # None: VVCSemantics()
 
     def __post_init__(self):
+        if self.semantics is None:
+            object.__setattr__(self, "semantics", VVCSemantics())
+        if self.num_workers is None and os.environ.get("VVC_WORKERS"):
+            workers = os.environ["VVC_WORKERS"]
+            if not workers.isdigit():
+                raise ValueError(f"VVC_WORKERS: must be a count of worker processes, got {workers!r}")
+            object.__setattr__(self, "num_workers", int(workers))
         if self.num_envs <= 0:
             raise ValueError(f"vvc: num_envs must be > 0, got {self.num_envs}")
         if self.num_workers is not None and self.num_workers <= 0:
@@ -74,9 +113,9 @@ class VVCConfig:
 
     @property
     def rules(self) -> task.VVCRules:
-        return task.VVCRules(
-            max_episode_steps=self.max_episode_steps, gamma=self.gamma, termination_reward=self.termination_reward
-        )
+        return task.VVCRules(max_episode_steps=self.max_episode_steps, gamma=self.gamma,
+                             termination_reward=self.termination_reward, timeout=self.semantics.timeout,
+                             relabel=self.semantics.relabel)
 
 
 def _where(mask, a, b):
@@ -106,6 +145,7 @@ class VVCEnv(GoalEnv):
             msr_epsilon=task.MSR_EPSILON,
             grid_dims=(1, 2),
             grid_multipliers=(0.01, 0.1, 1.0),
+            input_box=GOAL_INPUTS[config.semantics.goal_input],
         )
         self._pool = None
         self._shards = None  # with a mesh: one pool per device of this process, None for the others'
@@ -192,7 +232,7 @@ class VVCEnv(GoalEnv):
         return state.sim.termination
 
     def relabel(self, achieved_goal, old_goal, new_goal, reward, terminated, success, info):
-        return task.relabel(self.rules, achieved_goal, old_goal, new_goal, reward, info)
+        return task.relabel(self.rules, achieved_goal, old_goal, new_goal, reward, info, terminated)
 
     # -- episodes
 

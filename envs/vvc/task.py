@@ -17,8 +17,9 @@ with t the step count after the step, T = 400, γ = 0.995.
 Terminations, the first that fires wins, in this order: success (|Δv| < 10 and
 angle < 3°), crash (h < 0 or ground contact in any substep, or a non-finite
 simulation), extreme state (v > 400 or |p| > 300), timeout (t ≥ 400: a
-*truncation*), moving away (μ and χ errors each grew on 20 consecutive steps;
-an error ≤ 1° resets its count), continuous roll (> 720° rolled in one
+*truncation*; or FlyCraft's t ≥ 399 as a termination, `VVCRules.timeout`),
+moving away (μ and χ errors each grew on 20 consecutive steps; an error ≤ 1°
+resets its count), continuous roll (> 720° rolled in one
 direction), negative-g bank (|φ| > 60° with nz < 0 for 20 consecutive steps).
 The history rules follow FlyCraft's definitions (counters start at −1 against
 a previous error of −360°; a roll step of |Δφ| < 0.01° resets the roll sum).
@@ -38,6 +39,8 @@ from envs.core import State
 OBS_LOW = (-180.0, -90.0, -180.0, 0.0, -90.0, -180.0, -300.0, 0.0)
 OBS_HIGH = (180.0, 90.0, 180.0, 1000.0, 90.0, 180.0, 300.0, 20000.0)
 GOAL_SLICE = slice(3, 6)  # achieved goal = raw[..., GOAL_SLICE] = (v, μ, χ)
+# FlyCraft's bounds of a goal, those of (v, μ, χ) in the observation: its wrappers scale by them
+FLYCRAFT_GOAL_LOW, FLYCRAFT_GOAL_HIGH = OBS_LOW[GOAL_SLICE], OBS_HIGH[GOAL_SLICE]
 GOAL_LOW = (150.0, -30.0, -60.0)
 GOAL_HIGH = (250.0, 30.0, 60.0)
 DELTA = (10.0, 3.0, 3.0)  # success thresholds (v m/s, angle deg, angle deg)
@@ -48,6 +51,19 @@ NONE, SUCCESS, CRASH, EXTREME, TIMEOUT, MOVE_AWAY, ROLL, NEG_G = range(8)
 TERMINATION_NAMES = (
     "none", "success", "crash", "extreme_state", "timeout", "moving_away", "continuous_roll", "negative_g_bank",
 )  # fmt: skip
+
+
+# How the episode's time limit ends it: "truncate" at step T (bootstrapped: the state is not
+# terminal) or "terminate" at step T − 1 as FlyCraft does (its timeout fires at
+# step_cnt >= T − 1 and reports terminated, so SB3 never bootstraps there).
+TIMEOUTS = ("truncate", "terminate")
+# What HER makes of a relabelled row: "task" redoes the task's rules for the new goal (success
+# ends it; crash-like ends keep their penalty; see `relabel`); "sb3" is SB3's HerReplayBuffer
+# over FlyCraft: the dense reward for the new goal alone, the stored termination kept;
+# "sb3_scaled" is what the authors' runs computed: the same, with the dense reward taken of the
+# [0, 1]-scaled goals their buffer holds as if they were m/s and degrees (a bug: such rewards
+# lie in about [−0.05, 0] where the real ones reach −1).
+RELABELS = ("task", "sb3", "sb3_scaled")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,8 +84,14 @@ class VVCRules:
     timeout_reward: float = -1.0
     success_reward: float = 0.0
     termination_reward: str = "add"  # "add" (FlyCraft) or "replace" the dense reward
+    timeout: str = "truncate"  # see TIMEOUTS
+    relabel: str = "task"  # see RELABELS
 
     def __post_init__(self):
+        if self.timeout not in TIMEOUTS:
+            raise ValueError(f"vvc: timeout must be one of {', '.join(TIMEOUTS)}, got {self.timeout!r}")
+        if self.relabel not in RELABELS:
+            raise ValueError(f"vvc: relabel must be one of {', '.join(RELABELS)}, got {self.relabel!r}")
         if self.termination_reward not in ("add", "replace"):
             raise ValueError(
                 f"VVCRules: termination_reward must be 'add' or 'replace', got {self.termination_reward!r}"
@@ -131,6 +153,12 @@ def sample_goal(key: jax.Array) -> jax.Array:
     return jax.random.uniform(key, (3,), minval=low, maxval=high)
 
 
+def flycraft_scaled(goal: jax.Array) -> jax.Array:
+    """A goal as FlyCraft's wrappers store it: min-max scaled to [0, 1] by its bounds, clipped."""
+    low, high = jnp.asarray(FLYCRAFT_GOAL_LOW, jnp.float32), jnp.asarray(FLYCRAFT_GOAL_HIGH, jnp.float32)
+    return jnp.clip((goal - low) / (high - low), 0.0, 1.0)
+
+
 def scale_obs(raw: jax.Array) -> jax.Array:
     low, high = jnp.asarray(OBS_LOW, jnp.float32), jnp.asarray(OBS_HIGH, jnp.float32)
     return (raw - low) / (high - low)
@@ -146,13 +174,23 @@ def termination_penalty(rules: VVCRules, step_count: jax.Array) -> jax.Array:
 GOAL_INDEPENDENT = (CRASH, EXTREME, ROLL, NEG_G)
 
 
-def relabel(rules: VVCRules, achieved_goal, old_goal, new_goal, reward, code):
+def relabel(rules: VVCRules, achieved_goal, old_goal, new_goal, reward, code, terminated=None):
     """(reward, terminated, success) of a stored transition (termination `code`, its
-    `reward` got on `old_goal`) had its goal been `new_goal`, by the rules' order:
-    success first; then a goal-independent end or the timeout as stored, with the reward
-    that termination added; "moving away" was measured against the old goal over 20
-    steps, which one row cannot redo for another goal, so it does not end the episode."""
+    `reward` got on `old_goal`, `terminated` as stored) had its goal been `new_goal`.
+
+    `rules.relabel == "task"`, by the rules' order: success first; then a goal-independent
+    end or the timeout as stored, with the reward that termination added; "moving away"
+    was measured against the old goal over 20 steps, which one row cannot redo for another
+    goal, so it does not end the episode. `"sb3"`: the dense reward on the new goal and the
+    stored `terminated`, whatever ended the row (SB3's HerReplayBuffer over FlyCraft's
+    `compute_reward`); `"sb3_scaled"`: the same on the scaled goals (`RELABELS`)."""
     new_success = is_success(achieved_goal, new_goal, rules.v_threshold, rules.angle_threshold)
+    if rules.relabel != "task":
+        if terminated is None:
+            raise ValueError(f"vvc relabel {rules.relabel!r} keeps the stored termination: pass `terminated`")
+        a, g = (achieved_goal, new_goal) if rules.relabel == "sb3" else (flycraft_scaled(achieved_goal),
+                                                                           flycraft_scaled(new_goal))
+        return compute_reward(a, g), jnp.asarray(terminated, bool), new_success
     kept = jnp.isin(code, jnp.asarray((*GOAL_INDEPENDENT, TIMEOUT)))
     dense_old, dense_new = compute_reward(achieved_goal, old_goal), compute_reward(achieved_goal, new_goal)
     bonus = reward - dense_old if rules.termination_reward == "add" else reward  # what the end added
@@ -163,7 +201,7 @@ def relabel(rules: VVCRules, achieved_goal, old_goal, new_goal, reward, code):
         new_reward = dense_new + jnp.where(ended, new_bonus, 0.0)
     else:
         new_reward = jnp.where(ended, new_bonus, dense_new)
-    return new_reward, ended & (new_code != TIMEOUT), new_success
+    return new_reward, ended & ((new_code != TIMEOUT) | (rules.timeout == "terminate")), new_success
 
 
 def _wrap180(x):
@@ -260,7 +298,7 @@ def transition(rules: VVCRules, state: State, raw, nz, crashed, ok) -> State:
     success = is_success(achieved, goal, rules.v_threshold, rules.angle_threshold)
     crash = (h < rules.crash_altitude_m) | jnp.asarray(crashed, bool) | ~jnp.asarray(ok, bool)
     extreme = (v > rules.v_max) | (jnp.abs(p) > rules.p_max)
-    timeout = t >= rules.max_episode_steps
+    timeout = t >= rules.max_episode_steps - (rules.timeout == "terminate")
 
     code = jnp.full(t.shape, NONE, jnp.int32)
     for cond, c in reversed(((success, SUCCESS), (crash, CRASH), (extreme, EXTREME), (timeout, TIMEOUT),
@@ -296,8 +334,8 @@ def transition(rules: VVCRules, state: State, raw, nz, crashed, ok) -> State:
         achieved_goal=achieved,
         desired_goal=goal,
         reward=reward.astype(jnp.float32),
-        terminated=ended & (code != TIMEOUT),
-        truncated=code == TIMEOUT,
+        terminated=ended & ((code != TIMEOUT) | (rules.timeout == "terminate")),
+        truncated=(code == TIMEOUT) & (rules.timeout == "truncate"),
         success=success,
         step_count=t.astype(jnp.int32),
         sim=sim,

@@ -262,7 +262,7 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     rollouts_per_chunk, num_chunks = chunk_layout(cfg.total_steps, rollout_steps, cfg.chunk_steps)
     num_minibatches = rollout_steps // cfg.minibatch_size
     total_updates = num_chunks * rollouts_per_chunk * cfg.epochs * num_minibatches
-    box = (env.spec.goal_low, env.spec.goal_high)
+    box = env.spec.network_goal_box
     lr = optax.linear_schedule(cfg.lr, 0.0, total_updates) if cfg.anneal_lr else cfg.lr
     ppo = PPO(
         cfg=cfg, env=env,

@@ -269,7 +269,7 @@ def make_train(cfg: SACConfig, env: GoalEnv) -> Agent:
     validate_msr_epsilon(cfg.msr, env.goal_dim)
     env = AutoResetGoalEnv(env)
     steps_per_chunk, num_chunks = chunk_layout(cfg.total_steps, cfg.num_envs, cfg.chunk_steps)
-    box = (env.spec.goal_low, env.spec.goal_high)
+    box = env.spec.network_goal_box
     sac = SAC(
         cfg=cfg, env=env,
         actor=SquashedGaussianActor(env.action_dim, cfg.hidden, cfg.activation, goal_box=box),

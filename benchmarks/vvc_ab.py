@@ -1,0 +1,187 @@
+"""A/B of VVC's semantics: named variants of one `train.py` command, each over the same seeds and
+steps, several runs at once on this machine's cores, merged into one JSON.
+
+    python benchmarks/vvc_ab.py --variants ours timeout flycraft --seeds 3 --jobs 6 --workers 3 \\
+        --deadline 420 --out /tmp/ab --json benchmarks/results/vvc_ab-<device>.json
+
+A variant is a name in `VARIANTS` (the extra `train.py` options over `--algo her --task vvc`).
+Runs are started in variant order, seed by seed, `--jobs` at a time, each with `--workers`
+simulator processes (`VVC_WORKERS`); none starts after `--deadline` seconds, and one still going at
+`--kill-after` is stopped and recorded as cut. A run dir that already holds a summary is read,
+not rerun, and `--merge` takes the runs of earlier JSONs of this script (another call, another
+machine of the same kind): each run keeps the machine it ran on, and the JSON says which runs came
+from where. `--archive` packs the run dirs (no checkpoints) and their logs into one .tgz.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+BASE = "--algo her --task vvc"
+# name -> the options over BASE (and over the fast preset's defaults) that make the variant.
+VARIANTS = {
+    "ours": "",
+    "timeout": "--vvc.timeout terminate",
+    "relabel_sb3": "--vvc.relabel sb3",
+    "relabel_sb3_scaled": "--vvc.relabel sb3_scaled",
+    "goal_input": "--vvc.goal-input flycraft",
+    "flycraft": "--vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft",
+    "flycraft_bug": "--vvc.timeout terminate --vvc.relabel sb3_scaled --vvc.goal-input flycraft",
+    "msr": "--msr",
+    "msr_timeout": "--msr --vvc.timeout terminate",
+    "msr_no_widen": "--msr --algo.msr.no-widen-goal-box",
+    "msr_beta0": "--msr --algo.msr.beta 0",
+    "msr_flycraft": "--msr --vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft",
+    "sac": "--algo sac",
+    "sac_timeout": "--algo sac --vvc.timeout terminate",
+}
+SUMMARY_KEYS = ("success_rate", "return_mean", "episode_length", "steps", "wall_time_s", "train_time_s",
+                "compile_time_s", "eval_time_s", "steps_per_second", "train_msr_kl", "train_msr_active",
+                "kl_adjacent_x0.1", "return_gap_x0.1", "adjacent_success_rate_x0.1")
+
+
+def command(variant: str, seed: int, total_steps: int | None, extra: str) -> list[str]:
+    opts = f"{BASE} {VARIANTS[variant]} {extra}".split()
+    if "--algo" in opts[2:]:  # the variant names its own algorithm
+        opts = opts[2:]
+    steps = [] if total_steps is None else ["--total-steps", str(total_steps)]
+    return ["train.py", *opts, "--seed", str(seed), *steps, "--no-progress"]
+
+
+def read_run(run_dir: Path) -> dict | None:
+    path = run_dir / "summary.json"
+    if not path.exists():
+        return None
+    s = json.loads(path.read_text())
+    return {**{k: s.get(k) for k in SUMMARY_KEYS}, "machine": s.get("machine")}
+
+
+def stats(values: list[float]) -> dict:
+    import numpy as np
+
+    v = np.asarray([x for x in values if x is not None], float)
+    if v.size == 0:
+        return {"mean": None, "std": None, "n": 0}
+    return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
+
+
+def summarise(runs: list[dict], variants: list[str]) -> dict:
+    table = {}
+    for name in variants:
+        done = [r for r in runs if r["variant"] == name and r.get("result")]
+        table[name] = {
+            "options": VARIANTS.get(name, "?"),
+            "seeds": sorted(r["seed"] for r in done),
+            **{k: stats([r["result"][k] for r in done]) for k in ("success_rate", "return_mean", "episode_length")},
+        }
+    return table
+
+
+def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after: float, total_steps, extra):
+    """Run `plan` [(variant, seed)] `jobs` at a time; the list of runs with their results."""
+    t0, queue, live, runs = time.monotonic(), list(plan), [], []
+    env = {**os.environ, "VVC_WORKERS": str(workers), "PYTHONUNBUFFERED": "1",
+           "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}  # several processes share the one accelerator
+    while queue or live:
+        now = time.monotonic() - t0
+        while queue and len(live) < jobs and now < deadline:
+            variant, seed = queue.pop(0)
+            run_dir = out / f"{variant}-s{seed}"
+            cmd = command(variant, seed, total_steps, extra) + ["--run-dir", str(run_dir), "--overwrite"]
+            found = read_run(run_dir)
+            if found is not None:
+                runs.append({"variant": variant, "seed": seed, "command": "python " + shlex.join(cmd[:-3]),
+                             "result": found, "source": "run dir found"})
+                continue
+            log = open(out / f"{variant}-s{seed}.log", "w")
+            proc = subprocess.Popen([sys.executable, *cmd], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
+            live.append((variant, seed, run_dir, cmd, proc, log, time.monotonic()))
+            print(f"[{now:6.0f} s] started {variant} seed {seed}", flush=True)
+        if queue and now >= deadline:
+            for variant, seed in queue:
+                runs.append({"variant": variant, "seed": seed, "result": None, "status": "not started (deadline)"})
+            queue = []
+        for item in list(live):
+            variant, seed, run_dir, cmd, proc, log, started = item
+            cut = now >= kill_after and proc.poll() is None
+            if cut:
+                proc.kill()
+            if proc.poll() is None:
+                continue
+            live.remove(item)
+            log.close()
+            result = read_run(run_dir)
+            status = "cut at --kill-after" if cut else ("ok" if result else f"failed (exit {proc.returncode})")
+            runs.append({"variant": variant, "seed": seed, "command": "python " + shlex.join(cmd[:-3]),
+                         "result": result, "status": status, "process_wall_s": time.monotonic() - started})
+            print(f"[{now:6.0f} s] {variant} seed {seed}: {status}"
+                  + (f", success {result['success_rate']:.3f}" if result else ""), flush=True)
+        time.sleep(1.0)
+    return runs
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--variants", nargs="+", default=["ours", "flycraft"], choices=sorted(VARIANTS))
+    p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 of every variant")
+    p.add_argument("--total-steps", type=int, default=None, help="env steps per run (default: the preset's)")
+    p.add_argument("--extra", default="", help="train.py options added to every run")
+    p.add_argument("--jobs", type=int, default=4, help="runs at once")
+    p.add_argument("--workers", type=int, default=4, help="simulator processes per run")
+    p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no run starts")
+    p.add_argument("--kill-after", type=float, default=float("inf"), help="seconds after which runs are cut")
+    p.add_argument("--out", required=True, help="where the run dirs and logs go")
+    p.add_argument("--json", required=True, help="the merged result file")
+    p.add_argument("--merge", nargs="*", default=[], help="earlier JSONs of this script to take runs from")
+    p.add_argument("--archive", default=None, help="a .tgz of the run dirs (no checkpoints) and logs")
+    args = p.parse_args(argv)
+    for name in ("jobs", "workers", "seeds"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"error: --{name} must be >= 1")
+    import envs  # noqa: F401
+    from msr_jax.run import machine_info
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    earlier = []
+    for path in args.merge:
+        data = json.loads(Path(path).read_text())
+        earlier += [{**r, "source": r.get("source") or path} for r in data["runs"] if r.get("result")]
+    have = {(r["variant"], r["seed"]) for r in earlier}
+    plan = [(v, s) for s in range(args.seeds) for v in args.variants if (v, s) not in have]
+    print(f"{len(plan)} run(s) to go, {len(have)} taken from {', '.join(args.merge) or 'no earlier file'}", flush=True)
+    runs = launch(plan, out, args.jobs, args.workers, args.deadline, args.kill_after, args.total_steps, args.extra)
+    runs = earlier + [{**r, "source": r.get("source", "this call")} for r in runs]
+    variants = list(dict.fromkeys([*(r["variant"] for r in earlier), *args.variants]))
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    result = {"benchmark": "vvc_ab", "base": f"python train.py {BASE}", "total_steps": args.total_steps,
+              "extra": args.extra, "jobs": args.jobs, "workers_per_run": args.workers, "commit": commit,
+              "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+              "merged_from": args.merge, "table": summarise(runs, variants), "runs": runs}
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.json).write_text(json.dumps(result, indent=2))
+    for name, row in result["table"].items():
+        sr = row["success_rate"]
+        print(f"{name:20s} success {sr['mean'] if sr['mean'] is not None else float('nan'):.3f} "
+              f"± {sr['std'] or 0:.3f} over {sr['n']} seed(s)   {row['options']}")
+    if args.archive:
+        with tarfile.open(args.archive, "w:gz") as tar:
+            for path in sorted(out.iterdir()):
+                tar.add(path, arcname=path.name,
+                        filter=lambda ti: None if "/checkpoints" in ti.name or ti.name.endswith(".msgpack") else ti)
+    print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()
