@@ -5,7 +5,7 @@
 #
 # Steps:
 #   vvc-ab-1   HER on VVC, 5e5 steps, 3 seeds: ours against each of the authors' rules alone and all
-#              together (benchmarks/vvc_ab.py; all 21 runs at once on the host's 16 cores, one simulator
+#              together, and at one gradient step per env step (benchmarks/vvc_ab.py; all 21 runs at once on the host's 16 cores, one simulator
 #              process each; a run still short of its steps after 6 min of training stops and says so)
 #   vvc-ab-2   the same for MSR-HER and GC-SAC, and HER at 1e6 steps
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
@@ -26,7 +26,7 @@ ab() {  # name, then vvc_ab.py's options
     2>&1 | tee "$out/vvc_ab-$name-$tag.log"
 }
 case $step in
-  vvc-ab-1) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft flycraft_bug \
+  vvc-ab-1) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 \
               --seeds 3 --jobs 21 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget 6" ;;
   vvc-ab-2) ab msr --variants msr msr_no_widen msr_flycraft sac --seeds 3 --jobs 12 \
               --extra "--eval-episodes 200 --continuity-goals 2 --time-budget 6" ;;

@@ -38,7 +38,9 @@ VARIANTS = {
     "goal_input": "--vvc.goal-input flycraft",
     "flycraft": "--vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft",
     "flycraft_bug": "--vvc.timeout terminate --vvc.relabel sb3_scaled --vvc.goal-input flycraft",
+    "utd1": "--algo.updates-per-step 16",  # one gradient step per env step, as the paper's single env
     "msr": "--msr",
+    "msr_utd1": "--msr --algo.updates-per-step 16",
     "msr_timeout": "--msr --vvc.timeout terminate",
     "msr_no_widen": "--msr --algo.msr.no-widen-goal-box",
     "msr_beta0": "--msr --algo.msr.beta 0",

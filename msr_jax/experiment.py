@@ -180,7 +180,9 @@ class Experiment:
         cfg = presets.preset(algo, info.family, task, preset, msr, shape=shape)
         if run is None:
             run = RunConfig(eval_episodes=info.eval_size[0], continuity_goals=info.eval_size[1])
-        vvc = FLYCRAFT if task == "vvc" and preset == "paper" else VVCSemantics()
+        vvc = VVCSemantics()
+        if task == "vvc" and preset == "paper":  # the authors' rules and their grid D_KL (docs/tasks.md)
+            vvc, run = FLYCRAFT, dataclasses.replace(run, kl_direction="clean||perturbed")
         return cls(task=task, backend=backend, preset=preset, shape=shape, algo=cfg, run=run, vvc=vvc)
 
     def with_algo(self, **changes) -> "Experiment":

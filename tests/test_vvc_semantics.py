@@ -160,7 +160,7 @@ def test_the_paper_preset_takes_the_authors_rules_and_other_tasks_refuse_them():
     from msr_jax.experiment import Experiment, from_json, to_json
 
     paper = Experiment.from_preset("her", "vvc", "paper", platform="cpu")
-    assert paper.vvc == FLYCRAFT
+    assert paper.vvc == FLYCRAFT and paper.run.kl_direction == "clean||perturbed"
     assert Experiment.from_preset("her", "vvc", "fast", platform="cpu").vvc == VVCSemantics()
     assert from_json(to_json(paper)).vvc == FLYCRAFT  # config.json records them
     old = to_json(paper)
