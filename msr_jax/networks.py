@@ -91,21 +91,47 @@ class SquashedGaussianActor(nn.Module):
 
 
 class GaussianActor(nn.Module):
-    """PPO actor: state-dependent mean, state-independent log_std (as SB3)."""
+    """PPO actor: state-dependent mean; a state-independent log_std (as SB3), or with `sde`
+    generalised state-dependent exploration (gSDE, as SB3's `use_sde`): the noise is
+    φ(s)·W with φ the last hidden layer (no gradient through it) and W ~ N(0, σ²) per entry
+    of a [features, action] matrix drawn once per rollout, so the action's law given s is
+    N(μ(s), Σ_i φ_i(s)² σ_ij²) per dimension j: a diagonal Gaussian whose spread depends on
+    the state and the goal (what MSR's KL then sees)."""
 
     action_dim: int
     hidden: Sequence[int] = (256, 256)
     activation: str = "tanh"
     log_std_init: float = 0.0
     goal_box: tuple | None = None
+    sde: bool = False
+
+    def __call__(self, obs, goal):
+        mean, log_std, _ = self.with_features(obs, goal)
+        return mean, log_std
 
     @nn.compact
-    def __call__(self, obs, goal):
-        mean = MLP(self.hidden, self.action_dim, self.activation, out_scale=0.01)(
-            goal_inputs(obs, goal, self.goal_box)
-        )
-        log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.action_dim,))
-        return mean, jnp.broadcast_to(log_std, mean.shape)
+    def with_features(self, obs, goal):
+        """(mean, log_std, φ): φ the gSDE features (None without `sde`)."""
+        x = goal_inputs(obs, goal, self.goal_box)
+        if not self.sde:
+            mean = MLP(self.hidden, self.action_dim, self.activation, out_scale=0.01)(x)
+            log_std = self.param("log_std", nn.initializers.constant(self.log_std_init), (self.action_dim,))
+            return mean, jnp.broadcast_to(log_std, mean.shape), None
+        act = _activation(self.activation)
+        for width in self.hidden:
+            x = act(nn.Dense(width, kernel_init=orthogonal(jnp.sqrt(2.0)))(x))
+        mean = nn.Dense(self.action_dim, kernel_init=orthogonal(0.01))(x)
+        log_sigma = self.param("log_std", nn.initializers.constant(self.log_std_init), (x.shape[-1], self.action_dim))
+        features = jax.lax.stop_gradient(x)
+        return mean, sde_log_std(features, log_sigma), features
+
+
+SDE_EPS = 1e-6  # added to gSDE's variance, as SB3
+
+
+def sde_log_std(features, log_sigma):
+    """log √(Σ_i φ_i² σ_ij² + 1e-6) per action dimension j."""
+    return 0.5 * jnp.log(jnp.square(features) @ jnp.exp(2.0 * log_sigma) + SDE_EPS)
 
 
 class ValueNetwork(nn.Module):

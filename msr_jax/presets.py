@@ -2,7 +2,7 @@
 
 `paper`: the paper's Tables 4 and 5 (and, for VVC, the authors' code: SAC
 learning_starts 10240, τ 0.005, target entropy −3, tanh activations; PPO GAE
-0.95, clip 0.2, vf 0.5, ent 0, grad-norm 0.5, linear lr decay). One env, one
+0.95, clip 0.2, vf 0.5, ent 0, grad-norm 0.5, linear lr decay, gSDE). One env, one
 gradient step per env step for SAC/HER, as the paper's SB3 runs.
 `fast`: the same algorithms with many parallel envs, for wall-clock speed, in one
 of two shapes: `cpu` (a few cores: 16 Panda envs and 2 updates per vector step for
@@ -56,7 +56,8 @@ def _ppo(family: str, name: str) -> PPOConfig:
         cfg = PPOConfig(hidden=(256, 256), gamma=0.95, minibatch_size=512, n_steps=512, epochs=5,
                         num_envs=16, total_steps=10_000_000, chunk_steps=16 * 512 * 8)
     if name == "paper":
-        return cfg
+        # VVC: the authors' PPO explores with gSDE (docs/tasks.md); Table 5's n_steps stays
+        return dataclasses.replace(cfg, use_sde=True) if family == "vvc" else cfg
     if family == "point":
         return dataclasses.replace(cfg, hidden=(64, 64), num_envs=64, n_steps=64,
                                    minibatch_size=1024, total_steps=200_000, chunk_steps=32_768)

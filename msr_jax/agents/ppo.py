@@ -54,6 +54,7 @@ class PPOConfig:
     hidden: tuple[int, ...] = (256, 256)
     activation: str = "tanh"
     log_std_init: float = 0.0
+    use_sde: bool = False  # gSDE (networks.GaussianActor): state-dependent noise, drawn once per rollout
     normalize_advantage: bool = True
     msr: MSRConfig = MSRConfig()
 
@@ -156,6 +157,22 @@ class PPO(NamedTuple):
     def act(self, actor_params, obs, goal):
         return jnp.clip(self.policy_dist(actor_params, obs, goal)[0], -1.0, 1.0)
 
+    def sample(self, actor_params, obs, goal, key, noise):
+        """(action, mean, log_std) of the rollout's exploration: Gaussian noise, or with gSDE
+        the features times this rollout's matrices `noise` [envs, features, actions]."""
+        if noise is None:
+            mean, log_std = self.policy_dist(actor_params, obs, goal)
+            return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape), mean, log_std
+        mean, log_std, features = self.actor.apply(actor_params, obs, goal, method="with_features")
+        return mean + jnp.einsum("ei,eia->ea", features, noise), mean, log_std
+
+    def sde_noise(self, actor_params, key):
+        """This rollout's gSDE matrices W ~ N(0, σ²), one per env (None without gSDE)."""
+        if not self.cfg.use_sde:
+            return None
+        sigma = jnp.exp(actor_params["params"]["log_std"])
+        return sigma * jax.random.normal(key, (self.cfg.num_envs,) + sigma.shape)
+
 
 def init(ppo: PPO, rng, msr_hp=None) -> TrainState:
     rng, k_env, k_a, k_c = jax.random.split(rng, 4)
@@ -170,12 +187,11 @@ def init(ppo: PPO, rng, msr_hp=None) -> TrainState:
     )
 
 
-def collect(ppo: PPO, ts: TrainState, _):
+def collect(ppo: PPO, noise, ts: TrainState, _):
     """One vector env step of the rollout, with the time-limit bootstrap folded into the reward."""
     rng, k_act, k_reset = jax.random.split(ts.rng, 3)
     s = ts.env_state
-    mean, log_std = ppo.policy_dist(ts.params["actor"], s.obs, s.desired_goal)
-    action = mean + jnp.exp(log_std) * jax.random.normal(k_act, mean.shape)
+    action, mean, log_std = ppo.sample(ts.params["actor"], s.obs, s.desired_goal, k_act, noise)
     log_prob = gaussian_log_prob(action, mean, log_std)
     value = ppo.critic.apply(ts.params["critic"], s.obs, s.desired_goal)
     # The env clips; the log-probability is of the unclipped sample.
@@ -233,7 +249,8 @@ def epoch(ppo: PPO, msr_hp, flat, carry, key):
 def iteration(ppo: PPO, ts: TrainState, _):
     """Collect a rollout of `n_steps` from every env, GAE, then `epochs` of minibatch updates."""
     cfg = ppo.cfg
-    ts, traj = jax.lax.scan(partial(collect, ppo), ts, None, length=cfg.n_steps)
+    noise = ppo.sde_noise(ts.params["actor"], jax.random.fold_in(ts.rng, 1))
+    ts, traj = jax.lax.scan(partial(collect, ppo, noise), ts, None, length=cfg.n_steps)
     last_value = ppo.critic.apply(ts.params["critic"], ts.env_state.obs, ts.env_state.desired_goal)
     adv, ret = gae(traj.reward, traj.value, traj.done, last_value, cfg.gamma, cfg.gae_lambda)
     rollout_steps = cfg.num_envs * cfg.n_steps
@@ -266,7 +283,8 @@ def make_train(cfg: PPOConfig, env: GoalEnv) -> Agent:
     lr = optax.linear_schedule(cfg.lr, 0.0, total_updates) if cfg.anneal_lr else cfg.lr
     ppo = PPO(
         cfg=cfg, env=env,
-        actor=GaussianActor(env.action_dim, cfg.hidden, cfg.activation, cfg.log_std_init, goal_box=box),
+        actor=GaussianActor(env.action_dim, cfg.hidden, cfg.activation, cfg.log_std_init, goal_box=box,
+                            sde=cfg.use_sde),
         critic=ValueNetwork(cfg.hidden, cfg.activation, goal_box=box),
         tx=optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=1e-5)),
         rollouts_per_chunk=rollouts_per_chunk, num_minibatches=num_minibatches,
