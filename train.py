@@ -9,106 +9,17 @@
 a CPU or for an accelerator, from JAX's backend unless --shape says); options
 given on the command line change them. Everything goes to --run-dir: config.json, metrics.csv (one
 row per chunk), summary.json (success rate, J, continuity, speed), params.msgpack.
+
+The command line itself is `msr_jax/cli.py` (installed with the package as `msr-train`),
+whose docstring is what `--help` shows.
 """
 
 from __future__ import annotations
 
-import argparse
-import sys
-import time
-from dataclasses import dataclass
-from typing import Annotated, Literal, Optional
-
-import tyro
-
 import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
-from msr_jax import experiment as ex
+from msr_jax.cli import Train, main, parse
 
-ALGO = Literal["sac", "her", "ppo"]
-
-
-@dataclass(frozen=True)
-class Train:
-    algorithm: Annotated[ALGO, tyro.conf.arg(name="algo")] = "her"
-    """GC-SAC, HER (SAC + hindsight relabelling) or GC-PPO; picks the --algo.* defaults."""
-    msr: bool = False
-    """Add the MSR regulariser (the paper's MSR-* rows); the same as --algo.msr.enabled."""
-    total_steps: Optional[int] = None
-    """Env steps per seed; the same as --algo.total-steps."""
-    num_envs: Optional[int] = None
-    """Parallel envs per seed; the same as --algo.num-envs."""
-    resume: Optional[str] = None
-    """Continue the run in this dir from its latest checkpoint, with its own config."""
-    exp: Annotated[ex.Experiment, tyro.conf.arg(name="")] = ex.Experiment()
-
-    def experiment(self) -> ex.Experiment:
-        exp = self.exp.with_msr(enabled=True) if self.msr else self.exp
-        exp = exp if self.num_envs is None else exp.with_num_envs(self.num_envs)
-        return exp if self.total_steps is None else exp.with_algo(total_steps=self.total_steps)
-
-
-def _defaults(argv) -> Train:
-    """What --algo, --task, --preset, --shape, --backend, --msr and --resume make the defaults of the rest."""
-    p = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
-    for flag in ("--algo", "--task", "--preset", "--shape", "--backend", "--resume"):
-        p.add_argument(flag)
-    p.add_argument("--msr", action="store_true")
-    a, _ = p.parse_known_args(argv)
-    if a.resume is not None:
-        exp = ex.load(a.resume, for_resume=True)
-        return Train(algorithm=exp.algo_name, resume=a.resume, exp=exp.with_run(run_dir=a.resume, overwrite=False, progress=True))
-    exp = ex.Experiment.from_preset(a.algo or "her", a.task or "point", a.preset or "fast", msr=a.msr,
-                                    backend=a.backend or "auto", shape=a.shape or "auto")
-    return Train(algorithm=exp.algo_name, msr=a.msr, exp=exp)
-
-
-def parse(argv) -> tuple[ex.Experiment, bool]:
-    """(the experiment, whether it resumes); ValueError in one line on bad input."""
-    default = _defaults(argv)
-    cli = tyro.cli(Train, default=default, args=argv, description=__doc__, config=(tyro.conf.AvoidSubcommands,))
-    exp = cli.experiment()
-    if cli.resume is None:
-        return exp, False
-    if cli.algorithm != default.algorithm:
-        raise ValueError(f"--resume {cli.resume}: the run is {default.algorithm}, not {cli.algorithm}")
-    return ex.resumed(default.exp, exp), True
-
-
-def _fail(err, code: int):
-    print(f"error: {err}", file=sys.stderr)
-    raise SystemExit(code)
-
-
-def main(argv=None) -> dict:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    from msr_jax import compile_cache, distributed
-    from msr_jax.checkpoint import CheckpointError
-    from msr_jax.run import RunIOError, TrainingDiverged, open_run_dir, run
-
-    try:
-        distributed.initialize()  # several processes, where a launcher started them (before JAX starts)
-        exp, resume = parse(argv)
-        compile_cache.enable(exp.run.compile_cache)
-        if exp.run.run_dir is None:
-            exp = exp.with_run(run_dir=f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
-        agent, env = ex.build(exp)
-        # refused if another run holds it; process 0 of several holds it for all
-        lock = open_run_dir(exp.run.run_dir, exp.run.overwrite, resume) if distributed.is_main() else None
-    except (ValueError, TypeError) as err:
-        _fail(err, 2)
-    if distributed.is_main():
-        print(ex.describe(exp, agent))
-    try:
-        return run(agent, env, exp.run, config=ex.to_json(exp), resume=resume, lock=lock)
-    except (TrainingDiverged, CheckpointError, RunIOError) as err:
-        _fail(err, 1)
-    except ValueError as err:  # found once the run dir is read (e.g. --total-steps below what it trained)
-        _fail(err, 2)
-    finally:
-        if lock is not None:
-            lock.release()
-        env.close()
-
+__all__ = ["Train", "main", "parse"]
 
 if __name__ == "__main__":
     main()

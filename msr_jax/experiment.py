@@ -279,9 +279,12 @@ def to_jsonable(obj):
 
 
 def to_json(exp: Experiment, **extra) -> dict:
-    """What a run dir's config.json holds."""
-    return {"version": CONFIG_VERSION, "algo": exp.algo_name, "experiment": to_jsonable(exp),
-            **to_jsonable(extra)}
+    """What a run dir's config.json holds; "msr_jax_version" is the package's that wrote it
+    (`from_json` ignores it: config.json files without it load as before)."""
+    from msr_jax import __version__
+
+    return {"version": CONFIG_VERSION, "msr_jax_version": __version__, "algo": exp.algo_name,
+            "experiment": to_jsonable(exp), **to_jsonable(extra)}
 
 
 def _dataclass_from(cls, data: dict):

@@ -58,7 +58,10 @@ class RunIOError(OSError):
 
 
 def machine_info() -> dict:
+    from msr_jax import __version__
+
     return {
+        "msr_jax": __version__,
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
         "cpu_count": os.cpu_count(),
