@@ -9,6 +9,8 @@
 #              process each; a run still short of its steps after 6 min of training stops and says so)
 #   vvc-ab-2   the same for MSR-HER and GC-SAC, and HER at 1e6 steps
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
+# KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,
+# after which a run short of its steps stops, evaluates and says so: shorten both for a shorter call.
 # Everything it writes goes to OUT_DIR in at most 8 files (what a device call brings back):
 # the merged JSON, the run dirs and logs as one .tgz, and this step's log.
 set -u
@@ -21,14 +23,14 @@ merge=()
 [ $# -gt 0 ] && merge=(--merge "$@")
 ab() {  # name, then vvc_ab.py's options
   local name=$1; shift
-  python benchmarks/vvc_ab.py "$@" --workers 1 --deadline 120 --kill-after 560 --out /tmp/ab \
+  python benchmarks/vvc_ab.py "$@" --workers 1 --deadline 120 --kill-after "${KILL:-560}" --out /tmp/ab \
     --json "$out/vvc_ab-$name-$tag.json" --archive "$out/vvc_ab-$name-runs.tgz" "${merge[@]}" \
     2>&1 | tee "$out/vvc_ab-$name-$tag.log"
 }
 case $step in
   vvc-ab-1) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 \
-              --seeds 3 --jobs 21 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget 6" ;;
+              --seeds 3 --jobs 21 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget ${TB:-6}" ;;
   vvc-ab-2) ab msr --variants msr msr_no_widen msr_flycraft sac --seeds 3 --jobs 12 \
-              --extra "--eval-episodes 200 --continuity-goals 2 --time-budget 6" ;;
+              --extra "--eval-episodes 200 --continuity-goals 2 --time-budget ${TB:-6}" ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac
