@@ -7,7 +7,9 @@
 #   vvc-ab-1   HER on VVC, 5e5 steps, 3 seeds: ours against each of the authors' rules alone and all
 #              together, and at one gradient step per env step (benchmarks/vvc_ab.py; all 21 runs at once on the host's 16 cores, one simulator
 #              process each; a run still short of its steps after 6 min of training stops and says so)
-#   vvc-ab-2   the same for MSR-HER and GC-SAC, and HER at 1e6 steps
+#   vvc-ab-2   the same for MSR-HER and GC-SAC
+#   vvc-ab-short  what fits about 6 minutes: HER 3e5 steps, 2 seeds, ours against each rule alone and
+#              at one gradient step per env step (12 runs at once)
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
 # KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,
 # after which a run short of its steps stops, evaluates and says so: shorten both for a shorter call.
@@ -32,5 +34,7 @@ case $step in
               --seeds 3 --jobs 21 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget ${TB:-6}" ;;
   vvc-ab-2) ab msr --variants msr msr_no_widen msr_flycraft sac --seeds 3 --jobs 12 \
               --extra "--eval-episodes 200 --continuity-goals 2 --time-budget ${TB:-6}" ;;
+  vvc-ab-short) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input utd1 --seeds 2 \
+              --jobs 12 --total-steps 300000 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget ${TB:-4}" ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac
