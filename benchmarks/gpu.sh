@@ -10,6 +10,7 @@
 #   vvc-ab-2   the same for MSR-HER and GC-SAC
 #   vvc-ab-short  what fits about 6 minutes: HER 3e5 steps, 2 seeds, ours against each rule alone and
 #              at one gradient step per env step (12 runs at once)
+#   vvc-ab-tiny   about 4 minutes: HER 2e5 steps, 2 seeds, ours / the authors' rules / one update per step
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
 # KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,
 # after which a run short of its steps stops, evaluates and says so: shorten both for a shorter call.
@@ -36,5 +37,7 @@ case $step in
               --extra "--eval-episodes 200 --continuity-goals 2 --time-budget ${TB:-6}" ;;
   vvc-ab-short) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input utd1 --seeds 2 \
               --jobs 12 --total-steps 300000 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget ${TB:-4}" ;;
+  vvc-ab-tiny) ab her --variants ours flycraft utd1 --seeds 2 --jobs 6 --total-steps 200000 \
+              --extra "--eval-episodes 100 --continuity-goals 0 --time-budget ${TB:-2.5}" ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac
