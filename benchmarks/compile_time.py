@@ -47,9 +47,9 @@ def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: d
     import envs  # noqa: F401
     import jax
 
-    from msr_jax import compile_cache
+    from msr_jax.runner import compile_cache
     from msr_jax.experiment import Experiment, build
-    from msr_jax.run import TraceCounter, device_tag, machine_info
+    from msr_jax.runner.devices import TraceCounter, device_tag, machine_info
 
     compile_cache.enable(False)
     exp = Experiment.from_preset(algo, task, "fast", backend=backend).with_algo(**(changes or {}))
@@ -118,7 +118,7 @@ def main(argv=None):
             write(args, machine, rows)
     if machine is None:  # no child got as far: this process names the machine (its JAX starts only now)
         import envs  # noqa: F401
-        from msr_jax.run import device_tag, machine_info
+        from msr_jax.runner.devices import device_tag, machine_info
 
         write(args, {**machine_info(), "tag": device_tag()}, rows)
 

@@ -97,7 +97,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if min(args.workers) < 1 or args.envs_per_worker < 1 or args.steps < 1:
         p.error("workers, envs-per-worker and steps must be >= 1")
-    from msr_jax.run import machine_info
+    from msr_jax.runner.devices import machine_info
 
     result = {"benchmark": "cpu_scaling", "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "envs_per_worker": args.envs_per_worker, "steps": args.steps,

@@ -55,7 +55,7 @@ def main(argv=None):
     p.add_argument("--tag", default=None)
     args = p.parse_args(argv)
     import envs  # noqa: F401
-    from msr_jax.run import device_tag
+    from msr_jax.runner.devices import device_tag
 
     rows = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -5,7 +5,7 @@
 set -u
 out=${1:?out dir}
 source "$(dirname "$0")/device_env.sh"
-tag=$(python -c "from msr_jax.run import device_tag; print(device_tag())") || exit 1
+tag=$(python -c "from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
 echo "device tag: $tag"
 timeout 300 python benchmarks/msr_overhead.py --repeats 5 --sac-steps 500 --no-flops --out "$out"
 timeout 100 python benchmarks/throughput.py --task reach --backend mjx --batches 1024 8192 65536 --steps 25 --repeats 2 --out "$out"

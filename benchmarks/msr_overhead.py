@@ -34,7 +34,7 @@ from msr_jax.agents import make_train  # noqa: E402
 from msr_jax.agents.ppo import PPOConfig  # noqa: E402
 from msr_jax.agents.sac import SACConfig  # noqa: E402
 from msr_jax.msr import PRECISIONS, MSRConfig  # noqa: E402
-from msr_jax.run import device_tag, machine_info  # noqa: E402
+from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax  # noqa: E402
 
 from msr_jax.msr import MSRConfig  # noqa: E402
-from msr_jax.run import device_tag, machine_info  # noqa: E402
+from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 KINDS = ("matmul", "rng", "reduction", "data movement", "elementwise", "unmatched")

@@ -81,7 +81,7 @@ def main(argv=None):
                 scale = r["devices"] / base["devices"]
                 r["efficiency"] = r["steps_per_second"] / (scale * base["steps_per_second"])
     import envs  # noqa: F401
-    from msr_jax.run import device_tag, machine_info
+    from msr_jax.runner.devices import device_tag, machine_info
 
     tag = args.tag or (f"cpu-{os.cpu_count()}core-forced" if forced else device_tag())
     path = Path(args.out) / f"scaling_devices-{args.task}-{tag}.json"

@@ -74,7 +74,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.resets < 1 or args.batch < 1:
         p.error("--resets and --batch must be >= 1")
-    from msr_jax.run import machine_info
+    from msr_jax.runner.devices import machine_info
 
     result = {"benchmark": "soak", "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "tasks": {}}

@@ -34,7 +34,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs import AutoResetGoalEnv, make_env  # noqa: E402
-from msr_jax.run import device_tag, machine_info  # noqa: E402
+from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 PANDA = ("reach", "push")

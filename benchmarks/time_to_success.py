@@ -28,10 +28,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs  # noqa: E402,F401  (XLA:CPU flags before jax starts)
 import jax  # noqa: E402
 
-from msr_jax import compile_cache  # noqa: E402
+from msr_jax.runner import compile_cache  # noqa: E402
 from msr_jax.experiment import Experiment, build, to_json  # noqa: E402
 from msr_jax.reproduce import ROWS, parse_rows  # noqa: E402
-from msr_jax.run import device_tag, machine_info, run  # noqa: E402
+from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
+from msr_jax.runner.loop import run  # noqa: E402
 
 
 def one_row(task: str, key: str, threshold: float, preset: str, total_steps: int | None, run_dir: Path) -> dict:

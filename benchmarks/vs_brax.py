@@ -34,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import envs  # noqa: E402,F401  (XLA:CPU flags before jax starts)
 import jax  # noqa: E402
 
-from msr_jax import compile_cache  # noqa: E402
+from msr_jax.runner import compile_cache  # noqa: E402
 from msr_jax.experiment import Experiment  # noqa: E402
-from msr_jax.run import device_tag, machine_info  # noqa: E402
+from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

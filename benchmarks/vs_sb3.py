@@ -157,7 +157,7 @@ def main(argv=None):
     import jax
 
     from envs.panda.model import resolve_backend
-    from msr_jax.run import device_tag, machine_info
+    from msr_jax.runner.devices import device_tag, machine_info
 
     result = {"benchmark": "vs_sb3", "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "settings": {"steps": args.steps, "window_start": args.window_start, "update_to_data": 1,

@@ -152,7 +152,7 @@ def main(argv=None):
         if getattr(args, name) < 1:
             raise SystemExit(f"error: --{name} must be >= 1")
     import envs  # noqa: F401
-    from msr_jax.run import machine_info
+    from msr_jax.runner.devices import machine_info
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

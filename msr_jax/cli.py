@@ -82,9 +82,9 @@ def _fail(err, code: int):
 
 def main(argv=None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
-    from msr_jax import compile_cache, distributed
-    from msr_jax.checkpoint import CheckpointError
-    from msr_jax.run import RunIOError, TrainingDiverged, open_run_dir, run
+    from msr_jax.runner import compile_cache, distributed
+    from msr_jax.runner.checkpoint import CheckpointError
+    from msr_jax.runner.loop import RunIOError, TrainingDiverged, open_run_dir, run
 
     try:
         distributed.initialize()  # several processes, where a launcher started them (before JAX starts)

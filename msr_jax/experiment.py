@@ -3,7 +3,7 @@
 `Experiment(task, backend, preset, algo, run)`: the task (a name of `envs.registry`),
 its physics backend, the algorithm's config (`SACConfig` for GC-SAC and HER,
 `PPOConfig` for GC-PPO; MSR nested as `algo.msr`) and the `RunConfig` (seeds,
-run dir, evaluation, checkpoints). Every dataclass validates itself, so a bad
+run dir, evaluation, checkpoints; the runner's own, `msr_jax.runner.config`). Every dataclass validates itself, so a bad
 value fails in one line before anything compiles. `Experiment.from_preset`
 fills the algorithm's fields from `msr_jax.presets`; `build(exp) -> (agent, env)`.
 `train.py` lets tyro parse an `Experiment` directly; `reproduce` builds them.
@@ -16,105 +16,25 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal, Optional, Union
+from typing import Annotated, Literal, Union
 
 import tyro
 
 from envs.registry import BACKENDS, TASKS, check_backend, task_info
 from envs.vvc.pool import FLYCRAFT, VVCSemantics
-from msr_jax import logger, presets
+from msr_jax import presets
 from msr_jax.agents.ppo import PPOConfig
 from msr_jax.agents.sac import SACConfig
 from msr_jax.msr import MSRConfig
+from msr_jax.runner.config import RunConfig  # the runner's own; also found here, as always
+from msr_jax.runner.jsonable import to_jsonable
 
 CONFIG_VERSION = 2
 ALGOS = ("sac", "her", "ppo")
 ALGO_NAMES = {"sac": "GC-SAC", "her": "HER", "ppo": "GC-PPO"}
-
-
-SEED_MAX = 2**31 - 2**20
-
-
-def _positive(owner: str, **values) -> None:
-    for name, v in values.items():
-        if not v >= 1:
-            raise ValueError(f"{owner}.{name}: must be >= 1, got {v}")
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """How a run goes: seeds, where its results go, evaluation, checkpoints, progress."""
-
-    seed: int = 0
-    """Base seed; the run's seeds are keys split from it."""
-    num_seeds: int = 1
-    """Seeds trained together in one vmapped run (one compilation)."""
-    run_dir: Optional[str] = None
-    """Where results go (default: runs/<algo>-<task>[-msr]-<time>)."""
-    overwrite: bool = False
-    """Replace a run already in the run dir."""
-    eval_episodes: int = 1000
-    """Episodes (sampled goals) per seed for the final success rate and J(π) (vvc's default: 100)."""
-    continuity_goals: int = 100
-    """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success (0: skip;
-    vvc's default: 2, each 3 grids of 121 episodes in the simulator pool)."""
-    kl_direction: Literal["perturbed||clean", "clean||perturbed"] = "perturbed||clean"
-    """The grid's D_KL: KL(π_{g+ε} ‖ π_g), the paper's notation, or KL(π_g ‖ π_{g+ε}), what the authors'
-    evaluation code computes."""
-    eval_every: int = 0
-    """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
-    time_budget: Optional[float] = None
-    """Minutes of training after which the run stops (after the chunk in flight), checkpoints and is
-    evaluated; compilation before and the evaluation after come on top. --resume trains on."""
-    checkpoint_every: int = 10
-    """Save the whole train state every this many chunks (and at the end)."""
-    keep_checkpoints: int = 3
-    """Checkpoints kept (the newest)."""
-    progress: bool = True
-    """Show a progress bar on a terminal (else, and with --no-progress, one plain line per chunk)."""
-    target_success: Optional[float] = None
-    """Stop once the periodic evaluation's success rate (mean over seeds) reaches this (needs --eval-every)."""
-    devices: str = "all"
-    """Local devices the run uses ("all" or a count). Seeds are split over the most of them
-    that divide --num-seeds evenly (independent: no communication, the same numbers); where
-    that is one device, each seed's envs are split over the most that divide --algo.num-envs
-    (data parallel: one program, gradients reduced over devices, equal up to float rounding)."""
-    log: str = "tensorboard"
-    """Scalars per chunk beside metrics.csv: tensorboard (event files in the run dir), wandb
-    (offline unless WANDB_MODE says; the wandb extra) or none."""
-    compile_cache: bool = True
-    """Keep compiled programs in JAX's persistent cache (JAX_COMPILATION_CACHE_DIR, else
-    ~/.cache/msr-jax/xla), so a second run of the same shapes starts in seconds."""
-
-    def __post_init__(self):
-        _positive("run", num_seeds=self.num_seeds, eval_episodes=self.eval_episodes,
-                  checkpoint_every=self.checkpoint_every, keep_checkpoints=self.keep_checkpoints)
-        for name in ("continuity_goals", "eval_every", "seed"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
-        logger.check(self.log)
-        if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
-            raise ValueError(f"--devices: must be 'all' or a count >= 1, got {self.devices!r}")
-        if self.seed > SEED_MAX:  # the run's keys come from seed + up to ~1e6 (evaluation, chunks)
-            raise ValueError(f"--seed: must be <= {SEED_MAX:,}, got {self.seed:,}")
-        for name in ("num_seeds", "eval_episodes", "continuity_goals", "checkpoint_every", "keep_checkpoints"):
-            if getattr(self, name) > 2**31 - 1:
-                raise ValueError(f"run.{name}: must fit in int32, got {getattr(self, name):,}")
-        if self.time_budget is not None and not (self.time_budget > 0 and math.isfinite(self.time_budget)):
-            raise ValueError(f"--time-budget: must be > 0 minutes, got {self.time_budget}")
-        if self.target_success is not None:
-            if not 0.0 < self.target_success <= 1.0:
-                raise ValueError(f"--target-success: must be in (0, 1], got {self.target_success}")
-            if self.eval_every == 0:
-                raise ValueError("--target-success: needs the periodic evaluation (--eval-every N)")
-
-    @property
-    def time_budget_s(self) -> float | None:
-        return None if self.time_budget is None else 60.0 * self.time_budget
 
 
 AlgoConfig = Union[SACConfig, PPOConfig]
@@ -250,32 +170,15 @@ def build(exp: Experiment):
 
 def make_agent(exp: Experiment, env):
     """The agent of `exp` on `env`. A host-simulated env's calls are split over the devices the
-    run lays its envs out on (`run.data_mesh`), each process simulating its own devices' envs."""
+    run lays its envs out on (`runner.devices.data_mesh`), each process simulating its own devices' envs."""
     from msr_jax.agents import make_train
-    from msr_jax.run import data_mesh
+    from msr_jax.runner.devices import data_mesh
 
     split = env if env.vmappable else env.split_over(data_mesh(exp.algo.num_envs, exp.run.devices))
     return make_train(exp.algo, split)
 
 
 # --------------------------------------------------------------------------- config.json
-
-
-def to_jsonable(obj):
-    """Dataclasses, tuples and numpy scalars as JSON values; non-finite floats as None."""
-    import numpy as np
-
-    if dataclasses.is_dataclass(obj):
-        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(x) for x in obj]
-    if isinstance(obj, dict):
-        return {k: to_jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def to_json(exp: Experiment, **extra) -> dict:

@@ -6,7 +6,7 @@
     python -m msr_jax.reproduce --task reach --ablate epsilon --values 0.1 0.5 1 --per-delta
 
 Each row is an `Experiment` (`msr_jax.experiment`) whose seeds train in one
-`msr_jax.run.run`, vmapped (the `vvc` simulators
+`msr_jax.runner.loop.run`, vmapped (the `vvc` simulators
 live in host processes, so there it is one run per seed), evaluated with
 `evaluate_full`; its run dir stays under `<out>/runs/`. A rerun skips runs that
 finished and resumes an interrupted one from its last checkpoint (`--force`
@@ -34,7 +34,7 @@ import tyro
 
 import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
 from envs.registry import TASKS, task_info
-from msr_jax import distributed
+from msr_jax.runner import distributed
 from msr_jax.presets import PRESETS
 
 # Row id -> (algorithm, MSR on, the paper's name).
@@ -171,7 +171,7 @@ class RowResult:
 
 def mean_std(values) -> tuple[Optional[float], Optional[float]]:
     """Mean and (population) std over the finite values, as summary.json; None if there is none."""
-    from msr_jax.run import nan_mean_std
+    from msr_jax.runner.loop import nan_mean_std
 
     mean, std = nan_mean_std(values)
     return _finite_or_none(mean), _finite_or_none(std)
@@ -271,7 +271,7 @@ def render_rich(table: dict):
 
 
 def write_table(out: Path, table: dict) -> None:
-    from msr_jax.experiment import to_jsonable
+    from msr_jax.runner.jsonable import to_jsonable
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.json").write_text(json.dumps(to_jsonable(table), indent=2, ensure_ascii=False) + "\n")
@@ -283,7 +283,7 @@ def write_table(out: Path, table: dict) -> None:
 
 @dataclass
 class RunPlan:
-    """One call of `msr_jax.run.run`: the experiment, its env, and what makes a finished run reusable."""
+    """One call of `msr_jax.runner.loop.run`: the experiment, its env, and what makes a finished run reusable."""
 
     exp: Any  # msr_jax.experiment.Experiment
     env: Any
@@ -361,7 +361,7 @@ def validate(a: Args) -> None:
 
 
 def default_out(a: Args) -> Path:
-    from msr_jax.run import device_tag
+    from msr_jax.runner.devices import device_tag
 
     if a.ablate is None:
         name = f"reproduce-{a.task}-{a.preset}-{device_tag()}"
@@ -531,7 +531,8 @@ def plan_ablation(a: Args, out: Path) -> Plan:
 def run_status(run: RunPlan, force: bool) -> str:
     """'done' (summary.json written), 'partial' (has a checkpoint) or 'new'; refuses a
     dir whose run had other settings unless `force`."""
-    from msr_jax.experiment import from_json, to_jsonable
+    from msr_jax.experiment import from_json
+    from msr_jax.runner.jsonable import to_jsonable
 
     path = run.run_dir
     ckpts = path / "checkpoints"
@@ -556,7 +557,7 @@ def _summary(run: RunPlan) -> dict:
 
 def train_run(run: RunPlan, status: str, force: bool) -> None:
     from msr_jax.experiment import make_agent, to_json
-    from msr_jax.run import run as run_loop
+    from msr_jax.runner.loop import run as run_loop
 
     resume = status == "partial" and not force
     exp = run.exp.with_run(overwrite=not resume)
@@ -588,7 +589,7 @@ def row_result(row: RowPlan, plan: Plan, errors: dict[int, str]) -> RowResult:
 
 def copy_heatmaps(out: Path, row: RowPlan, plan: Plan) -> None:
     """The Fig. 1 grids of the row's first seed (drawn by the run loop) as heatmaps/<row>[_x<m>].png."""
-    from msr_jax.run import heatmap_name
+    from msr_jax.runner.loop import heatmap_name
 
     ri, idx = row.sources[0]
     run = plan.runs[ri]
@@ -658,12 +659,13 @@ def main(argv=None) -> dict:
 
     from rich.console import Console
 
-    from msr_jax import compile_cache
+    from msr_jax.runner import compile_cache
 
     compile_cache.enable(a.compile_cache)
 
-    from msr_jax.checkpoint import CheckpointError
-    from msr_jax.run import TrainingDiverged, device_tag, machine_info
+    from msr_jax.runner.checkpoint import CheckpointError
+    from msr_jax.runner.devices import device_tag, machine_info
+    from msr_jax.runner.loop import TrainingDiverged
 
     console = Console()
     mults = plan.runs[0].env.spec.grid_multipliers

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from flax import struct
 
-from msr_jax import checkpoint
-from msr_jax.checkpoint import Checkpointer, CheckpointError
+from msr_jax.runner import checkpoint
+from msr_jax.runner.checkpoint import Checkpointer, CheckpointError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -164,7 +164,8 @@ def test_nothing_that_verifies_is_one_line_and_deletes_nothing(tmp_path):
 def test_a_checkpoint_from_before_digests_restores_and_stays_accepted(tmp_path):
     # tests/data/v1-run: HER on point (8 envs, 1000 env steps a chunk, learning_starts 200,
     # buffer 512 = 64 rows per env, horizon 50) stopped after chunk 1, with no digest.
-    from msr_jax import experiment, run
+    from msr_jax import experiment
+    from msr_jax.runner import loop as run
 
     shutil.copytree(ROOT / "tests" / "data" / "v1-run", tmp_path / "v1")
     exp = experiment.load(tmp_path / "v1")

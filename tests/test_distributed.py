@@ -42,7 +42,7 @@ def _start(*argv, devices=2):
 
 @pytest.mark.slow
 def test_two_processes_train_one_run_survive_a_kill_and_resume(tmp_path):
-    from msr_jax.checkpoint import Checkpointer
+    from msr_jax.runner.checkpoint import Checkpointer
 
     run = tmp_path / "run"
     procs = _start(*RUN, "--run-dir", str(run))
@@ -106,7 +106,7 @@ def test_reproduce_refuses_several_processes(monkeypatch, capsys):
 
 
 def test_distributed_environment_is_checked(monkeypatch):
-    from msr_jax import distributed
+    from msr_jax.runner import distributed
 
     monkeypatch.setenv("JAX_COORDINATOR_ADDRESS", "localhost:1")
     monkeypatch.setenv("JAX_NUM_PROCESSES", "two")

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from envs import Wrapper, make_env
-from msr_jax import evaluate as ev
-from msr_jax import plots
+from msr_jax.eval import metrics, plots
+from msr_jax.eval import reference as ev
 
 DELTA = 0.05  # point's δ
 SPEED = 0.1  # point's max_speed
@@ -107,7 +107,7 @@ def test_rollout_with_goals_overwrites_goal_and_keeps_start(env):
     np.testing.assert_array_equal(ep["alive"].sum(0), ep["length"])
     # same keys, no goals: the env's own goals, the same episodes as from a plain reset
     own = ev.rollout_with_goals(env, perfect_act, None, jax.random.PRNGKey(5), None, num_episodes=16, trajectory=False)
-    ref = ev._scan_episodes(env, perfect_act, None, env.reset(jax.random.split(jax.random.PRNGKey(5), 16)))
+    ref = metrics.scan_episodes(env, perfect_act, None, env.reset(jax.random.split(jax.random.PRNGKey(5), 16)))
     for k in ("return", "success", "length"):
         np.testing.assert_array_equal(own[k], ref[k])
 

@@ -1,5 +1,5 @@
-"""The run loop's evaluation (`msr_jax.evaluator`) gives the numbers of the pure
-`evaluate.evaluate_full` / `evaluate_policy`: the same episodes, goals and metrics."""
+"""The run loop's evaluation (`msr_jax.eval.evaluator`) gives the numbers of the pure
+`reference.evaluate_full` / `evaluate_policy`: the same episodes, goals and metrics."""
 
 import envs  # noqa: F401  (XLA:CPU flags first)
 
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from envs import Wrapper, make_env
-from msr_jax import evaluate as ev
 from msr_jax.agents import make_train
-from msr_jax.evaluator import Evaluator
+from msr_jax.eval import reference as ev
+from msr_jax.eval.evaluator import Evaluator
 from msr_jax.experiment import Experiment
 
 # Counts are equal exactly; the continuous metrics to float32 rounding: the rollouts run at

@@ -7,7 +7,8 @@ import jax
 import pytest
 
 import train
-from msr_jax import compile_cache, presets
+from msr_jax import presets
+from msr_jax.runner import compile_cache
 from msr_jax.experiment import Experiment, to_json
 
 

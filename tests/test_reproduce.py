@@ -16,7 +16,7 @@ from flax import serialization
 
 from msr_jax import reproduce as rp
 from msr_jax.experiment import Experiment, build
-from msr_jax.run import run
+from msr_jax.runner.loop import run
 
 ROOT = Path(__file__).resolve().parents[1]
 NAN = float("nan")

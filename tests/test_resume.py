@@ -184,7 +184,7 @@ def test_resuming_a_finished_run_evaluates_again_and_keeps_its_speed(tmp_path, f
 
 def test_ctrl_c_in_the_final_evaluation_exits_130_and_resume_total_steps_trains_on(tmp_path, full_runs,
                                                                                    monkeypatch, capsys):
-    from msr_jax.evaluator import Evaluator
+    from msr_jax.eval.evaluator import Evaluator
 
     def interrupted(self, params, keys):
         raise KeyboardInterrupt
@@ -209,7 +209,7 @@ def test_ctrl_c_in_the_final_evaluation_exits_130_and_resume_total_steps_trains_
 
 
 def test_a_full_disk_at_a_checkpoint_is_one_line_and_loses_nothing(tmp_path, full_runs, monkeypatch, capsys):
-    from msr_jax.checkpoint import Checkpointer
+    from msr_jax.runner.checkpoint import Checkpointer
 
     save, calls = Checkpointer.save, []
 
@@ -240,7 +240,7 @@ def test_a_full_disk_at_a_checkpoint_is_one_line_and_loses_nothing(tmp_path, ful
 
 
 def test_run_dir_problems_are_one_line_before_anything_compiles(tmp_path, monkeypatch, capsys):
-    from msr_jax.rundir import RunDirLock
+    from msr_jax.runner.rundir import RunDirLock
 
     def refused(run_dir, *argv) -> str:
         with pytest.raises(SystemExit) as e:

@@ -1,4 +1,4 @@
-"""Pieces shared by the agents: episode bookkeeping, MSR wiring, chunking."""
+"""Pieces shared by the agents: episode bookkeeping, MSR wiring, chunking, the seed axis."""
 
 from __future__ import annotations
 
@@ -25,11 +25,25 @@ class Agent(NamedTuple):
     msr: bool = False  # the config adds L_MSR
     num_envs: int = 1  # parallel envs per seed
     # TrainState -> the same tree with each leaf's env axis (None: shared by every env):
-    # what a data-parallel run splits over devices (msr_jax.run.data_shardings).
+    # what a data-parallel run splits over devices (msr_jax.runner.devices.data_shardings).
     env_axes: Callable | None = None
     # The mesh its host-simulated env's calls are split over (`GoalEnv.split_over`): the run's
     # data layout must be that one. None for JAX envs, which XLA lays out on any mesh.
     host_mesh: object = None
+
+
+def seed_map(fn, vmappable: bool = True):
+    """`fn` over a leading seed axis: vmapped, or (for host-simulated envs, which
+    train one seed per run) applied to the single seed. The run loop maps an agent's
+    `init` and `train_chunk` with it, the evaluator its programs."""
+    if vmappable:
+        return jax.vmap(fn)
+
+    def one(*args):
+        out = fn(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return one
 
 
 def env_axes(ts):

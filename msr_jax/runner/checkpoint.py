@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
-from msr_jax import distributed
+from msr_jax.runner import distributed
 
 # Orbax logs every save at INFO; the run loop reports what matters.
 logging.getLogger("absl").setLevel(logging.WARNING)

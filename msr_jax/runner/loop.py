@@ -15,9 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
-import os
-import platform
 import shutil
 import signal
 import tempfile
@@ -31,15 +28,26 @@ import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-from msr_jax import distributed
-from msr_jax.evaluator import Evaluator, seed_map
-from msr_jax.experiment import RunConfig, to_jsonable
-from msr_jax.logger import Logger
-from msr_jax.progress import Reporter
-from msr_jax.rundir import CsvLog, RunDirError, RunDirLock, open_run_dir, prepare_run_dir
+from msr_jax.agents.common import seed_map
+from msr_jax.eval.evaluator import Evaluator
+from msr_jax.runner import distributed
+from msr_jax.runner.config import RunConfig
+from msr_jax.runner.devices import (
+    TraceCounter,
+    data_mesh,
+    data_shardings,
+    machine_info,
+    on_mesh,
+    on_one_device,
+    seed_mesh,
+)
+from msr_jax.runner.jsonable import to_jsonable
+from msr_jax.runner.logger import Logger
+from msr_jax.runner.progress import Reporter
+from msr_jax.runner.rundir import CsvLog, RunDirError, RunDirLock, open_run_dir, prepare_run_dir
 
 __all__ = ["run", "train_loop", "RunDirError", "RunDirLock", "RunIOError", "TrainingDiverged", "open_run_dir",
-           "prepare_run_dir", "device_tag", "machine_info", "nan_mean_std"]
+           "prepare_run_dir", "nan_mean_std"]
 
 # Chunk metrics shown in the progress bar and kept with seed spread in the CSV;
 # they are NaN (not an error) in a chunk where no episode finished.
@@ -55,29 +63,6 @@ class TrainingDiverged(RuntimeError):
 
 class RunIOError(OSError):
     """Writing the run's files failed (a full disk, a read-only mount): one line, the path in it."""
-
-
-def machine_info() -> dict:
-    from msr_jax import __version__
-
-    return {
-        "msr_jax": __version__,
-        "platform": platform.platform(),
-        "processor": platform.processor() or platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "jax": jax.__version__,
-        "backend": jax.default_backend(),
-        "devices": [f"{d} ({d.device_kind})" for d in jax.devices()],
-    }
-
-
-def device_tag() -> str:
-    """A file-name-safe name of this machine's accelerator (or CPU core count)."""
-    import re
-
-    kind = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else f"cpu-{os.cpu_count()}core"
-    return re.sub(r"[^A-Za-z0-9]+", "-", kind).strip("-").lower()
 
 
 class Compiling:
@@ -106,80 +91,6 @@ class Compiling:
         if self._err is not None:
             raise self._err
         return self._out
-
-
-def _usable_devices(devices: str = "all") -> list:
-    """The devices (of every process) a run may use: all of them, or the first `devices`."""
-    every = jax.devices()
-    return every if devices == "all" else every[: int(devices)]
-
-
-def seed_mesh(num_seeds: int, devices: str = "all"):
-    """A 1-D mesh ("seed") of the devices the seeds are split over, or None for one device:
-    the most devices (of `devices`, "all" or a count; of every process) that divide the seeds evenly."""
-    from jax.sharding import Mesh
-
-    usable = _usable_devices(devices)
-    n = math.gcd(len(usable), num_seeds)
-    return Mesh(np.array(usable[:n]), ("seed",)) if n > 1 else None
-
-
-def on_mesh(fn, mesh):
-    """`fn` (over a leading seed axis) with its seeds split over `mesh`: each device runs `fn`
-    on its own seeds, the very program one device runs on that many, and nothing is
-    communicated (seeds are independent)."""
-    if mesh is None:
-        return fn
-    from jax.sharding import PartitionSpec
-
-    # check_vma off: the agents' lax.cond branches mix per-seed values with constants, which is
-    # fine when nothing is shared across devices.
-    return jax.shard_map(fn, mesh=mesh, in_specs=PartitionSpec("seed"), out_specs=PartitionSpec("seed"),
-                         check_vma=False)
-
-
-def data_mesh(num_envs: int, devices: str = "all"):
-    """A 1-D mesh ("data") of the devices (of every process) one seed's `num_envs` envs are
-    split over (data parallel: the same program, its env-batched arrays laid out over the
-    devices, the rest replicated, XLA adding the reductions), or None: the most devices (of
-    `devices`) that divide the envs evenly. With several processes, every one must hold some."""
-    from jax.sharding import Mesh
-
-    usable = _usable_devices(devices)
-    d = max(k for k in range(1, len(usable) + 1) if num_envs % k == 0)
-    if len({dev.process_index for dev in usable[:d]}) < jax.process_count():
-        raise ValueError(f"--algo.num-envs: {num_envs} envs split over {d} of the {len(usable)} devices, leaving "
-                         "a process without any; give a multiple of the device count")
-    return Mesh(np.array(usable[:d]), ("data",)) if d > 1 else None
-
-
-def data_shardings(agent, state, mesh):
-    """Shardings of a (seed-batched) TrainState over `mesh`'s "data" axis: each leaf split on
-    its env axis (`agent.env_axes`), or replicated."""
-    from jax.sharding import NamedSharding, PartitionSpec
-
-    def one(axis, _):
-        return NamedSharding(mesh, PartitionSpec() if axis is None else PartitionSpec(*[None] * (axis + 1), "data"))
-
-    return jax.tree.map(one, agent.env_axes(state), state, is_leaf=lambda a: a is None)
-
-
-def on_one_device(tree):
-    """`tree` gathered onto this process's first device: the evaluation is compiled for one
-    (every process evaluates the same; with several processes, a collective)."""
-    return jax.device_put(distributed.gathered(tree), jax.local_devices()[0])
-
-
-class TraceCounter:
-    """Wraps a function so each trace (i.e. each compilation) is counted."""
-
-    def __init__(self, fn):
-        self.fn = fn
-        self.traces = 0
-
-    def __call__(self, *args):
-        self.traces += 1
-        return self.fn(*args)
 
 
 def _seed_stats(metrics: dict) -> dict:
@@ -232,7 +143,7 @@ def heatmap_name(seed: int, multiplier: float, multipliers: int, seeds: tuple = 
 def _plots(path: Path, grids, seeds: dict | None = None, spec=None) -> None:
     """Heatmaps of the adjacent grids of `seeds` ({run index: name}; default run 0, named
     after the run dir) and the training curves; `spec` (the env's GoalSpec) names δ."""
-    from msr_jax import plots
+    from msr_jax.eval import plots
 
     seeds = seeds or {0: path.name}
     dims = spec.grid_dims if spec is not None else (0, 1)
@@ -346,7 +257,7 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
                           num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers,
                           kl_direction=cfg.kl_direction)
-        plotting = _import_in_background("msr_jax.plots")  # matplotlib's import, beside the compilation
+        plotting = _import_in_background("msr_jax.eval.plots")  # matplotlib's import, beside the compilation
         with Reporter(cfg.progress and main, log) as rep:
             try:
                 trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume,
@@ -393,7 +304,7 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     rep = rep or Reporter(False)
     t_start = time.perf_counter() if t_start is None else t_start
     mesh = seed_mesh(cfg.num_seeds, cfg.devices if env.vmappable else "1")
-    # A host-simulated env's calls are split where the agent was built (`experiment.make_agent`).
+    # A host-simulated env's calls are split where the agent was built (`msr_jax.experiment.make_agent`).
     data = None if mesh is not None or agent.env_axes is None else (
         data_mesh(agent.num_envs, cfg.devices) if env.vmappable else agent.host_mesh)
     chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk, env.vmappable), mesh))
@@ -463,7 +374,7 @@ def _announce(agent, cfg: RunConfig, rep: Reporter, start: int) -> None:
 
 def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, log):
     """(the state to start from, its chunk, the checkpointer): `state`, or the latest checkpoint."""
-    from msr_jax.checkpoint import Checkpointer  # orbax is heavy: load it only to train
+    from msr_jax.runner.checkpoint import Checkpointer  # orbax is heavy: load it only to train
 
     ckpt = Checkpointer(path, cfg.keep_checkpoints)
     if not resume:

@@ -1,5 +1,9 @@
-"""Evaluation of a deterministic goal-conditioned policy: the paper's success rate,
-J(π) and continuity metrics.
+"""The paper's evaluation as plain pure functions: the slow reference path, the tests' oracle.
+
+The run loop evaluates with `msr_jax.eval.evaluator.Evaluator`, which gives these
+numbers (tests/test_evaluator.py checks it against `evaluate_full`) in a fraction of
+the compile and run time. The metrics both compute are defined once, in
+`msr_jax.eval.metrics`.
 
 Everything here is a pure function of (params, key) built from `lax.scan`,
 `lax.map` and `lax.while_loop`, so it can be jitted and vmapped over seeds.
@@ -14,10 +18,10 @@ B episodes in `lax.map`-ed chunks of exactly `num_envs`.
   `desired_goal`), optionally from given reset keys (so a goal and its
   perturbations start from the same state) and returning the trajectory.
 - `achievable_goals`: sampled goals on which the deterministic policy succeeds.
-- `adjacent_grid`: the size × size grid of goals g + ε over two goal dims.
-- `continuity_metrics`: per grid cell, D_KL(π_{g+ε}, π_g) over the states of
-  the successful trajectory for g, the return gap J(π_{g+ε}) − J(π_g) and the
-  success on g + ε, averaged over achievable goals; and their overall means.
+- `continuity_metrics`: per cell of the adjacent grid (`metrics.adjacent_grid`),
+  D_KL(π_{g+ε}, π_g) over the states of the successful trajectory for g, the return
+  gap J(π_{g+ε}) − J(π_g) and the success on g + ε, averaged over achievable goals;
+  and their overall means.
 - `evaluate_full`: all of the above as one flat dict of scalars.
 
 Overwriting `desired_goal` is enough for every task whose observation does not
@@ -34,53 +38,28 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 
-from msr_jax.distributions import gaussian_kl
+from msr_jax.eval.metrics import (
+    KL_DIRECTIONS,
+    adjacent_grid,
+    cell_kl,
+    episode_summary,
+    grid_axes,
+    grid_summary,
+    scan_episodes,
+)
 
-KL_DIRECTIONS = ("perturbed||clean", "clean||perturbed")
+__all__ = ["KL_DIRECTIONS", "achievable_goals", "adjacent_grid", "continuity_metrics", "evaluate_full",
+           "evaluate_policy", "grid_axes", "rollout_with_goals"]
 
 
 # --------------------------------------------------------------------------- episodes
-
-
-def _scan_episodes(env, act: Callable, params, state, trajectory: bool = False):
-    """One episode in each env of the batched `state`, `env.max_episode_steps` steps.
-
-    Success counts the steps taken, not a goal that already holds at reset.
-    """
-    B = state.reward.shape[0]
-
-    def step(carry, _):
-        state, alive, ret, success, length = carry
-        nxt = env.step(state, act(params, state.obs, state.desired_goal))
-        out = (state.obs, alive) if trajectory else None
-        ret = ret + jnp.where(alive, nxt.reward, 0.0)
-        success = success | (alive & nxt.success)
-        length = length + alive.astype(jnp.int32)
-        alive = alive & ~nxt.done
-        return (nxt, alive, ret, success, length), out
-
-    zeros = jnp.zeros(B)
-    init = (state, jnp.ones(B, bool), zeros, zeros.astype(bool), zeros.astype(jnp.int32))
-    (_, _, ret, success, length), traj = jax.lax.scan(step, init, None, length=env.max_episode_steps)
-    out = {"return": ret, "success": success, "length": length}
-    if trajectory:
-        out["obs"], out["alive"] = traj  # [T, B, obs_dim], [T, B]
-    return out
 
 
 def evaluate_policy(env, act: Callable, params, key: jax.Array, num_episodes: int = 1000) -> dict:
     """Success rate and J(π) (mean return) over `num_episodes` sampled goals
     (in chunks of the env's own batch where it has a fixed one)."""
     ep = rollout_with_goals(env, act, params, key, None, num_episodes=num_episodes, trajectory=False)
-    return _episode_summary(ep)
-
-
-def _episode_summary(ep: dict) -> dict:
-    return {
-        "success_rate": ep["success"].astype(jnp.float32).mean(),
-        "return_mean": ep["return"].mean(),
-        "episode_length": ep["length"].astype(jnp.float32).mean(),
-    }
+    return episode_summary(ep)
 
 
 def _take(x, idx):
@@ -135,7 +114,7 @@ def rollout_with_goals(
         if goals is not None:
             goals = jnp.asarray(goals, state.desired_goal.dtype)
             state = state.replace(desired_goal=goals, success=env.is_success(state.achieved_goal, goals))
-        ep = _scan_episodes(env, act, params, state, trajectory)
+        ep = scan_episodes(env, act, params, state, trajectory)
         ep["goal"] = state.desired_goal
         return ep
 
@@ -214,44 +193,6 @@ def achievable_goals(
         "count": count,
         "tries": r * batch,
     }
-
-
-# --------------------------------------------------------------------------- adjacent goals
-
-
-def grid_axes(spec, multiplier=1.0, size: int = 11, dims: Sequence[int] | None = None) -> jax.Array:
-    """`[2, size]`: the offsets along each of the two grid dims, linspace(−ε, +ε, size)
-    with ε = multiplier·δ of that dim (spacing ε/5 for size 11)."""
-    dims = tuple(spec.grid_dims if dims is None else dims)
-    delta = jnp.asarray(spec.distance_threshold, jnp.float32)[jnp.asarray(dims)]
-    eps = jnp.asarray(multiplier, jnp.float32) * delta
-    return eps[:, None] * jnp.linspace(-1.0, 1.0, size, dtype=jnp.float32)[None, :]
-
-
-def adjacent_grid(goal: jax.Array, spec, multiplier=1.0, size: int = 11, dims: Sequence[int] | None = None):
-    """The size × size adjacent goals of `goal` `[G]` over two goal dims.
-
-    Offsets are linspace(−ε, +ε, size) per grid dim (ε = multiplier·δ of that
-    dim, spacing ε/5 for the paper's size 11); the other dims are unchanged; the
-    perturbed goals are clipped to the goal box.
-
-    Returns:
-      goals `[size*size, G]`, cell (i, j) at row i*size + j, offset axes[0][i]
-      on `dims[0]` and axes[1][j] on `dims[1]`; offsets `[size*size, 2]`, the
-      unclipped offsets of each cell on the two dims.
-    """
-    dims = tuple(spec.grid_dims if dims is None else dims)
-    if len(dims) != 2:
-        raise ValueError(f"adjacent_grid: need two grid dims, got {dims}")
-    ax = grid_axes(spec, multiplier, size, dims)
-    o0, o1 = jnp.meshgrid(ax[0], ax[1], indexing="ij")
-    offsets = jnp.stack([o0.reshape(-1), o1.reshape(-1)], axis=-1)
-    goal = jnp.asarray(goal, jnp.float32)
-    goals = jnp.broadcast_to(goal, (size * size, goal.shape[-1]))
-    goals = goals.at[:, dims[0]].add(offsets[:, 0]).at[:, dims[1]].add(offsets[:, 1])
-    low = jnp.asarray(spec.goal_low, jnp.float32)
-    high = jnp.asarray(spec.goal_high, jnp.float32)
-    return jnp.clip(goals, low, high), offsets
 
 
 # --------------------------------------------------------------------------- continuity
@@ -336,49 +277,6 @@ def continuity_metrics(
     return grid_summary(kl, gap, succ, valid.reshape(-1)[:n], grid_axes(spec, multiplier, size, dims), size)
 
 
-def cell_kl(policy_dist: Callable, params, obs, alive, goals, grid, kl_direction: str = "perturbed||clean"):
-    """D_KL per grid cell `[gb, C]`, averaged over the states each goal's policy acted in.
-
-    `obs` `[T, gb, D]` and `alive` `[T, gb]`: the trajectories on `goals` `[gb, G]`;
-    `grid` `[gb, C, G]`: their adjacent goals."""
-    T, gb, C = obs.shape[0], goals.shape[0], grid.shape[1]
-
-    def flat_dist(o, g):
-        lead = o.shape[:-1]
-        m, ls = policy_dist(params, o.reshape(-1, o.shape[-1]), g.reshape(-1, g.shape[-1]))
-        return m.reshape(*lead, m.shape[-1]), ls.reshape(*lead, ls.shape[-1])
-
-    m0, s0 = flat_dist(obs, jnp.broadcast_to(goals, (T,) + goals.shape))  # [T, gb, A]
-    obs_c = jnp.broadcast_to(obs[:, :, None, :], (T, gb, C, obs.shape[-1]))
-    m1, s1 = flat_dist(obs_c, jnp.broadcast_to(grid, (T,) + grid.shape))  # [T, gb, C, A]
-    m0, s0 = m0[:, :, None], s0[:, :, None]
-    kl = gaussian_kl(m1, s1, m0, s0) if kl_direction == "perturbed||clean" else gaussian_kl(m0, s0, m1, s1)
-    w = alive.astype(jnp.float32)[:, :, None]
-    return (kl * w).sum(0) / jnp.maximum(w.sum(0), 1.0)
-
-
-def grid_summary(kl, gap, succ, valid, axes, size: int) -> dict:
-    """The `continuity_metrics` dict from per-goal, per-cell `[n, C]` KL, return gap and
-    success, and the goals `valid` `[n]` that count."""
-    w = valid.astype(jnp.float32)
-    count = w.sum()
-    denom = jnp.where(count > 0, count, jnp.nan)
-
-    def grid_mean(a):
-        return ((w[:, None] * a).sum(0) / denom).reshape(size, size)
-
-    grids = {"kl": grid_mean(kl), "return_gap": grid_mean(gap), "success": grid_mean(succ)}
-    return {
-        "grids": grids,
-        "axes": axes,
-        "kl_adjacent": grids["kl"].mean(),
-        "return_gap": grids["return_gap"].mean(),
-        "adjacent_success_rate": grids["success"].mean(),
-        "num_achievable": count,
-        "valid": valid,
-    }
-
-
 # --------------------------------------------------------------------------- everything
 
 
@@ -414,7 +312,7 @@ def evaluate_full(
     """
     k_eval, k_goal = jax.random.split(key)
     ep = rollout_with_goals(env, act, params, k_eval, None, num_episodes=num_episodes, trajectory=False)
-    out = dict(_episode_summary(ep))
+    out = dict(episode_summary(ep))
     ach = achievable_goals(env, act, params, k_goal, num_goals, max_tries)
     out["achievable_tries"] = ach["tries"].astype(jnp.float32)
     scalar = not isinstance(multiplier, (list, tuple))

@@ -1,5 +1,6 @@
 """The paper's evaluation as the run loop drives it: the same episodes, goals and
-numbers as `evaluate.evaluate_full`, in a fraction of its compile and run time.
+numbers as `reference.evaluate_full` (the tests' oracle), in a fraction of its compile
+and run time; the metrics both compute are `msr_jax.eval.metrics`.
 
 `evaluate_full` is one jitted program holding four rollouts (sampled goals,
 the achievable-goal search, the trajectories on achievable goals, their
@@ -9,7 +10,7 @@ compiled rollout of a fixed batch of episodes serves all of them; a short host
 loop feeds it keys and goals and stops the achievable-goal search as soon as
 every seed has its goals. The small pieces (the per-cell KL, the summaries)
 are their own programs. `compile(params)` builds every program ahead of time;
-`run.py` does it in a background thread while training runs, so the final
+the run loop (`msr_jax.runner.loop`) does it in a background thread while training runs, so the final
 evaluation only executes.
 
 Everything is vmapped over a leading seed axis where the env allows
@@ -30,20 +31,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msr_jax import evaluate as ev
-
-
-def seed_map(fn, vmappable: bool = True):
-    """`fn` over a leading seed axis: vmapped, or (for host-simulated envs, which
-    train one seed per run) applied to the single seed."""
-    if vmappable:
-        return jax.vmap(fn)
-
-    def one(*args):
-        out = fn(*jax.tree.map(lambda x: x[0], args))
-        return jax.tree.map(lambda x: x[None], out)
-
-    return one
+from msr_jax.agents.common import seed_map
+from msr_jax.eval import metrics
 
 
 def default_batch(platform: str | None = None) -> int:
@@ -102,7 +91,7 @@ class Evaluator:
         state = env.reset(keys)
         goals = jnp.where(given[:, None], jnp.asarray(goals, state.desired_goal.dtype), state.desired_goal)
         success = jnp.where(given, env.is_success(state.achieved_goal, goals), state.success)
-        ep = ev._scan_episodes(env, self.act, params, state.replace(desired_goal=goals, success=success), True)
+        ep = metrics.scan_episodes(env, self.act, params, state.replace(desired_goal=goals, success=success), True)
         ep["goal"] = goals
         return ep
 
@@ -124,7 +113,7 @@ class Evaluator:
         return jax.random.split(k_eval, self.num_episodes), cand.reshape((rounds * n,) + cand.shape[2:]), jax.random.split(k_buf, n)
 
     def _grid_one(self, multiplier, goals):
-        return jax.vmap(lambda g: ev.adjacent_grid(g, self.env.spec, multiplier, self.size, self.dims)[0])(goals)
+        return jax.vmap(lambda g: metrics.adjacent_grid(g, self.env.spec, multiplier, self.size, self.dims)[0])(goals)
 
     def _kl_one(self, n_chunks, params, obs, alive, goals, grid):
         """`cell_kl` in chunks of `goal_batch` goals, as `continuity_metrics` runs it."""
@@ -132,12 +121,12 @@ class Evaluator:
         T, n = obs.shape[0], goals.shape[0]
         idx = jnp.minimum(jnp.arange(n_chunks * gb), n - 1).reshape(n_chunks, gb)
         xs = (jnp.moveaxis(obs[:, idx], 1, 0), jnp.moveaxis(alive[:, idx], 1, 0), goals[idx], grid[idx])
-        kl = jax.lax.map(lambda x: ev.cell_kl(self.policy_dist, params, *x, self.kl_direction), xs)
+        kl = jax.lax.map(lambda x: metrics.cell_kl(self.policy_dist, params, *x, self.kl_direction), xs)
         return kl.reshape(n_chunks * gb, -1)[:n]
 
     def _summary_one(self, multiplier, kl, gap, succ, valid):
-        axes = ev.grid_axes(self.env.spec, multiplier, self.size, self.dims)
-        return ev.grid_summary(kl, gap, succ, valid, axes, self.size)
+        axes = metrics.grid_axes(self.env.spec, multiplier, self.size, self.dims)
+        return metrics.grid_summary(kl, gap, succ, valid, axes, self.size)
 
     # -- running them
 
@@ -170,7 +159,7 @@ class Evaluator:
 
     def _achievable(self, params, cand, placeholders):
         """Host search of the first `num_goals` successful candidates of every seed, in
-        rounds of `num_goals` as `evaluate.achievable_goals` (whose numbers it gives)."""
+        rounds of `num_goals` as `reference.achievable_goals` (whose numbers it gives)."""
         S, total = cand.shape[:2]
         n, B = self.num_goals, self.batch
         found = [[] for _ in range(S)]
@@ -201,7 +190,7 @@ class Evaluator:
         t0 = time.perf_counter()
         sizes = f"keys-{self.num_episodes}-{self.num_goals}-{self.max_tries}"
         ep_keys, cand, placeholders = self._program(sizes, self._keys_one)(keys)
-        out = dict(self._program("episode_summary", ev._episode_summary)(self._episodes(params, ep_keys)))
+        out = dict(self._program("episode_summary", metrics.episode_summary)(self._episodes(params, ep_keys)))
         self.timings = {"episodes_s": time.perf_counter() - t0}
         if self.num_goals == 0:
             return out, None
@@ -292,4 +281,4 @@ def _pad(x, n: int, value, axis: int = 1):
     return jnp.concatenate([x, jnp.full(shape, value, x.dtype)], axis=axis)
 
 
-__all__ = ["Evaluator", "default_batch", "seed_map"]
+__all__ = ["Evaluator", "default_batch"]

@@ -1,0 +1,94 @@
+"""`RunConfig`: how a run goes (seeds, run dir, evaluation, checkpoints, progress).
+
+The runner's own settings: the loop reads them, and `msr_jax.experiment.Experiment`
+nests them as `run` (config.json's "run"). They validate themselves, so a bad value
+fails in one line before anything compiles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+from msr_jax.runner import logger
+
+SEED_MAX = 2**31 - 2**20
+
+
+def _positive(owner: str, **values) -> None:
+    for name, v in values.items():
+        if not v >= 1:
+            raise ValueError(f"{owner}.{name}: must be >= 1, got {v}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """How a run goes: seeds, where its results go, evaluation, checkpoints, progress."""
+
+    seed: int = 0
+    """Base seed; the run's seeds are keys split from it."""
+    num_seeds: int = 1
+    """Seeds trained together in one vmapped run (one compilation)."""
+    run_dir: Optional[str] = None
+    """Where results go (default: runs/<algo>-<task>[-msr]-<time>)."""
+    overwrite: bool = False
+    """Replace a run already in the run dir."""
+    eval_episodes: int = 1000
+    """Episodes (sampled goals) per seed for the final success rate and J(π) (vvc's default: 100)."""
+    continuity_goals: int = 100
+    """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success (0: skip;
+    vvc's default: 2, each 3 grids of 121 episodes in the simulator pool)."""
+    kl_direction: Literal["perturbed||clean", "clean||perturbed"] = "perturbed||clean"
+    """The grid's D_KL: KL(π_{g+ε} ‖ π_g), the paper's notation, or KL(π_g ‖ π_{g+ε}), what the authors'
+    evaluation code computes."""
+    eval_every: int = 0
+    """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
+    time_budget: Optional[float] = None
+    """Minutes of training after which the run stops (after the chunk in flight), checkpoints and is
+    evaluated; compilation before and the evaluation after come on top. --resume trains on."""
+    checkpoint_every: int = 10
+    """Save the whole train state every this many chunks (and at the end)."""
+    keep_checkpoints: int = 3
+    """Checkpoints kept (the newest)."""
+    progress: bool = True
+    """Show a progress bar on a terminal (else, and with --no-progress, one plain line per chunk)."""
+    target_success: Optional[float] = None
+    """Stop once the periodic evaluation's success rate (mean over seeds) reaches this (needs --eval-every)."""
+    devices: str = "all"
+    """Local devices the run uses ("all" or a count). Seeds are split over the most of them
+    that divide --num-seeds evenly (independent: no communication, the same numbers); where
+    that is one device, each seed's envs are split over the most that divide --algo.num-envs
+    (data parallel: one program, gradients reduced over devices, equal up to float rounding)."""
+    log: str = "tensorboard"
+    """Scalars per chunk beside metrics.csv: tensorboard (event files in the run dir), wandb
+    (offline unless WANDB_MODE says; the wandb extra) or none."""
+    compile_cache: bool = True
+    """Keep compiled programs in JAX's persistent cache (JAX_COMPILATION_CACHE_DIR, else
+    ~/.cache/msr-jax/xla), so a second run of the same shapes starts in seconds."""
+
+    def __post_init__(self):
+        _positive("run", num_seeds=self.num_seeds, eval_episodes=self.eval_episodes,
+                  checkpoint_every=self.checkpoint_every, keep_checkpoints=self.keep_checkpoints)
+        for name in ("continuity_goals", "eval_every", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
+        logger.check(self.log)
+        if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
+            raise ValueError(f"--devices: must be 'all' or a count >= 1, got {self.devices!r}")
+        if self.seed > SEED_MAX:  # the run's keys come from seed + up to ~1e6 (evaluation, chunks)
+            raise ValueError(f"--seed: must be <= {SEED_MAX:,}, got {self.seed:,}")
+        for name in ("num_seeds", "eval_episodes", "continuity_goals", "checkpoint_every", "keep_checkpoints"):
+            if getattr(self, name) > 2**31 - 1:
+                raise ValueError(f"run.{name}: must fit in int32, got {getattr(self, name):,}")
+        if self.time_budget is not None and not (self.time_budget > 0 and math.isfinite(self.time_budget)):
+            raise ValueError(f"--time-budget: must be > 0 minutes, got {self.time_budget}")
+        if self.target_success is not None:
+            if not 0.0 < self.target_success <= 1.0:
+                raise ValueError(f"--target-success: must be in (0, 1], got {self.target_success}")
+            if self.eval_every == 0:
+                raise ValueError("--target-success: needs the periodic evaluation (--eval-every N)")
+
+    @property
+    def time_budget_s(self) -> float | None:
+        return None if self.time_budget is None else 60.0 * self.time_budget

@@ -1,0 +1,122 @@
+"""The devices a run lays itself out on, and what names them.
+
+- `seed_mesh` / `on_mesh`: the seeds split over devices (independent, nothing communicated).
+- `data_mesh` / `data_shardings`: one seed's envs split over devices (data parallel).
+- `on_one_device`: a tree gathered onto this process's first device (for the evaluation).
+- `TraceCounter`: counts the traces, i.e. the compilations, of a function.
+- `device_tag` / `machine_info`: a file-name-safe name of the accelerator, and what
+  summary.json and the benchmarks record about the machine.
+
+Light on purpose: the benchmarks and `msr_jax.experiment` import it without the run loop.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import re
+
+import jax
+import numpy as np
+
+from msr_jax.runner import distributed
+
+
+def machine_info() -> dict:
+    from msr_jax import __version__
+
+    return {
+        "msr_jax": __version__,
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "devices": [f"{d} ({d.device_kind})" for d in jax.devices()],
+    }
+
+
+def device_tag() -> str:
+    """A file-name-safe name of this machine's accelerator (or CPU core count)."""
+    kind = jax.devices()[0].device_kind if jax.default_backend() != "cpu" else f"cpu-{os.cpu_count()}core"
+    return re.sub(r"[^A-Za-z0-9]+", "-", kind).strip("-").lower()
+
+
+def _usable_devices(devices: str = "all") -> list:
+    """The devices (of every process) a run may use: all of them, or the first `devices`."""
+    every = jax.devices()
+    return every if devices == "all" else every[: int(devices)]
+
+
+def seed_mesh(num_seeds: int, devices: str = "all"):
+    """A 1-D mesh ("seed") of the devices the seeds are split over, or None for one device:
+    the most devices (of `devices`, "all" or a count; of every process) that divide the seeds evenly."""
+    from jax.sharding import Mesh
+
+    usable = _usable_devices(devices)
+    n = math.gcd(len(usable), num_seeds)
+    return Mesh(np.array(usable[:n]), ("seed",)) if n > 1 else None
+
+
+def on_mesh(fn, mesh):
+    """`fn` (over a leading seed axis) with its seeds split over `mesh`: each device runs `fn`
+    on its own seeds, the very program one device runs on that many, and nothing is
+    communicated (seeds are independent)."""
+    if mesh is None:
+        return fn
+    from jax.sharding import PartitionSpec
+
+    # check_vma off: the agents' lax.cond branches mix per-seed values with constants, which is
+    # fine when nothing is shared across devices.
+    return jax.shard_map(fn, mesh=mesh, in_specs=PartitionSpec("seed"), out_specs=PartitionSpec("seed"),
+                         check_vma=False)
+
+
+def data_mesh(num_envs: int, devices: str = "all"):
+    """A 1-D mesh ("data") of the devices (of every process) one seed's `num_envs` envs are
+    split over (data parallel: the same program, its env-batched arrays laid out over the
+    devices, the rest replicated, XLA adding the reductions), or None: the most devices (of
+    `devices`) that divide the envs evenly. With several processes, every one must hold some."""
+    from jax.sharding import Mesh
+
+    usable = _usable_devices(devices)
+    d = max(k for k in range(1, len(usable) + 1) if num_envs % k == 0)
+    if len({dev.process_index for dev in usable[:d]}) < jax.process_count():
+        raise ValueError(f"--algo.num-envs: {num_envs} envs split over {d} of the {len(usable)} devices, leaving "
+                         "a process without any; give a multiple of the device count")
+    return Mesh(np.array(usable[:d]), ("data",)) if d > 1 else None
+
+
+def data_shardings(agent, state, mesh):
+    """Shardings of a (seed-batched) TrainState over `mesh`'s "data" axis: each leaf split on
+    its env axis (`agent.env_axes`), or replicated."""
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    def one(axis, _):
+        return NamedSharding(mesh, PartitionSpec() if axis is None else PartitionSpec(*[None] * (axis + 1), "data"))
+
+    return jax.tree.map(one, agent.env_axes(state), state, is_leaf=lambda a: a is None)
+
+
+def on_one_device(tree):
+    """`tree` gathered onto this process's first device: the evaluation is compiled for one
+    (every process evaluates the same; with several processes, a collective)."""
+    return jax.device_put(distributed.gathered(tree), jax.local_devices()[0])
+
+
+class TraceCounter:
+    """Wraps a function so each trace (i.e. each compilation) is counted."""
+
+    def __init__(self, fn):
+        self.fn = fn
+        self.traces = 0
+
+    def __call__(self, *args):
+        self.traces += 1
+        return self.fn(*args)
+
+
+__all__ = ["TraceCounter", "data_mesh", "data_shardings", "device_tag", "machine_info", "on_mesh", "on_one_device",
+           "seed_mesh"]
