@@ -1,0 +1,129 @@
+"""The packages' floors: imports run down, never up and never in a circle.
+
+    benchmarks -> train.py, msr_jax.cli -> msr_jax.experiment, presets, reproduce -> msr_jax.runner
+    -> msr_jax.agents, msr_jax.eval -> the pure pieces (msr, distributions, networks, replay) -> envs
+
+Every module under msr_jax/ and envs/ is parsed (not imported) and every import in it counts,
+those inside functions included: a function-level import is still an arrow between two files.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("msr_jax", "envs")
+PURE = {f"msr_jax.{m}" for m in ("msr", "distributions", "networks", "replay")}
+CONFIG = {"msr_jax.experiment", "msr_jax.presets"}
+ENTRY = {"msr_jax.cli", "msr_jax.reproduce"}
+
+
+def _modules() -> dict[str, Path]:
+    """Dotted module name -> file, for every module of the packages."""
+    out = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return out
+
+
+def _imports(name: str, path: Path, modules) -> set[str]:
+    """The dotted names `name` imports anywhere in its file: a module of ours where the name
+    is one (`from msr_jax import replay` -> msr_jax.replay), else the module imported from."""
+    package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: from the package `level - 1` floors up
+                base = ".".join(package[: len(package) - node.level + 1] + ([node.module] if node.module else []))
+            found.update(f"{base}.{a.name}" if f"{base}.{a.name}" in modules else base for a in node.names)
+    return found
+
+
+MODULES = _modules()
+IMPORTS = {name: _imports(name, path, MODULES) for name, path in MODULES.items()}
+GRAPH = {name: {m for m in found if m in MODULES and m != name} for name, found in IMPORTS.items()}
+
+
+def _under(name: str, *prefixes: str) -> bool:
+    return any(name == p or name.startswith(p + ".") for p in prefixes)
+
+
+def _arrows(frm, to) -> list[str]:
+    """'a -> b' for every import from a module of `frm` (a predicate) to one `to` names."""
+    return sorted(f"{a} -> {b}" for a, found in IMPORTS.items() if frm(a) for b in found if to(b))
+
+
+def _cycles() -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each as a list."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(GRAPH[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(GRAPH):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_the_graph_sees_every_module_and_function_level_imports():
+    assert {"msr_jax", "msr_jax.msr", "msr_jax.cli", "envs", "envs.core"} <= set(MODULES)
+    # `reproduce_command` imports reproduce inside the function
+    assert "msr_jax.reproduce" in GRAPH["msr_jax.cli"]
+
+
+def test_no_module_imports_in_a_circle():
+    assert _cycles() == []
+
+
+def test_envs_never_import_the_learner():
+    assert _arrows(lambda a: _under(a, "envs"), lambda b: _under(b, "msr_jax")) == []
+
+
+def test_the_pure_pieces_import_no_env_and_nothing_above_them():
+    ours = lambda b: _under(b, *PACKAGES)  # noqa: E731
+    assert _arrows(lambda a: a in PURE, lambda b: ours(b) and b not in PURE) == []
+
+
+@pytest.mark.parametrize("floor", ["msr_jax.agents", "msr_jax.eval"])
+def test_agents_and_eval_import_nothing_from_the_runner_the_config_or_an_entry_point(floor):
+    above = lambda b: _under(b, "msr_jax.runner") or b in CONFIG | ENTRY  # noqa: E731
+    assert _arrows(lambda a: _under(a, floor), above) == []
+
+
+def test_the_runner_imports_no_config_and_no_entry_point():
+    assert _arrows(lambda a: _under(a, "msr_jax.runner"), lambda b: b in CONFIG | ENTRY) == []
+
+
+def test_the_config_and_reproduce_never_import_the_command_line():
+    assert _arrows(lambda a: a in CONFIG | {"msr_jax.reproduce"}, lambda b: b == "msr_jax.cli") == []
+
+
+def test_nothing_in_the_packages_imports_train_or_benchmarks():
+    assert _arrows(lambda a: True, lambda b: _under(b, "train", "benchmarks")) == []
