@@ -22,8 +22,8 @@ EpisodeWrapper, then `GoalAutoResetWrapper`, which resets an ended episode from 
 fresh key, so with a new goal. Brax's own AutoResetWrapper restores the episode's
 cached first state, so each env would chase one goal for the whole run.
 
-Importing this module applies `envs.adapters.brax_compat` (Brax 0.14.2's trainers on
-JAX >= 0.10).
+Building a `BraxGoalEnv` (or calling `wrap_env_fn`) applies `envs.adapters.brax_compat`,
+what Brax 0.14.2's trainers need from JAX >= 0.10; importing this module changes nothing.
 """
 
 from __future__ import annotations
@@ -35,8 +35,6 @@ from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 from envs.adapters import brax_compat
 from envs.core import GoalEnv, JaxGoalTask, VmapGoalEnv
-
-brax_compat.apply()
 
 OBS_MODES = ("flat", "dict")
 
@@ -60,6 +58,7 @@ class BraxGoalEnv(Env):
     def __init__(self, task, obs: str = "flat"):
         if obs not in OBS_MODES:
             raise ValueError(f"BraxGoalEnv: obs must be one of {', '.join(OBS_MODES)}, got {obs!r}")
+        brax_compat.apply()  # before Brax's trainers run on it
         self.task = single_task(task)
         self.obs_mode = obs
 
@@ -158,6 +157,7 @@ def wrap_env_fn(env: Env, episode_length: int | None = None, action_repeat: int 
     (or `sac.train`). `episode_length` defaults to the task's."""
     if randomization_fn is not None:
         raise ValueError("wrap_env_fn: our goal tasks have no Brax System to randomise; pass randomization_fn=None")
+    brax_compat.apply()  # Brax's trainers call this before `jax.device_put_replicated`, which the shim defines
     if episode_length is None:
         if not isinstance(env.unwrapped, BraxGoalEnv):
             raise ValueError("wrap_env_fn: needs episode_length for an env that is not a BraxGoalEnv")

@@ -4,8 +4,9 @@
 the local devices with `jax.device_put_replicated`: one row per device along a new
 leading axis, the layout `jax.pmap` takes. JAX 0.10 removed it and
 `jax.device_put_sharded`. `apply()` defines both on the `jax` module where they are
-missing, and does nothing where they exist (an older JAX), so it can stay once a
-Brax release stops calling them.
+missing, and does nothing where they exist (an older JAX, or a second call), so it can
+stay once a Brax release stops calling them. Nothing happens at import: the adapter
+(`envs.adapters.brax`) calls `apply()` when a `BraxGoalEnv` is built and in `wrap_env_fn`.
 """
 
 from __future__ import annotations
