@@ -5,7 +5,6 @@ with the package as `msr-train`); this file only runs it from a checkout.
 
 from __future__ import annotations
 
-import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
 from msr_jax.cli import Train, main, parse
 
 __all__ = ["Train", "main", "parse"]

@@ -44,13 +44,14 @@ def parse_set(items) -> dict:
 
 def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: dict | None = None) -> dict:
     """In this process: (trace+lower and compile seconds, steps/s of the chunks after it)."""
-    import envs  # noqa: F401
+    import envs
     import jax
 
     from msr_jax.runner import compile_cache
     from msr_jax.experiment import Experiment, build
     from msr_jax.runner.devices import TraceCounter, device_tag, machine_info
 
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     compile_cache.enable(False)
     exp = Experiment.from_preset(algo, task, "fast", backend=backend).with_algo(**(changes or {}))
     agent, env = build(exp)
@@ -117,9 +118,10 @@ def main(argv=None):
         if machine:  # after every flag set: a run cut off keeps the rows it has
             write(args, machine, rows)
     if machine is None:  # no child got as far: this process names the machine (its JAX starts only now)
-        import envs  # noqa: F401
+        import envs
         from msr_jax.runner.devices import device_tag, machine_info
 
+        envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
         write(args, {**machine_info(), "tag": device_tag()}, rows)
 
 

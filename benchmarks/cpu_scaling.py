@@ -24,7 +24,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402,F401  (XLA:CPU flags first)
+import envs  # noqa: E402
 import numpy as np  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -88,6 +88,7 @@ def jit_steps_per_s(workers: int, per_worker: int, steps: int) -> float:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     p.add_argument("--envs-per-worker", type=int, default=32)

@@ -54,9 +54,10 @@ def main(argv=None):
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--tag", default=None)
     args = p.parse_args(argv)
-    import envs  # noqa: F401
+    import envs
     from msr_jax.runner.devices import device_tag
 
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, rest in enumerate(args.runs):

@@ -16,7 +16,7 @@ step=${1:?step}
 out=${2:?out dir}
 shift 2
 source "$(dirname "$0")/device_env.sh"
-tag=$(python -c "import envs; from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
+tag=$(python -c "from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
 merge=()
 [ $# -gt 0 ] && merge=(--merge "$@")
 ab() {  # name, then vvc_ab.py's options

@@ -17,7 +17,7 @@ out=${1:?out dir}
 end=${END:-420}
 source "$(dirname "$0")/device_env.sh"
 python -c "import tensorboardX, brax, yaml, PIL" || echo "a package is missing"
-tag=$(python -c "import envs; from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
+tag=$(python -c "from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
 t0=$(date +%s)
 left() { echo $(( ${1} - ($(date +%s) - t0) )); }
 ct=benchmarks/compile_time.py

@@ -11,7 +11,7 @@
 set -u
 out=${1:?out dir}
 source "$(dirname "$0")/device_env.sh"
-tag=$(python -c "import envs; from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
+tag=$(python -c "from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
 t0=$(date +%s)
 left() { echo $(( ${1} - ($(date +%s) - t0) )); }
 table=benchmarks/results/reproduce-reach-fast-nvidia-h200

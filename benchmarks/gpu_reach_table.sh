@@ -6,7 +6,7 @@
 set -u
 out=${1:?out dir}
 source "$(dirname "$0")/device_env.sh"
-tag=$(python -c "import envs; from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
+tag=$(python -c "from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
 dir=/tmp/reproduce-reach-fast-$tag
 t0=$(date +%s)
 timeout 500 python -m msr_jax.reproduce --task reach --seeds 5 --preset fast --out "$dir" --no-progress \

@@ -27,6 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import envs  # noqa: E402
 import jax  # noqa: E402
 
 from envs import make_env  # noqa: E402
@@ -117,6 +118,7 @@ def measure(algo: str, ns: list[int], repeats: int, size: int, count_flops: bool
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--n", type=int, nargs="+", default=[1, 4, 16, 64])

@@ -29,6 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import envs  # noqa: E402
 import jax  # noqa: E402
 
 from msr_jax.msr import MSRConfig  # noqa: E402
@@ -181,6 +182,7 @@ def markdown(result: dict, n: int) -> str:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--n", type=int, default=16, help="MSR's perturbations N")
     p.add_argument("--steps", type=int, default=200, help="training steps per chunk")

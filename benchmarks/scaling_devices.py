@@ -80,9 +80,10 @@ def main(argv=None):
             for r in sel:
                 scale = r["devices"] / base["devices"]
                 r["efficiency"] = r["steps_per_second"] / (scale * base["steps_per_second"])
-    import envs  # noqa: F401
+    import envs
     from msr_jax.runner.devices import device_tag, machine_info
 
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     tag = args.tag or (f"cpu-{os.cpu_count()}core-forced" if forced else device_tag())
     path = Path(args.out) / f"scaling_devices-{args.task}-{tag}.json"
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402  (XLA:CPU flags first)
+import envs  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import psutil  # noqa: E402
@@ -66,6 +66,7 @@ def soak_vvc(resets: int, batch: int) -> dict:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--resets", type=int, default=100_000)
     p.add_argument("--tasks", nargs="+", default=["point", "reach", "push", "vvc"])

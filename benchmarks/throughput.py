@@ -30,6 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import envs  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -183,6 +184,7 @@ def plot(rows: list[dict], title: str, path: Path) -> None:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="reach")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 8, 64, 256, 1024, 4096, 8192])

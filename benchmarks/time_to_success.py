@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402,F401  (XLA:CPU flags before jax starts)
+import envs  # noqa: E402
 import jax  # noqa: E402
 
 from msr_jax.runner import compile_cache  # noqa: E402
@@ -75,6 +75,7 @@ def to_threshold(run_dir: Path, threshold: float, s: dict) -> dict:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="reach")
     p.add_argument("--rows", default=None, help="comma-separated rows (default: all six)")

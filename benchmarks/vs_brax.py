@@ -31,7 +31,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import envs  # noqa: E402,F401  (XLA:CPU flags before jax starts)
+import envs  # noqa: E402
 import jax  # noqa: E402
 
 from msr_jax.runner import compile_cache  # noqa: E402
@@ -135,6 +135,7 @@ def plot(rows: list[dict], title: str, path: Path) -> None:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="reach")
     p.add_argument("--sides", default="ppo,brax-ppo,sac,her,brax-sac",

@@ -35,7 +35,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import envs  # noqa: E402,F401  (XLA:CPU flags first)
+import envs  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SB3_ENV = "PandaReachJointsDense-v3"
@@ -135,6 +135,7 @@ def ours_training_steps_per_s(steps: int, window_start: int) -> dict:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=6000, help="training env steps per side")
     p.add_argument("--window-start", type=int, default=1000,

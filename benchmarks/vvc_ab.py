@@ -151,9 +151,10 @@ def main(argv=None):
     for name in ("jobs", "workers", "seeds"):
         if getattr(args, name) < 1:
             raise SystemExit(f"error: --{name} must be >= 1")
-    import envs  # noqa: F401
+    import envs
     from msr_jax.runner.devices import machine_info
 
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     earlier = []

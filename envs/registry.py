@@ -82,7 +82,12 @@ def check_backend(name: str, backend: str) -> None:
 
 def make_env(name: str, *, backend: str = "auto", num_envs: int | None = None, **options) -> GoalEnv:
     """The batched env of a task. `num_envs` is used where the task fixes its batch
-    when built (`TaskInfo.fixed_batch`); other options go to the task's config."""
+    when built (`TaskInfo.fixed_batch`); other options go to the task's config. It takes
+    `envs.setup()`'s step first, where the caller did not, so the flags an env needs are set
+    while no JAX backend has started (after one has, only a warning says so)."""
+    from envs import xla_cpu
+
+    xla_cpu.apply()
     info = task_info(name)
     check_backend(name, backend)
     return info.build(num_envs if info.fixed_batch else None, backend, **options)

@@ -1,4 +1,5 @@
-"""XLA:CPU flags this project needs (jaxlib 0.10.x), set before a backend starts.
+"""XLA:CPU flags this project needs (jaxlib 0.10.x), set before a backend starts
+(`envs.setup()` applies them; the entry points call it first, `make_env` too).
 
 - `--xla_cpu_use_fusion_emitters=false`: the newer CPU fusion emitters make
   MJX kinematics ~20x slower.
@@ -51,7 +52,7 @@ def apply() -> bool:
     if backend_started():
         warnings.warn(
             f"a JAX backend started before the XLA:CPU flags {' '.join(extra)} were set; MJX on CPU will be "
-            "very slow and vmapped training may deadlock. Import envs before the first JAX computation.",
+            "very slow and vmapped training may deadlock. Call envs.setup() before the first JAX computation.",
             RuntimeWarning, stacklevel=2)
         return False
     return True

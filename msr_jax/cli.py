@@ -22,7 +22,7 @@ from typing import Annotated, Literal, Optional
 
 import tyro
 
-import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
+import envs
 from msr_jax import experiment as ex
 
 ALGO = Literal["sac", "her", "ppo"]
@@ -81,6 +81,7 @@ def _fail(err, code: int):
 
 
 def main(argv=None) -> dict:
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     argv = sys.argv[1:] if argv is None else list(argv)
     from msr_jax.runner import compile_cache, distributed
     from msr_jax.runner.checkpoint import CheckpointError

@@ -32,7 +32,7 @@ from typing import Any, Optional, Sequence
 import numpy as np
 import tyro
 
-import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
+import envs
 from envs.registry import TASKS, task_info
 from msr_jax.runner import distributed
 from msr_jax.presets import PRESETS
@@ -642,6 +642,7 @@ def _merged(earlier, table: dict) -> dict:
 
 
 def main(argv=None) -> dict:
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     argv = sys.argv[1:] if argv is None else list(argv)
     a = tyro.cli(Args, args=argv, prog="python -m msr_jax.reproduce")
     try:

@@ -1,8 +1,6 @@
 """Evaluation: episodes on given goals, achievable goals, adjacent-goal grid,
 continuity metrics (KL / return gap / success per cell) and the plots."""
 
-import envs  # noqa: F401  (XLA:CPU flags first)
-
 import jax
 import jax.numpy as jnp
 import matplotlib.image as mpimg

@@ -1,8 +1,6 @@
 """The run loop's evaluation (`msr_jax.eval.evaluator`) gives the numbers of the pure
 `reference.evaluate_full` / `evaluate_policy`: the same episodes, goals and metrics."""
 
-import envs  # noqa: F401  (XLA:CPU flags first)
-
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -5,11 +5,17 @@
 
 Every module under msr_jax/ and envs/ is parsed (not imported) and every import in it counts,
 those inside functions included: a function-level import is still an arrow between two files.
+And importing changes nothing outside the packages: the XLA:CPU flags come from `envs.setup()`,
+which the entry points call first, and the Brax shim from building the Brax adapter.
 """
 
 from __future__ import annotations
 
 import ast
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -127,3 +133,65 @@ def test_the_config_and_reproduce_never_import_the_command_line():
 
 def test_nothing_in_the_packages_imports_train_or_benchmarks():
     assert _arrows(lambda a: True, lambda b: _under(b, "train", "benchmarks")) == []
+
+
+# --------------------------------------------------------------------------- import effects
+
+
+def _fresh_python(code: str) -> dict:
+    """The JSON the last line of `code`'s output holds, run in a new process without XLA_FLAGS."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+SHIM = ("device_put_sharded", "device_put_replicated")
+
+
+def test_importing_the_packages_changes_nothing_outside_them():
+    got = _fresh_python(f"""
+import json, os, jax
+had = [hasattr(jax, n) for n in {SHIM!r}]
+import envs, envs.adapters.brax, msr_jax, msr_jax.cli, msr_jax.reproduce, msr_jax.runner.loop, train
+from envs import xla_cpu
+print(json.dumps({{"flags": os.environ.get("XLA_FLAGS"), "backend": xla_cpu.backend_started(), "had": had,
+                  "has": [hasattr(jax, n) for n in {SHIM!r}]}}))
+""")
+    assert got["flags"] is None and not got["backend"] and got["has"] == got["had"]
+
+
+def test_setup_sets_the_flags_once_and_the_brax_adapter_brings_its_shim():
+    got = _fresh_python(f"""
+import json, os, jax, envs
+from envs import xla_cpu
+first = envs.setup()
+flags = os.environ.get("XLA_FLAGS", "")
+again = envs.setup()
+from envs.adapters.brax import BraxGoalEnv
+env = BraxGoalEnv.make("point")  # make_env takes the same step again: nothing to add
+print(json.dumps({{"first": first, "again": again, "flags": flags, "same": os.environ.get("XLA_FLAGS", "") == flags,
+                  "needed": xla_cpu.needed(), "has": [hasattr(jax, n) for n in {SHIM!r}]}}))
+""")
+    from envs import xla_cpu
+
+    assert got["first"] and got["again"] and got["same"] and all(got["has"])
+    for flag in xla_cpu.FLAGS:
+        assert got["flags"].count(flag) == int(got["needed"])
+
+
+def test_setup_after_jax_started_only_warns():
+    got = _fresh_python("""
+import json, warnings, jax
+jax.numpy.zeros(1).block_until_ready()  # a backend starts before the flags
+import envs
+from envs import xla_cpu
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    ok = envs.setup()
+print(json.dumps({"ok": ok, "needed": xla_cpu.needed(), "warnings": [str(w.message) for w in caught]}))
+""")
+    if got["needed"]:
+        assert not got["ok"] and len(got["warnings"]) == 1 and "envs.setup()" in got["warnings"][0]
+    else:
+        assert got["ok"] and got["warnings"] == []

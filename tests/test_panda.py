@@ -13,14 +13,13 @@ from __future__ import annotations
 import math
 import os
 
-import envs.panda as panda  # first: sets the XLA:CPU flags before jax starts a backend
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 
+import envs.panda as panda
 from envs.core import State, VmapGoalEnv
 from envs.panda import model
 from envs.panda.push import PushConfig, PushTask, quat_rotate, quat_to_euler_xyz

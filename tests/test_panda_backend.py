@@ -25,13 +25,12 @@ from __future__ import annotations
 
 import concurrent.futures
 
-import envs.panda as panda  # first: sets the XLA:CPU flags before jax starts a backend
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envs.panda as panda
 from envs import AutoResetGoalEnv, make_env
 from envs.panda import model
 from envs.panda.host import HostPhysics
