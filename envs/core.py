@@ -1,18 +1,20 @@
 """The goal-env interface every task implements and every agent uses.
 
 An agent only ever sees a *batched* `GoalEnv`: `reset(keys[B]) -> State` and
-`step(state, action[B, A]) -> State`, with its capabilities declared as
+`step(state, action[B, A], reset_keys=None) -> State`, with its capabilities declared as
 attributes (`vmappable`, `num_envs`, `autoresets`, `close`). Pure-JAX tasks write
 the single-env version (`JaxGoalTask`) and are lifted with `VmapGoalEnv`;
 host-simulated tasks subclass `GoalEnv` directly (one host callback per step).
-Wrappers (`Wrapper`) forward every attribute they do not define to the inner env.
+Wrappers (`Wrapper`) forward every attribute they do not define to the inner env, and
+every env and wrapper has the one `step` signature, so any of them can be wrapped again.
 
 Observation, achieved goal and desired goal are kept apart, so MSR and HER
 address the goal by name rather than by slicing a flat vector.
 
-Episodes: `step` never resets. `AutoResetGoalEnv` starts a new episode where
-the previous one ended and keeps what an off-policy learner needs to bootstrap
-through a time limit in `State.final_obs` / `State.final_achieved_goal`.
+Episodes: an env's `step` never resets. `AutoResetGoalEnv` starts a new episode where
+the previous one ended, from the `reset_keys` its `step` is given, and keeps what an
+off-policy learner needs to bootstrap through a time limit in `State.final_obs` /
+`State.final_achieved_goal`.
 """
 
 from __future__ import annotations
@@ -105,8 +107,17 @@ class GoalEnv:
     def reset(self, keys: jax.Array) -> State:
         raise NotImplementedError
 
-    def step(self, state: State, action: jax.Array) -> State:
+    def step(self, state: State, action: jax.Array, reset_keys: jax.Array | None = None) -> State:
+        """One step of every env. `reset_keys[B]`: fresh keys for the episodes that end on
+        this step, for a wrapper that restarts them (`AutoResetGoalEnv`); None: no restart.
+        An env itself never restarts an episode in `step`, and refuses keys
+        (`_no_restart`)."""
         raise NotImplementedError
+
+    def _no_restart(self, reset_keys) -> None:
+        if reset_keys is not None:
+            raise ValueError(f"{type(self).__name__}.step never restarts an episode: wrap it in AutoResetGoalEnv "
+                             "to step with reset_keys")
 
     def step_autoreset(self, state: State, action: jax.Array, reset_keys: jax.Array) -> State:
         raise NotImplementedError(f"{type(self).__name__} declares autoresets={self.autoresets}")
@@ -166,8 +177,11 @@ class Wrapper(GoalEnv):
     def reset(self, keys):
         return self.env.reset(keys)
 
-    def step(self, state, action):
-        return self.env.step(state, action)
+    def step(self, state, action, reset_keys=None):
+        # An inner env written as step(state, action) still wraps: the keys go on only when given.
+        if reset_keys is None:
+            return self.env.step(state, action)
+        return self.env.step(state, action, reset_keys)
 
     def compute_reward(self, achieved_goal, desired_goal):
         return self.env.compute_reward(achieved_goal, desired_goal)
@@ -285,7 +299,8 @@ class VmapGoalEnv(GoalEnv):
     def reset(self, keys: jax.Array) -> State:
         return self._reset(keys)
 
-    def step(self, state: State, action: jax.Array) -> State:
+    def step(self, state: State, action: jax.Array, reset_keys: jax.Array | None = None) -> State:
+        self._no_restart(reset_keys)
         return self._step(state, action)
 
     def compute_reward(self, achieved_goal, desired_goal):
@@ -305,8 +320,11 @@ class AutoResetGoalEnv(Wrapper):
     callback) does this itself in `step_autoreset`, which is used instead.
     """
 
-    def step(self, state: State, action: jax.Array, reset_keys: jax.Array) -> State:
-        """`reset_keys[B]`: fresh keys for the episodes that restart."""
+    def step(self, state: State, action: jax.Array, reset_keys: jax.Array | None = None) -> State:
+        """`reset_keys[B]`: fresh keys for the episodes that restart; None: a plain step of the
+        inner env (ended episodes stay ended)."""
+        if reset_keys is None:
+            return self.env.step(state, action)
         if self.env.autoresets:
             return self.env.step_autoreset(state, action, reset_keys)
         nxt = self.env.step(state, action)

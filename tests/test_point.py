@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import AutoResetGoalEnv, make_env
+from envs import AutoResetGoalEnv, Wrapper, make_env
 from envs.point import PointConfig
 
 
@@ -58,6 +58,31 @@ def test_time_limit_truncates_and_auto_reset_keeps_final_obs():
     np.testing.assert_allclose(s.final_obs[:, :2], jnp.clip(prev.obs[:, :2] + 0.01, -1, 1), atol=1e-6)
     assert (s.step_count == 0).all()
     assert not np.allclose(s.desired_goal, 5.0)
+
+
+def test_an_auto_reset_env_can_be_wrapped_again_and_stepped():
+    class Halved(Wrapper):  # any wrapper on top of the auto-reset one: here, half the action
+        def step(self, state, action, reset_keys=None):
+            return super().step(state, 0.5 * action, reset_keys)
+
+    auto = AutoResetGoalEnv(make_env("point", max_episode_steps=5))
+    outer = Halved(auto)
+    s = auto.reset(jax.random.split(jax.random.PRNGKey(3), 4)).replace(desired_goal=jnp.full((4, 2), 5.0))
+    o = s
+    for t in range(5):
+        keys = jax.random.split(jax.random.PRNGKey(10 + t), 4)
+        last = o
+        o, s = outer.step(o, jnp.full((4, 2), 0.2), keys), auto.step(s, jnp.full((4, 2), 0.1), keys)
+    # Through the outer wrapper, the same steps: the episodes hit the time limit and restarted.
+    assert o.truncated.all() and (o.step_count == 0).all() and not np.allclose(o.desired_goal, 5.0)
+    for a, b in zip(jax.tree.leaves(o), jax.tree.leaves(s), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Without keys a step restarts nothing (the episode stays ended), through any wrapper.
+    plain = Wrapper(outer).step(last, jnp.full((4, 2), 0.2))
+    assert plain.truncated.all() and (plain.step_count == 5).all()
+    # An env itself never restarts an episode: it refuses keys rather than ignoring them.
+    with pytest.raises(ValueError, match="never restarts an episode"):
+        auto.env.step(last, jnp.zeros((4, 2)), jax.random.split(jax.random.PRNGKey(0), 4))
 
 
 @pytest.mark.parametrize("bad", [dict(dim=4), dict(reward_type="x"), dict(distance_threshold=0.0),

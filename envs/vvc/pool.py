@@ -272,8 +272,9 @@ class VVCEnv(GoalEnv):
             sim=out.sim.replace(termination=jnp.where(restarted, task.NONE, nxt.sim.termination), restarted=restarted),
         )
 
-    def step(self, state: State, action: jax.Array) -> State:
-        """One agent step (never resets; ended episodes keep flying)."""
+    def step(self, state: State, action: jax.Array, reset_keys: jax.Array | None = None) -> State:
+        """One agent step (never resets; ended episodes keep flying; `step_autoreset` restarts them)."""
+        self._no_restart(reset_keys)
         host, nxt = self._host_step(state, action)
         restarted = host["restarted"]
         fresh = task.initial_state(self.rules, host["raw"], host["nz"], state.desired_goal, state.sim.reset_seed)
