@@ -44,11 +44,11 @@ def parse_set(items) -> dict:
 
 def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: dict | None = None) -> dict:
     """In this process: (trace+lower and compile seconds, steps/s of the chunks after it)."""
-    import envs
     import jax
 
-    from msr_jax.runner import compile_cache
+    import envs
     from msr_jax.experiment import Experiment, build
+    from msr_jax.runner import compile_cache
     from msr_jax.runner.devices import TraceCounter, device_tag, machine_info
 
     envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend

@@ -24,8 +24,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+
+import envs
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -27,15 +27,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402
-import jax  # noqa: E402
+import jax
 
-from envs import make_env  # noqa: E402
-from msr_jax.agents import make_train  # noqa: E402
-from msr_jax.agents.ppo import PPOConfig  # noqa: E402
-from msr_jax.agents.sac import SACConfig  # noqa: E402
-from msr_jax.msr import PRECISIONS, MSRConfig  # noqa: E402
-from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
+import envs
+from envs import make_env
+from msr_jax.agents import make_train
+from msr_jax.agents.ppo import PPOConfig
+from msr_jax.agents.sac import SACConfig
+from msr_jax.msr import PRECISIONS, MSRConfig
+from msr_jax.runner.devices import device_tag, machine_info
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

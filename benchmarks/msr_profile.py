@@ -29,11 +29,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import envs  # noqa: E402
-import jax  # noqa: E402
+import jax
 
-from msr_jax.msr import MSRConfig  # noqa: E402
-from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
+import envs
+from msr_jax.msr import MSRConfig
+from msr_jax.runner.devices import device_tag, machine_info
 
 RESULTS = Path(__file__).resolve().parent / "results"
 KINDS = ("matmul", "rng", "reduction", "data movement", "elementwise", "unmatched")
@@ -100,7 +100,8 @@ def _device_events(trace_dir: str) -> tuple[list[tuple[str, str, float]], bool]:
             or glob.glob(f"{trace_dir}/**/*.trace.json.gz", recursive=True))
     data = json.load(gzip.open(path[0]))
     events = data["traceEvents"] if isinstance(data, dict) else data
-    procs = {e["pid"]: e["args"].get("name", "") for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    procs = {e["pid"]: e["args"].get("name", "") for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
     threads = {(e["pid"], e.get("tid")): e["args"].get("name", "") for e in events
                if e.get("ph") == "M" and e.get("name") == "thread_name"}
     gpu = {p for p, n in procs.items() if "GPU" in n or "/device:" in n}

@@ -30,12 +30,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
+import jax
+import numpy as np
 
-from envs import AutoResetGoalEnv, make_env  # noqa: E402
-from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
+import envs
+from envs import AutoResetGoalEnv, make_env
+from msr_jax.runner.devices import device_tag, machine_info
 
 RESULTS = Path(__file__).resolve().parent / "results"
 PANDA = ("reach", "push")
@@ -232,10 +232,12 @@ def main(argv=None):
               "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "rows": rows, "ratios": ratios(rows), **({"scaling": efficiency(rows)} if args.threads else {})}
     for r in (r for r in result["ratios"] if len(r) > 1):
-        print("  ".join([f"batch {r['batch']:6d}"] + [f"{k} {v:.2f}" for k, v in r.items() if k not in ("batch", "threads")]
+        print("  ".join([f"batch {r['batch']:6d}"]
+                        + [f"{k} {v:.2f}" for k, v in r.items() if k not in ("batch", "threads")]
                         + ([f"threads {r['threads']}"] if "threads" in r else [])))
     for r in result.get("scaling", []):
-        print(f"{r['backend']:>11} batch {r['batch']:6d} threads {r['threads']:3d}: efficiency {r['parallel_efficiency']:.2f}")
+        print(f"{r['backend']:>11} batch {r['batch']:6d} threads {r['threads']:3d}: "
+              f"efficiency {r['parallel_efficiency']:.2f}")
     path = out / f"throughput-{args.task}-{tag}.json"
     path.write_text(json.dumps(result, indent=2))
     plot(rows, f"{args.task} on {tag}", path.with_suffix(".png"))

@@ -25,14 +25,14 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402
-import jax  # noqa: E402
+import jax
 
-from msr_jax.runner import compile_cache  # noqa: E402
-from msr_jax.experiment import Experiment, build, to_json  # noqa: E402
-from msr_jax.reproduce import ROWS, parse_rows  # noqa: E402
-from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
-from msr_jax.runner.loop import run  # noqa: E402
+import envs
+from msr_jax.experiment import Experiment, build, to_json
+from msr_jax.reproduce import ROWS, parse_rows
+from msr_jax.runner import compile_cache
+from msr_jax.runner.devices import device_tag, machine_info
+from msr_jax.runner.loop import run
 
 
 def one_row(task: str, key: str, threshold: float, preset: str, total_steps: int | None, run_dir: Path) -> dict:

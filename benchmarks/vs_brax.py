@@ -31,12 +31,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import envs  # noqa: E402
-import jax  # noqa: E402
+import jax
 
-from msr_jax.runner import compile_cache  # noqa: E402
-from msr_jax.experiment import Experiment  # noqa: E402
-from msr_jax.runner.devices import device_tag, machine_info  # noqa: E402
+import envs
+from msr_jax.experiment import Experiment
+from msr_jax.runner import compile_cache
+from msr_jax.runner.devices import device_tag, machine_info
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

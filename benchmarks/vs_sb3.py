@@ -35,7 +35,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import envs  # noqa: E402
+import envs
 
 RESULTS = Path(__file__).resolve().parent / "results"
 SB3_ENV = "PandaReachJointsDense-v3"

@@ -144,7 +144,7 @@ class GoalEnv:
         reward = jnp.where(failed, reward, self.compute_reward(achieved_goal, new_goal))
         return reward, (failed | new_success) if self.terminate_on_success else failed, new_success
 
-    def split_over(self, mesh) -> "GoalEnv":
+    def split_over(self, mesh) -> GoalEnv:
         """This env with its batch laid out over `mesh`'s "data" axis (data parallel). A JAX
         env is one program that XLA lays out itself: `self`. A host-simulated env returns a
         twin whose host calls are split, each device's envs simulated by the process owning

@@ -18,7 +18,7 @@ import ctypes
 import itertools
 import traceback
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import numpy as np

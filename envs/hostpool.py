@@ -52,8 +52,9 @@ import threading
 import time
 import traceback
 import weakref
+from collections.abc import Callable, Mapping, Sequence
 from multiprocessing.connection import Connection, Pipe, wait
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -399,9 +400,9 @@ class HostPool:
             raise ValueError(f"HostPool: num_workers must be > 0, got {num_workers}")
         self.num_envs = int(num_envs)
         self.num_workers = min(num_workers, self.num_envs)
-        self.action_shape = tuple(action_shape if action_shape is not None else getattr(factory, "action_shape"))
+        self.action_shape = tuple(action_shape if action_shape is not None else factory.action_shape)
         self.action_dtype = np.dtype(action_dtype or getattr(factory, "action_dtype", np.float32))
-        spec = result_spec if result_spec is not None else getattr(factory, "result_spec")
+        spec = result_spec if result_spec is not None else factory.result_spec
         self.result_spec = {k: (tuple(s), np.dtype(d)) for k, (s, d) in spec.items()}
         for name, (_, dtype) in [("action", ((), self.action_dtype)), *self.result_spec.items()]:
             if dtype.itemsize != 4 and dtype != np.bool_:
@@ -672,7 +673,7 @@ class HostPool:
         out = self.step(actions, packed_in[:, n_act] != 0, packed_in[:, n_act + 2], packed_in[:, n_act + 1] != 0)
         packing = self._packing()
         packed = np.empty((B, packing[-1][1].stop), np.uint32)
-        for name, cols, shape, dtype in packing:
+        for name, cols, _shape, dtype in packing:
             value = np.asarray(out[name]).reshape(B, -1)
             packed[:, cols] = value.astype(np.uint32) if dtype == np.bool_ else value.astype(dtype).view(np.uint32)
         return packed

@@ -14,7 +14,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, DistanceGoalTask, check_distance_task_config, State, make_state
+from envs.core import DistanceGoalTask, GoalSpec, State, check_distance_task_config, make_state
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,7 @@ env is built); the env itself declares the same capabilities as attributes
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 from envs.core import GoalEnv, VmapGoalEnv
 

@@ -57,7 +57,8 @@ def _defaults(argv) -> Train:
     a, _ = p.parse_known_args(argv)
     if a.resume is not None:
         exp = ex.load(a.resume, for_resume=True)
-        return Train(algorithm=exp.algo_name, resume=a.resume, exp=exp.with_run(run_dir=a.resume, overwrite=False, progress=True))
+        return Train(algorithm=exp.algo_name, resume=a.resume,
+                     exp=exp.with_run(run_dir=a.resume, overwrite=False, progress=True))
     exp = ex.Experiment.from_preset(a.algo or "her", a.task or "point", a.preset or "fast", msr=a.msr,
                                     backend=a.backend or "auto", shape=a.shape or "auto")
     return Train(algorithm=exp.algo_name, msr=a.msr, exp=exp)

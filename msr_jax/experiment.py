@@ -88,7 +88,7 @@ class Experiment:
     @classmethod
     def from_preset(cls, algo: str = "her", task: str = "point", preset: str = "fast", *, msr=False,
                     backend: str = "auto", run: RunConfig | None = None, shape: str = "auto",
-                    platform: str | None = None) -> "Experiment":
+                    platform: str | None = None) -> Experiment:
         """The preset's config of `algo` on `task`; `msr` is a bool or an `MSRConfig`;
         `shape` "auto" takes the kind of `platform` (default: JAX's backend). Without `run`,
         the run's defaults with the task's evaluation size."""
@@ -105,17 +105,17 @@ class Experiment:
             vvc, run = FLYCRAFT, dataclasses.replace(run, kl_direction="clean||perturbed")
         return cls(task=task, backend=backend, preset=preset, shape=shape, algo=cfg, run=run, vvc=vvc)
 
-    def with_algo(self, **changes) -> "Experiment":
+    def with_algo(self, **changes) -> Experiment:
         return dataclasses.replace(self, algo=dataclasses.replace(self.algo, **changes))
 
-    def with_num_envs(self, num_envs: int) -> "Experiment":
+    def with_num_envs(self, num_envs: int) -> Experiment:
         """On `num_envs` envs per seed (PPO keeps its minibatches per rollout)."""
         return dataclasses.replace(self, algo=self.algo.with_num_envs(num_envs))
 
-    def with_msr(self, **changes) -> "Experiment":
+    def with_msr(self, **changes) -> Experiment:
         return self.with_algo(msr=dataclasses.replace(self.algo.msr, **changes))
 
-    def with_run(self, **changes) -> "Experiment":
+    def with_run(self, **changes) -> Experiment:
         return dataclasses.replace(self, run=dataclasses.replace(self.run, **changes))
 
 
@@ -127,7 +127,7 @@ RESUMABLE = ("algo.total_steps", "run.progress", "run.time_budget", "run.compile
              "run.target_success", "run.log", "run.devices", "run.kl_direction")
 
 
-def describe(exp: "Experiment", agent) -> str:
+def describe(exp: Experiment, agent) -> str:
     """The run's header: what will train, with the steps that will actually run."""
     steps = agent.num_chunks * agent.steps_per_chunk
     asked = exp.algo.total_steps

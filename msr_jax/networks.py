@@ -3,7 +3,7 @@ concatenates them itself, so MSR can perturb the goal by name."""
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax

@@ -10,7 +10,7 @@ relabelling need nothing from neighbouring slots except the look-ahead.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp

@@ -25,17 +25,18 @@ import json
 import shutil
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Optional
 
 import numpy as np
 import tyro
 
 import envs
 from envs.registry import TASKS, task_info
-from msr_jax.runner import distributed
 from msr_jax.presets import PRESETS
+from msr_jax.runner import distributed
 
 # Row id -> (algorithm, MSR on, the paper's name).
 ROWS = {
@@ -478,10 +479,9 @@ def _value_label(a: Args, param: str, value: float) -> str:
 def plan_ablation(a: Args, out: Path) -> Plan:
     import jax
 
+    from envs import make_env
     from msr_jax.agents.common import msr_hparams
     from msr_jax.msr import MSRConfig
-
-    from envs import make_env
 
     param = ABLATIONS[a.ablate.lower()]
     values = list(a.values)
@@ -656,7 +656,7 @@ def main(argv=None) -> dict:
         earlier = _earlier_table(a, out) if a.merge else None
     except (ValueError, TypeError) as err:
         print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2)
+        raise SystemExit(2) from None
 
     from rich.console import Console
 

@@ -26,7 +26,7 @@ def test_vec_env_follows_sb3_conventions(sb3):
     obs = venv.reset()
     assert set(obs) == {"observation", "achieved_goal", "desired_goal"} and obs["desired_goal"].shape == (3, 2)
     first_goals = obs["desired_goal"].copy()
-    for t in range(50):  # point's episodes last 50 steps at most
+    for t in range(50):  # noqa: B007 - read after the loop; point's episodes last 50 steps at most
         obs, rewards, dones, infos = venv.step(np.zeros((3, 2), np.float32))
         if dones.all():
             break

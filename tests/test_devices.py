@@ -8,6 +8,7 @@ device's data, or a resume from the wrong chunk, shows up as differences of orde
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -15,8 +16,6 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-import shutil
-
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = ["--algo", "her", "--task", "point", "--num-seeds", "4", "--total-steps", "4000", "--algo.chunk-steps", "1000",
@@ -94,9 +93,11 @@ def test_one_seed_split_over_devices_trains_what_one_device_trains(tmp_path, alg
 @pytest.mark.slow
 def test_data_parallel_ppo_learns_point(tmp_path):
     """The fast PPO preset on `point`, its 64 envs split over 4 devices: >= 90 % success."""
-    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()}
-    p = subprocess.run([sys.executable, str(ROOT / "train.py"), "--algo", "ppo", "--task", "point", "--eval-episodes", "200",
-                        "--continuity-goals", "0", "--no-progress", "--log", "none", "--run-dir", str(tmp_path / "run")],
+    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip()
+    env = {**os.environ, "XLA_FLAGS": flags}
+    p = subprocess.run([sys.executable, str(ROOT / "train.py"), "--algo", "ppo", "--task", "point",
+                        "--eval-episodes", "200", "--continuity-goals", "0", "--no-progress", "--log", "none",
+                        "--run-dir", str(tmp_path / "run")],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "data parallel: each seed's 64 envs split over 4 devices" in p.stdout

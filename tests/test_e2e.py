@@ -15,7 +15,8 @@ SHORT = {"sac": ["--total-steps", "24000"], "her": ["--total-steps", "24000"], "
 
 def _train(tmp_path, *argv):
     run_dir = tmp_path / "run"
-    train.main([*argv, "--run-dir", str(run_dir), "--no-progress", "--eval-episodes", "300", "--continuity-goals", "30"])
+    train.main([*argv, "--run-dir", str(run_dir), "--no-progress", "--eval-episodes", "300",
+                "--continuity-goals", "30"])
     return run_dir, json.loads((run_dir / "summary.json").read_text())
 
 

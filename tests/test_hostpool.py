@@ -261,7 +261,8 @@ _SCRIPT = textwrap.dedent(
 def _signal_status(pid: int) -> str:
     try:
         with open(f"/proc/{pid}/status") as fh:
-            return " ".join(line.split()[0] + line.split()[1] for line in fh if line.startswith(("SigBlk", "SigIgn", "SigCgt")))
+            return " ".join(line.split()[0] + line.split()[1] for line in fh
+                            if line.startswith(("SigBlk", "SigIgn", "SigCgt")))
     except OSError:
         return "unknown"
 

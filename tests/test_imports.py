@@ -113,14 +113,12 @@ def test_envs_never_import_the_learner():
 
 
 def test_the_pure_pieces_import_no_env_and_nothing_above_them():
-    ours = lambda b: _under(b, *PACKAGES)  # noqa: E731
-    assert _arrows(lambda a: a in PURE, lambda b: ours(b) and b not in PURE) == []
+    assert _arrows(lambda a: a in PURE, lambda b: _under(b, *PACKAGES) and b not in PURE) == []
 
 
 @pytest.mark.parametrize("floor", ["msr_jax.agents", "msr_jax.eval"])
 def test_agents_and_eval_import_nothing_from_the_runner_the_config_or_an_entry_point(floor):
-    above = lambda b: _under(b, "msr_jax.runner") or b in CONFIG | ENTRY  # noqa: E731
-    assert _arrows(lambda a: _under(a, floor), above) == []
+    assert _arrows(lambda a: _under(a, floor), lambda b: _under(b, "msr_jax.runner") or b in CONFIG | ENTRY) == []
 
 
 def test_the_runner_imports_no_config_and_no_entry_point():

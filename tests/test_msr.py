@@ -592,14 +592,15 @@ def test_one_action_policy_is_computed_by_hand_and_a_squeezed_output_is_refused(
     np.testing.assert_allclose(loss, kl.mean(), rtol=1e-5)
     np.testing.assert_allclose(info["kl_max"], 0.18, rtol=1e-5)
     rows = 3 * 2  # (N + 1) M
-    squeezed = f"policy_fn: mean must have shape [rows, A] = [{rows}, A], got shape ({rows},) (a squeezed action dim? " \
-               "A = 1 needs shape [rows, 1])"
+    squeezed = (f"policy_fn: mean must have shape [rows, A] = [{rows}, A], got shape ({rows},) "
+                "(a squeezed action dim? A = 1 needs shape [rows, 1])")
     for log_std_shape in (lambda r: (r,), lambda r: (r, 1)):  # the second broadcast to [rows, rows] before
         _raises_one_line(squeezed, msr_loss, _one_action(lambda r: (r,), log_std_shape), W_ONE, obs, goal, None, **kw)
     _raises_one_line(f"policy_fn: log_std must have the shape of mean, [rows, A] = [{rows}, 1] (or [A] = [1]), "
                      f"got shape ({rows},)",
                      msr_loss, _one_action(lambda r: (r, 1), lambda r: (r,)), W_ONE, obs, goal, None, **kw)
-    _raises_one_line("policy_fn: log_std must have the shape of mean, [rows, A] = [4, 1] (or [A] = [1]), got shape (4, 2)",
+    _raises_one_line("policy_fn: log_std must have the shape of mean, [rows, A] = [4, 1] (or [A] = [1]), "
+                     "got shape (4, 2)",
                      msr_loss, _one_action(lambda r: (r, 1), lambda r: (r, 2)), W_ONE, obs, goal, None, **kw,
                      clean=(jnp.zeros((2, 1)), jnp.zeros((2, 1))))
     _raises_one_line("clean: mean must have shape [rows, A] = [2, A], got shape (2,) (a squeezed action dim? "

@@ -75,7 +75,8 @@ class Harness:
         A = np.zeros((T, B, 7), np.float32) if A is None else A
         Qref = np.zeros((T, B, 7), np.float32) if Qref is None else Qref
         K = np.zeros((T, B, 1), np.float32) if K is None else K
-        state, out = self._rollout(state, jnp.asarray(A, jnp.float32), jnp.asarray(Qref, jnp.float32), jnp.asarray(K, jnp.float32))
+        state, out = self._rollout(state, jnp.asarray(A, jnp.float32), jnp.asarray(Qref, jnp.float32),
+                                   jnp.asarray(K, jnp.float32))
         return state, {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -146,7 +147,8 @@ def test_xla_flags_are_set_where_this_jaxlib_takes_them():
 def test_assets_are_the_generator_output_and_load(task):
     path = panda.xml_path(task)
     with open(path) as fh:
-        assert fh.read() == model.mjcf(task), "assets are stale: python -c 'from envs.panda.model import write_assets; write_assets()'"
+        assert fh.read() == model.mjcf(task), ("assets are stale: "
+                                               "python -c 'from envs.panda.model import write_assets; write_assets()'")
     m = mujoco.MjModel.from_xml_path(path)
     assert [m.joint(i).name for i in range(7)] == [f"joint{i}" for i in range(1, 8)]
     np.testing.assert_allclose(m.jnt_range[:7], model.JOINT_RANGE)
@@ -155,14 +157,16 @@ def test_assets_are_the_generator_output_and_load(task):
     np.testing.assert_allclose(m.actuator_forcerange[:, 0], -np.array(model.FORCE_LIMIT))
     assert m.actuator_forcelimited.all()
     np.testing.assert_allclose(m.jnt_actfrcrange[:7, 1], model.FORCE_LIMIT)
-    np.testing.assert_allclose(m.body("link1").pos, (-0.6, 0, 0.333), atol=1e-12)  # link0 (fixed base) fused into the world
+    # link0 (the fixed base) is fused into the world
+    np.testing.assert_allclose(m.body("link1").pos, (-0.6, 0, 0.333), atol=1e-12)
     np.testing.assert_allclose(m.geom("table").size, (0.55, 0.35, 0.2))
     np.testing.assert_allclose(m.geom("table").pos, (-0.3, 0, -0.2))
     np.testing.assert_allclose(m.opt.gravity, (0, 0, -9.81))
     assert m.opt.timestep * round(0.04 / m.opt.timestep) == pytest.approx(0.04)
     assert m.site("ee") is not None
     # primitive geometry only
-    allowed = {mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER}
+    allowed = {mujoco.mjtGeom.mjGEOM_PLANE, mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_CAPSULE,
+               mujoco.mjtGeom.mjGEOM_CYLINDER}
     assert set(int(t) for t in m.geom_type) <= {int(a) for a in allowed}
 
 
@@ -256,7 +260,8 @@ def test_euler_and_angular_velocity_frames():
         v = rng.normal(size=3)
         out = np.zeros(3)
         mujoco.mju_rotVecQuat(out, v, q)
-        np.testing.assert_allclose(quat_rotate(jnp.asarray(q, jnp.float32), jnp.asarray(v, jnp.float32)), out, atol=1e-5)
+        np.testing.assert_allclose(quat_rotate(jnp.asarray(q, jnp.float32), jnp.asarray(v, jnp.float32)), out,
+                                   atol=1e-5)
 
 
 def test_make():

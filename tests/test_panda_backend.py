@@ -147,7 +147,8 @@ def test_push_parity(trajectories):
     free = ~touched
     assert free.sum() >= 2
     cube = np.abs(mj["obs"][:, free, 6:9] - mjx["obs"][:, free, 6:9]).max(-1)
-    print(f"push parity: untouched cube max |Δ| {cube.max():.2e} m, from step {SETTLED_FROM} {cube[SETTLED_FROM:].max():.2e} m")
+    print(f"push parity: untouched cube max |Δ| {cube.max():.2e} m, "
+          f"from step {SETTLED_FROM} {cube[SETTLED_FROM:].max():.2e} m")
     assert cube.max() < CUBE_TOL and cube[SETTLED_FROM:].max() < CUBE_SETTLED_TOL
     # rewards and successes follow the cube
     np.testing.assert_array_equal(mj["reward"][:, free], mjx["reward"][:, free])
@@ -193,7 +194,8 @@ def test_autoreset_and_terminations(task):
     np.testing.assert_array_equal(obs[done], np.broadcast_to(reset_obs, (done.sum(), od)))
     assert np.abs(final[done][:, :3] - reset_obs[:3]).max() > 1e-3  # random actions moved the arm before the end
     np.testing.assert_array_equal(final[~done], obs[~done])
-    np.testing.assert_allclose(np.asarray(out.sim["qpos"])[done][:, :7], np.broadcast_to(model.NEUTRAL_Q, (done.sum(), 7)), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.sim["qpos"])[done][:, :7],
+                               np.broadcast_to(model.NEUTRAL_Q, (done.sum(), 7)), atol=1e-6)
     assert not np.asarray(out.sim["qvel"])[done].any()
 
 

@@ -8,8 +8,8 @@ import pytest
 
 import train
 from msr_jax import presets
-from msr_jax.runner import compile_cache
 from msr_jax.experiment import Experiment, to_json
+from msr_jax.runner import compile_cache
 
 
 @pytest.mark.parametrize("algo", ["sac", "her", "ppo"])

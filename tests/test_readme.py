@@ -15,11 +15,13 @@ from msr_jax import reproduce
 ROOT = Path(__file__).resolve().parents[1]
 # What each command gets on top of its own flags: enough to run every code path, no more.
 # (The adjacent-goal grids are covered by test_evaluator and test_e2e; none here.)
-TINY_TRAIN = ["--total-steps", "64", "--num-envs", "4", "--eval-episodes", "4", "--continuity-goals", "0", "--no-progress"]
+TINY_TRAIN = ["--total-steps", "64", "--num-envs", "4", "--eval-episodes", "4", "--continuity-goals", "0",
+              "--no-progress"]
 TINY_REPRODUCE = ["--total-steps", "64", "--num-envs", "4", "--eval-episodes", "4", "--continuity-goals", "0",
                   "--seeds", "1", "--no-progress"]
-OVERRIDDEN = {"--total-steps", "--seeds", "--num-seeds", "--num-envs"}  # dropped from the README's line, given tiny instead
-INSTALL_AND_TEST = "pip install -e '.[test]' && pytest"  # this very suite
+# Dropped from the README's line, given tiny instead.
+OVERRIDDEN = {"--total-steps", "--seeds", "--num-seeds", "--num-envs"}
+INSTALL_AND_TEST = "pip install -e '.[test]' && ruff check . && pytest"  # the lint and this very suite: .ci/run
 
 
 def readme_commands() -> list[str]:
@@ -53,6 +55,10 @@ def test_the_readme_has_the_commands_this_file_runs():
     assert COMMANDS[0] == "pip install -e . && python train.py" and INSTALL_AND_TEST in COMMANDS
     assert sum(c.startswith("python train.py") for c in COMMANDS) >= 7  # beside the first, install-and-run line
     assert sum(c.startswith("python -m msr_jax.reproduce") for c in COMMANDS) >= 3
+
+
+def test_ci_runs_the_readme_test_command():
+    assert INSTALL_AND_TEST in (ROOT / ".ci" / "run").read_text().splitlines()
 
 
 @pytest.mark.slow

@@ -287,7 +287,8 @@ def test_a_run_written_before_config_json_had_a_version_still_resumes(tmp_path):
 
 def test_resume_refuses_options_it_would_otherwise_ignore(full_runs, capsys):
     with pytest.raises(SystemExit) as e:
-        train.main(["--resume", str(full_runs("ppo")), "--algo.lr", "0.1", "--algo.gamma", "0.5", "--eval-episodes", "7"])
+        train.main(["--resume", str(full_runs("ppo")), "--algo.lr", "0.1", "--algo.gamma", "0.5",
+                    "--eval-episodes", "7"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "--algo.lr" in err and "--algo.gamma" in err and err.count("\n") == 1
     refused = err.split("cannot change")[0]

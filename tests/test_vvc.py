@@ -9,16 +9,15 @@ import time
 
 import jax
 import jax.numpy as jnp
+import jsbsim  # noqa: F401  (a dependency: fail loudly if it is missing)
 import numpy as np
 import pytest
 
-import jsbsim  # noqa: E402,F401  (a dependency: fail loudly if it is missing)
-
-from envs.core import AutoResetGoalEnv  # noqa: E402
-from envs.hostpool import HostPool  # noqa: E402
-from envs.vvc import task  # noqa: E402
-from envs.vvc.jsbsim_sim import F16Config, F16Sim, F16SimFactory, fcs_commands, initial_result  # noqa: E402
-from envs.vvc.pool import VVCConfig, VVCEnv  # noqa: E402
+from envs.core import AutoResetGoalEnv
+from envs.hostpool import HostPool
+from envs.vvc import task
+from envs.vvc.jsbsim_sim import F16Config, F16Sim, F16SimFactory, fcs_commands, initial_result
+from envs.vvc.pool import VVCConfig, VVCEnv
 
 NEUTRAL = np.zeros(3)
 V, MU, CHI, PHI, H = 3, 4, 5, 0, 7

@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+
 class _ToySim:
     def __init__(self, index: int, dim: int, work_s: float):
         self.index, self.dim, self.work_s = index, dim, work_s

@@ -63,7 +63,7 @@ class BraxGoalEnv(Env):
         self.obs_mode = obs
 
     @classmethod
-    def make(cls, name: str, *, backend: str = "auto", obs: str = "flat", **options) -> "BraxGoalEnv":
+    def make(cls, name: str, *, backend: str = "auto", obs: str = "flat", **options) -> BraxGoalEnv:
         """The task `name` of `envs.registry` (options go to its config)."""
         from envs.registry import make_env
 

@@ -138,7 +138,8 @@ class GoalGymEnv(gymnasium.Env):
             obs = info["final_obs"][0]  # a single env hands back where the episode ended
         else:
             obs = {k: v[0] for k, v in obs.items()}
-        return obs, float(reward[0]), bool(terminated[0]), bool(truncated[0]), {"is_success": bool(info["is_success"][0])}
+        return (obs, float(reward[0]), bool(terminated[0]), bool(truncated[0]),
+                {"is_success": bool(info["is_success"][0])})
 
     def compute_reward(self, achieved_goal, desired_goal, info=None):
         return self._vec.compute_reward(achieved_goal, desired_goal, info)

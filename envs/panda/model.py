@@ -171,7 +171,8 @@ def _mjcf(task: str, kp, kv) -> str:
     hq = (math.cos(HAND_YAW / 2), 0.0, 0.0, math.sin(HAND_YAW / 2))
     a(f'{indent}<body name="hand" pos="0 0 {FLANGE_D}" quat="{_f(hq)}" gravcomp="1">')
     h = indent + "  "
-    a(f'{h}<inertial pos="{_f(_HAND_COM)}" mass="{_HAND_MASS}" diaginertia="{_f(_box_inertia(_HAND_MASS, _HAND_BOX))}"/>')
+    a(f'{h}<inertial pos="{_f(_HAND_COM)}" mass="{_HAND_MASS}" '
+      f'diaginertia="{_f(_box_inertia(_HAND_MASS, _HAND_BOX))}"/>')
     fr = f'friction="{FRICTION_FINGER} 0.005 0.0001"'
     # hand: visual only (with the fingers closed and above the table top, the hand
     # cannot reach the 4 cm cube); the two closed fingers (pads meeting at y = 0,

@@ -18,7 +18,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, DistanceGoalTask, State, make_state
+from envs.core import DistanceGoalTask, GoalSpec, State, make_state
 from envs.panda.model import CUBE_HALF, CUBE_START, PandaSim, PandaTaskConfig
 
 
@@ -37,9 +37,10 @@ class PushConfig(PandaTaskConfig):
             raise ValueError(f"push: obj_xy_range must be in [0, 0.5] (the table), got {self.obj_xy_range}")
 
     @classmethod
-    def panda_gym(cls, **overrides) -> "PushConfig":
+    def panda_gym(cls, **overrides) -> PushConfig:
         """panda-gym v3's PandaPush defaults."""
-        return cls(**{"goal_range": 0.3, "obj_xy_range": 0.3, "distance_threshold": 0.05, "reward_type": "sparse", **overrides})
+        return cls(**{"goal_range": 0.3, "obj_xy_range": 0.3, "distance_threshold": 0.05, "reward_type": "sparse",
+                      **overrides})
 
 
 def quat_to_euler_xyz(q):

@@ -15,7 +15,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from envs.core import GoalSpec, DistanceGoalTask, State, make_state
+from envs.core import DistanceGoalTask, GoalSpec, State, make_state
 from envs.panda.model import PandaSim, PandaTaskConfig
 
 
@@ -26,7 +26,7 @@ class ReachConfig(PandaTaskConfig):
     task_name: ClassVar[str] = "reach"
 
     @classmethod
-    def panda_gym(cls, **overrides) -> "ReachConfig":
+    def panda_gym(cls, **overrides) -> ReachConfig:
         """panda-gym v3's PandaReach defaults."""
         return cls(**{"goal_range": 0.3, "distance_threshold": 0.05, "reward_type": "sparse", **overrides})
 

@@ -39,7 +39,8 @@ __all__ = ["FLYCRAFT", "VVCConfig", "VVCEnv", "VVCSemantics"]
 
 # The box the networks map goals from to [-1, 1]: the goal box itself, or FlyCraft's bounds
 # (v [0, 1000] m/s, μ ±90°, χ ±180°), where one ε' step is 10-20× smaller as the network sees it.
-GOAL_INPUTS = {"goal_box": (task.GOAL_LOW, task.GOAL_HIGH), "flycraft": (task.FLYCRAFT_GOAL_LOW, task.FLYCRAFT_GOAL_HIGH)}
+GOAL_INPUTS = {"goal_box": (task.GOAL_LOW, task.GOAL_HIGH),
+               "flycraft": (task.FLYCRAFT_GOAL_LOW, task.FLYCRAFT_GOAL_HIGH)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,7 +83,7 @@ class VVCConfig:
     max_episode_steps: int = 400
     gamma: float = 0.995
     termination_reward: str = "add"  # "add" to the dense reward (FlyCraft) or "replace" it
-    semantics: "VVCSemantics" = None  # None: VVCSemantics()
+    semantics: VVCSemantics = None  # None: VVCSemantics()
 
     def __post_init__(self):
         if self.semantics is None:
@@ -98,8 +99,8 @@ class VVCConfig:
             raise ValueError(f"vvc: num_workers must be > 0, got {self.num_workers}")
         if self.max_episode_steps <= 0:
             raise ValueError(f"vvc: max_episode_steps must be > 0, got {self.max_episode_steps}")
-        self.rules  # validates gamma and termination_reward
-        self.sim  # validates the rates
+        self.rules  # noqa: B018 - the property validates gamma and termination_reward
+        self.sim  # noqa: B018 - the property validates the rates
 
     @property
     def sim(self) -> F16Config:
@@ -169,7 +170,7 @@ class VVCEnv(GoalEnv):
             )
         return self._pool
 
-    def split_over(self, mesh) -> "VVCEnv":
+    def split_over(self, mesh) -> VVCEnv:
         """A twin whose batch is split over `mesh`'s devices: each process flies its own devices'
         aircraft, in a pool per device (this process's workers shared among them)."""
         if mesh is None or mesh.size == 1:

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -63,11 +64,11 @@ class EpisodeStats:
     success_sum: jax.Array
 
     @staticmethod
-    def zeros(num_envs: int) -> "EpisodeStats":
+    def zeros(num_envs: int) -> EpisodeStats:
         z = jnp.float32(0.0)
         return EpisodeStats(jnp.zeros(num_envs), z, z, z)
 
-    def record(self, reward, done, success) -> "EpisodeStats":
+    def record(self, reward, done, success) -> EpisodeStats:
         ret = self.running_return + reward
         d = done.astype(jnp.float32)
         return EpisodeStats(
@@ -77,7 +78,7 @@ class EpisodeStats:
             success_sum=self.success_sum + (success & done).astype(jnp.float32).sum(),
         )
 
-    def new_chunk(self) -> "EpisodeStats":
+    def new_chunk(self) -> EpisodeStats:
         z = jnp.float32(0.0)
         return self.replace(finished=z, return_sum=z, success_sum=z)
 

@@ -21,12 +21,12 @@ from envs.core import AutoResetGoalEnv, GoalEnv, State
 from msr_jax.agents.common import (
     Agent,
     EpisodeStats,
+    add_msr_grad,
     check_config,
     check_positive,
     chunk_layout,
     env_axes,
     fit_chunk,
-    add_msr_grad,
     msr_hparams,
     validate_msr_epsilon,
 )
@@ -77,7 +77,7 @@ class PPOConfig:
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ValueError(f"PPOConfig.hidden: needs positive layer widths, got {self.hidden}")
 
-    def with_num_envs(self, num_envs: int) -> "PPOConfig":
+    def with_num_envs(self, num_envs: int) -> PPOConfig:
         """This config on `num_envs` envs, with as many minibatches per rollout as before
         where that still splits the new rollout evenly (else one minibatch of it)."""
         batch = num_envs * self.n_steps

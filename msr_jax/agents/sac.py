@@ -24,12 +24,12 @@ from msr_jax import replay
 from msr_jax.agents.common import (
     Agent,
     EpisodeStats,
+    add_msr_grad,
     check_config,
     check_positive,
     chunk_layout,
     env_axes,
     fit_chunk,
-    add_msr_grad,
     msr_hparams,
     validate_msr_epsilon,
 )
@@ -82,7 +82,7 @@ class SACConfig:
         if not self.hidden or any(h <= 0 for h in self.hidden):
             raise ValueError(f"SACConfig.hidden: needs positive layer widths, got {self.hidden}")
 
-    def with_num_envs(self, num_envs: int) -> "SACConfig":
+    def with_num_envs(self, num_envs: int) -> SACConfig:
         return dataclasses.replace(self, num_envs=num_envs)
 
 

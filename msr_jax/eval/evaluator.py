@@ -24,8 +24,8 @@ import copy
 import math
 import threading
 import time
+from collections.abc import Callable, Sequence
 from functools import partial
-from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -68,7 +68,7 @@ class Evaluator:
         self._programs: dict = {}
         self._rollout = self._program("rollout", self._rollout_one)
 
-    def resized(self, num_episodes: int, num_goals: int) -> "Evaluator":
+    def resized(self, num_episodes: int, num_goals: int) -> Evaluator:
         """The same evaluation with fewer episodes and goals, sharing the compiled programs
         (the periodic evaluation during training)."""
         other = copy.copy(self)
@@ -110,7 +110,8 @@ class Evaluator:
             return k, jax.random.split(sub, n)
 
         _, cand = jax.lax.scan(round_keys, k, None, length=rounds)
-        return jax.random.split(k_eval, self.num_episodes), cand.reshape((rounds * n,) + cand.shape[2:]), jax.random.split(k_buf, n)
+        return (jax.random.split(k_eval, self.num_episodes), cand.reshape((rounds * n,) + cand.shape[2:]),
+                jax.random.split(k_buf, n))
 
     def _grid_one(self, multiplier, goals):
         return jax.vmap(lambda g: metrics.adjacent_grid(g, self.env.spec, multiplier, self.size, self.dims)[0])(goals)
@@ -118,7 +119,7 @@ class Evaluator:
     def _kl_one(self, n_chunks, params, obs, alive, goals, grid):
         """`cell_kl` in chunks of `goal_batch` goals, as `continuity_metrics` runs it."""
         gb = self.goal_batch
-        T, n = obs.shape[0], goals.shape[0]
+        n = goals.shape[0]
         idx = jnp.minimum(jnp.arange(n_chunks * gb), n - 1).reshape(n_chunks, gb)
         xs = (jnp.moveaxis(obs[:, idx], 1, 0), jnp.moveaxis(alive[:, idx], 1, 0), goals[idx], grid[idx])
         kl = jax.lax.map(lambda x: metrics.cell_kl(self.policy_dist, params, *x, self.kl_direction), xs)

@@ -11,7 +11,7 @@ the tests' oracle), so a metric changes in one place.
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp

@@ -33,7 +33,7 @@ by the env interface); `step` computes reward, success and termination from
 from __future__ import annotations
 
 import math
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp

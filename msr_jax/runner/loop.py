@@ -151,7 +151,7 @@ def _plots(path: Path, grids, seeds: dict | None = None, spec=None) -> None:
              f", δ = ({', '.join(f'{spec.distance_threshold[d]:g}' for d in dims)}) the success threshold")
     for m, g in (grids or {}).items():
         for seed, name in seeds.items():
-            one = jax.tree.map(lambda x: np.asarray(x)[seed], g)
+            one = jax.tree.map(lambda x: np.asarray(x)[seed], g)  # noqa: B023 - called here, in this iteration
             if int(one["num_achievable"]) > 0:
                 plots.heatmaps(one, one["axes"], path / heatmap_name(seed, m, len(grids), tuple(seeds)),
                                title=f"{name} (run {seed}): goals g + ε, ε on an 11 × 11 grid of ±{m:g}·δ "
