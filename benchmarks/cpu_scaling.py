@@ -24,8 +24,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402,F401  (XLA:CPU flags first)
-import numpy as np  # noqa: E402
+import numpy as np
+
+import envs
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -88,6 +89,7 @@ def jit_steps_per_s(workers: int, per_worker: int, steps: int) -> float:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     p.add_argument("--envs-per-worker", type=int, default=32)
@@ -97,7 +99,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if min(args.workers) < 1 or args.envs_per_worker < 1 or args.steps < 1:
         p.error("workers, envs-per-worker and steps must be >= 1")
-    from msr_jax.run import machine_info
+    from msr_jax.runner.devices import machine_info
 
     result = {"benchmark": "cpu_scaling", "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "envs_per_worker": args.envs_per_worker, "steps": args.steps,

@@ -27,14 +27,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import jax  # noqa: E402
+import jax
 
-from envs import make_env  # noqa: E402
-from msr_jax.agents import make_train  # noqa: E402
-from msr_jax.agents.ppo import PPOConfig  # noqa: E402
-from msr_jax.agents.sac import SACConfig  # noqa: E402
-from msr_jax.msr import PRECISIONS, MSRConfig  # noqa: E402
-from msr_jax.run import device_tag, machine_info  # noqa: E402
+import envs
+from envs import make_env
+from msr_jax.agents import make_train
+from msr_jax.agents.ppo import PPOConfig
+from msr_jax.agents.sac import SACConfig
+from msr_jax.msr import PRECISIONS, MSRConfig
+from msr_jax.runner.devices import device_tag, machine_info
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -117,6 +118,7 @@ def measure(algo: str, ns: list[int], repeats: int, size: int, count_flops: bool
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--n", type=int, nargs="+", default=[1, 4, 16, 64])

@@ -18,10 +18,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import envs  # noqa: E402  (XLA:CPU flags first)
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-import psutil  # noqa: E402
+import jax
+import numpy as np
+import psutil
+
+import envs
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -66,6 +67,7 @@ def soak_vvc(resets: int, batch: int) -> dict:
 
 
 def main(argv=None):
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--resets", type=int, default=100_000)
     p.add_argument("--tasks", nargs="+", default=["point", "reach", "push", "vvc"])
@@ -74,7 +76,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.resets < 1 or args.batch < 1:
         p.error("--resets and --batch must be >= 1")
-    from msr_jax.run import machine_info
+    from msr_jax.runner.devices import machine_info
 
     result = {"benchmark": "soak", "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "tasks": {}}

@@ -22,7 +22,7 @@ from typing import Annotated, Literal, Optional
 
 import tyro
 
-import envs  # noqa: F401  (sets the XLA:CPU flags before jax starts a backend)
+import envs
 from msr_jax import experiment as ex
 
 ALGO = Literal["sac", "her", "ppo"]
@@ -57,7 +57,8 @@ def _defaults(argv) -> Train:
     a, _ = p.parse_known_args(argv)
     if a.resume is not None:
         exp = ex.load(a.resume, for_resume=True)
-        return Train(algorithm=exp.algo_name, resume=a.resume, exp=exp.with_run(run_dir=a.resume, overwrite=False, progress=True))
+        return Train(algorithm=exp.algo_name, resume=a.resume,
+                     exp=exp.with_run(run_dir=a.resume, overwrite=False, progress=True))
     exp = ex.Experiment.from_preset(a.algo or "her", a.task or "point", a.preset or "fast", msr=a.msr,
                                     backend=a.backend or "auto", shape=a.shape or "auto")
     return Train(algorithm=exp.algo_name, msr=a.msr, exp=exp)
@@ -81,10 +82,11 @@ def _fail(err, code: int):
 
 
 def main(argv=None) -> dict:
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     argv = sys.argv[1:] if argv is None else list(argv)
-    from msr_jax import compile_cache, distributed
-    from msr_jax.checkpoint import CheckpointError
-    from msr_jax.run import RunIOError, TrainingDiverged, open_run_dir, run
+    from msr_jax.runner import compile_cache, distributed
+    from msr_jax.runner.checkpoint import CheckpointError
+    from msr_jax.runner.loop import RunIOError, TrainingDiverged, open_run_dir, run
 
     try:
         distributed.initialize()  # several processes, where a launcher started them (before JAX starts)

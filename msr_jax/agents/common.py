@@ -1,9 +1,10 @@
-"""Pieces shared by the agents: episode bookkeeping, MSR wiring, chunking."""
+"""Pieces shared by the agents: episode bookkeeping, MSR wiring, chunking, the seed axis."""
 
 from __future__ import annotations
 
 import math
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -25,11 +26,25 @@ class Agent(NamedTuple):
     msr: bool = False  # the config adds L_MSR
     num_envs: int = 1  # parallel envs per seed
     # TrainState -> the same tree with each leaf's env axis (None: shared by every env):
-    # what a data-parallel run splits over devices (msr_jax.run.data_shardings).
+    # what a data-parallel run splits over devices (msr_jax.runner.devices.data_shardings).
     env_axes: Callable | None = None
     # The mesh its host-simulated env's calls are split over (`GoalEnv.split_over`): the run's
     # data layout must be that one. None for JAX envs, which XLA lays out on any mesh.
     host_mesh: object = None
+
+
+def seed_map(fn, vmappable: bool = True):
+    """`fn` over a leading seed axis: vmapped, or (for host-simulated envs, which
+    train one seed per run) applied to the single seed. The run loop maps an agent's
+    `init` and `train_chunk` with it, the evaluator its programs."""
+    if vmappable:
+        return jax.vmap(fn)
+
+    def one(*args):
+        out = fn(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return one
 
 
 def env_axes(ts):
@@ -49,11 +64,11 @@ class EpisodeStats:
     success_sum: jax.Array
 
     @staticmethod
-    def zeros(num_envs: int) -> "EpisodeStats":
+    def zeros(num_envs: int) -> EpisodeStats:
         z = jnp.float32(0.0)
         return EpisodeStats(jnp.zeros(num_envs), z, z, z)
 
-    def record(self, reward, done, success) -> "EpisodeStats":
+    def record(self, reward, done, success) -> EpisodeStats:
         ret = self.running_return + reward
         d = done.astype(jnp.float32)
         return EpisodeStats(
@@ -63,7 +78,7 @@ class EpisodeStats:
             success_sum=self.success_sum + (success & done).astype(jnp.float32).sum(),
         )
 
-    def new_chunk(self) -> "EpisodeStats":
+    def new_chunk(self) -> EpisodeStats:
         z = jnp.float32(0.0)
         return self.replace(finished=z, return_sum=z, success_sum=z)
 
