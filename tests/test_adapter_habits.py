@@ -131,7 +131,8 @@ def test_final_obs_and_final_info_as_gymnasiums_same_step_autoreset_gives_them()
             continue
         for key in ("final_obs", "final_info"):
             np.testing.assert_array_equal(info[f"_{key}"], done)
-        assert info["final_obs"].dtype == object and all((info["final_obs"][i] is None) == (not done[i]) for i in range(4))
+        assert info["final_obs"].dtype == object
+        assert all((info["final_obs"][i] is None) == (not done[i]) for i in range(4))
         final = info["final_info"]
         np.testing.assert_array_equal(final["_is_success"], done)
         assert final["is_success"].dtype == bool

@@ -2,9 +2,11 @@
 one device does, and a checkpoint of one layout resumes on another.
 
 Bit for bit is out of reach on XLA:CPU: the partitioned program rounds apart from the
-one-device program in the last float32 bits (about 1e-7 after a few hundred updates, seen
-here), as a batch of 4 vmapped seeds does from a batch of 1. A seed that trained on the wrong
-device's data, or a resume from the wrong chunk, shows up as differences of order 0.1."""
+one-device program in the last float32 bits, as a batch of 4 vmapped seeds does from a batch
+of 1, and training on amplifies that (about 1e-7 after a few hundred updates on one jaxlib,
+up to 3e-5 on jaxlib 0.10.2 after a resume onto 2 devices). A seed that trained on the wrong
+device's data, or a resume from the wrong chunk, shows up as differences of order 0.1, so the
+seeds' parameters must agree to 1e-3."""
 
 import json
 import os
@@ -46,7 +48,7 @@ def test_seeds_split_over_four_devices_train_what_one_device_trains(tmp_path):
     _train(tmp_path / "one", *RUN, "--devices", "1")  # the four seeds vmapped on one device
     assert len({float(np.asarray(got[0])[i].ravel()[0]) for i in range(4)}) == 4  # four different seeds
     for a, b in zip(_params(tmp_path / "one"), got):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0.0, atol=1e-3)
     # A checkpoint written on 4 devices resumes on 2 to the same end.
     cut = tmp_path / "cut"
     shutil.copytree(tmp_path / "four", cut)
@@ -57,7 +59,7 @@ def test_seeds_split_over_four_devices_train_what_one_device_trains(tmp_path):
         (cut / f).unlink()
     _train(cut, "--resume", str(cut), "--no-progress", devices=2)
     for a, b in zip(_params(cut), got):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0.0, atol=1e-3)
 
 
 def test_devices_must_be_all_or_a_count(capsys):
