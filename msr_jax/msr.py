@@ -257,13 +257,7 @@ def msr_loss(
       ``clean_log_std`` ``[M, A]``: pi(.|s, g) from the same forward pass, gradient attached
       (also with ``stop_gradient_clean``), for an agent's own loss to reuse.
     """
-    if margin not in MARGINS:
-        raise ValueError(f"margin must be one of {MARGINS}, got {margin!r}")
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    _check_nonneg("beta", beta)
-    _check_nonneg("strength", strength)
-    _check_nonneg("epsilon", epsilon)
+    _check_options(margin, precision, beta=beta, strength=strength, epsilon=epsilon)
     goal, m, g_dim = _check_batch(obs, goal)
     _check_box(goal_low, goal_high)
     eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
@@ -282,6 +276,16 @@ def msr_loss(
         **clean,
     }
     return loss, info
+
+
+def _check_options(margin: str, precision: str, **nonneg) -> None:
+    """One-line errors for msr_loss's choices and for a negative beta, strength or epsilon."""
+    if margin not in MARGINS:
+        raise ValueError(f"margin must be one of {MARGINS}, got {margin!r}")
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    for name, value in nonneg.items():
+        _check_nonneg(name, value)
 
 
 def _check_batch(obs, goal):

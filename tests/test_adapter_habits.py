@@ -193,18 +193,18 @@ def test_sb3_infos_carry_monitors_episode_return_length_and_time():
 
 
 def test_sb3_adapter_imports_without_sb3_and_says_what_its_vec_env_needs():
-    import envs.adapters.sb3 as sb3_adapter  # the pure helpers need no SB3
+    import envs.adapters.sb3  # noqa: F401  (the pure helpers need no SB3)
 
-    assert callable(sb3_adapter.sb3_step)
     try:
-        import stable_baselines3  # noqa: F401
-    except ImportError:
-        pass
-    else:
-        pytest.skip("stable-baselines3 is installed")
-    with pytest.raises(ImportError, match="stable.baselines3") as excinfo:
-        from envs.adapters.sb3 import GoalSB3VecEnv  # noqa: F401
-    assert _one_line(excinfo)
+        from stable_baselines3.common.vec_env import VecEnv
+    except ImportError:  # without SB3 the VecEnv itself says, in one line, what it needs
+        with pytest.raises(ImportError, match="stable.baselines3") as excinfo:
+            from envs.adapters.sb3 import GoalSB3VecEnv  # noqa: F401
+        assert _one_line(excinfo)
+    else:  # with SB3 it is one of SB3's VecEnvs
+        from envs.adapters.sb3 import GoalSB3VecEnv
+
+        assert issubclass(GoalSB3VecEnv, VecEnv)
 
 
 # ----------------------------------------------------------------------------- 6. gymnasium.make ids
