@@ -70,12 +70,12 @@ def read_run(run_dir: Path) -> dict | None:
 
 
 def stats(values: list[float]) -> dict:
-    import numpy as np
+    """Mean and population std over the seeds that have the value, as reproduce's tables."""
+    from msr_jax.reproduce import mean_std
 
-    v = np.asarray([x for x in values if x is not None], float)
-    if v.size == 0:
-        return {"mean": None, "std": None, "n": 0}
-    return {"mean": float(v.mean()), "std": float(v.std()), "n": int(v.size)}
+    values = [float("nan") if v is None else v for v in values]
+    mean, std = mean_std(values)
+    return {"mean": mean, "std": std, "n": sum(v == v for v in values)}
 
 
 def summarise(runs: list[dict], variants: list[str]) -> dict:

@@ -83,11 +83,9 @@ class VVCConfig:
     max_episode_steps: int = 400
     gamma: float = 0.995
     termination_reward: str = "add"  # "add" to the dense reward (FlyCraft) or "replace" it
-    semantics: VVCSemantics = None  # None: VVCSemantics()
+    semantics: VVCSemantics = VVCSemantics()
 
     def __post_init__(self):
-        if self.semantics is None:
-            object.__setattr__(self, "semantics", VVCSemantics())
         if self.num_workers is None and os.environ.get("VVC_WORKERS"):
             workers = os.environ["VVC_WORKERS"]
             if not workers.isdigit():

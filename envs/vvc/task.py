@@ -174,7 +174,7 @@ def termination_penalty(rules: VVCRules, step_count: jax.Array) -> jax.Array:
 GOAL_INDEPENDENT = (CRASH, EXTREME, ROLL, NEG_G)
 
 
-def relabel(rules: VVCRules, achieved_goal, old_goal, new_goal, reward, code, terminated=None):
+def relabel(rules: VVCRules, achieved_goal, old_goal, new_goal, reward, code, terminated):
     """(reward, terminated, success) of a stored transition (termination `code`, its
     `reward` got on `old_goal`, `terminated` as stored) had its goal been `new_goal`.
 
@@ -186,8 +186,6 @@ def relabel(rules: VVCRules, achieved_goal, old_goal, new_goal, reward, code, te
     `compute_reward`); `"sb3_scaled"`: the same on the scaled goals (`RELABELS`)."""
     new_success = is_success(achieved_goal, new_goal, rules.v_threshold, rules.angle_threshold)
     if rules.relabel != "task":
-        if terminated is None:
-            raise ValueError(f"vvc relabel {rules.relabel!r} keeps the stored termination: pass `terminated`")
         a, g = (achieved_goal, new_goal) if rules.relabel == "sb3" else (flycraft_scaled(achieved_goal),
                                                                            flycraft_scaled(new_goal))
         return compute_reward(a, g), jnp.asarray(terminated, bool), new_success
