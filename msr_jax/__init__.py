@@ -1,7 +1,8 @@
 """msr-jax: goal-conditioned RL with Margin-Based Policy Self-Regularization.
 
 The library face is `msr_loss` (add it to any JAX agent's policy loss);
-`gaussian_kl` and `sample_goal_perturbations` are its pieces.
+`gaussian_kl` and `sample_goal_perturbations` are its pieces, and `worst_case_goals` finds
+the adjacent goal the policy is least continuous at.
 """
 
 
@@ -28,5 +29,6 @@ __version__ = _version()  # before the imports below: modules they load may read
 del _version
 
 from msr_jax.msr import MSRConfig, gaussian_kl, msr_loss, sample_goal_perturbations  # noqa: E402
+from msr_jax.worst_case import WorstCase, worst_case_goals  # noqa: E402
 
-__all__ = ["MSRConfig", "gaussian_kl", "msr_loss", "sample_goal_perturbations"]
+__all__ = ["MSRConfig", "WorstCase", "gaussian_kl", "msr_loss", "sample_goal_perturbations", "worst_case_goals"]

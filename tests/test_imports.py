@@ -22,7 +22,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("msr_jax", "envs")
-PURE = {f"msr_jax.{m}" for m in ("msr", "distributions", "networks", "replay")}
+PURE = {f"msr_jax.{m}" for m in ("msr", "distributions", "networks", "replay", "worst_case")}
 CONFIG = {"msr_jax.experiment", "msr_jax.presets"}
 ENTRY = {"msr_jax.cli", "msr_jax.reproduce"}
 

@@ -1,0 +1,118 @@
+"""worst_case_goals: the gradient search finds a peak the paper's grid misses, stays in its box,
+and is the same under jit."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from msr_jax import worst_case_goals
+
+PEAK = np.array([0.13, -0.37])  # between the grid's points (multiples of 0.2)
+WIDTH, HEIGHT = 0.25, 2.0
+
+
+def bump_policy(params, obs, goal):
+    """Mean h * exp(-|g - c|^2 / 2 w^2) in one action dim, unit std: at g = 0 the KL to g + eps
+    is 0.5 (m(0) - m(eps))^2, largest where m(eps) is, at eps = c (m(0) = 0.30 h < h / 2)."""
+    del params
+    mean = HEIGHT * jnp.exp(-jnp.sum((goal - PEAK) ** 2, -1, keepdims=True) / (2 * WIDTH**2)) + 0 * obs[:, :1]
+    return mean, jnp.zeros_like(mean)
+
+
+def bump_kl(eps):
+    m = lambda g: HEIGHT * np.exp(-np.sum((np.asarray(g) - PEAK) ** 2, -1) / (2 * WIDTH**2))  # noqa: E731
+    return 0.5 * (m(np.zeros(2)) - m(eps)) ** 2
+
+
+def test_finds_the_peak_between_grid_points_that_the_grid_misses():
+    obs, goal = jnp.zeros((1, 3, 1)), jnp.zeros((1, 2))
+    found = worst_case_goals(bump_policy, None, obs, goal, 1.0, steps=200, restarts=8, key=jax.random.key(0))
+    axis = np.linspace(-1, 1, 11)
+    grid = max(bump_kl(np.array([a, b])) for a in axis for b in axis)
+    np.testing.assert_allclose(np.asarray(found.epsilon[0]), PEAK, atol=1e-3)
+    np.testing.assert_allclose(float(found.kl[0]), bump_kl(PEAK), rtol=1e-4)
+    assert grid < 0.9 * bump_kl(PEAK)  # the grid's best is >10 % short of the true worst case
+    assert float(found.kl[0]) == pytest.approx(float(jnp.max(found.restart_kl[0])))
+
+
+@pytest.mark.parametrize("method", ["adam", "sign"])
+def test_the_sign_method_finds_the_peak_too(method):
+    found = worst_case_goals(bump_policy, None, jnp.zeros((1, 1, 1)), jnp.zeros((1, 2)), 1.0, steps=300,
+                             restarts=8, key=jax.random.key(1), method=method)
+    np.testing.assert_allclose(np.asarray(found.epsilon[0]), PEAK, atol=2e-3)
+
+
+def mlp_policy(params, obs, goal):
+    w1, w2 = params
+    h = jnp.tanh(jnp.concatenate([obs, goal], -1) @ w1)
+    out = h @ w2
+    return out[:, :2], 0.3 * jnp.tanh(out[:, 2:])
+
+
+def _mlp(key, obs_dim=4, g_dim=3):
+    k1, k2 = jax.random.split(key)
+    return (3.0 * jax.random.normal(k1, (obs_dim + g_dim, 32)), jax.random.normal(k2, (32, 4)) / 4)
+
+
+def _kl_by_hand(params, obs, goal, eps):
+    """Mean over the states of the closed-form Gaussian KL, in numpy float64."""
+    mc, lc = (np.asarray(x, np.float64) for x in mlp_policy(params, obs, jnp.broadcast_to(goal, (len(obs), 3))))
+    mp, lp = (np.asarray(x, np.float64) for x in mlp_policy(params, obs, jnp.broadcast_to(goal + eps, (len(obs), 3))))
+    kl = lp - lc + (np.exp(2 * lc) + (mc - mp) ** 2) / (2 * np.exp(2 * lp)) - 0.5
+    return kl.sum(-1).mean()
+
+
+def test_stays_in_the_box_never_moves_a_fixed_dim_and_reports_the_kl_it_found():
+    params = _mlp(jax.random.key(2))
+    obs = jax.random.normal(jax.random.key(3), (5, 6, 4))
+    goal = jnp.array([[0.0, 0.0, 0.5], [0.95, -0.9, 0.5], [1.3, 0.0, 0.5], [0.2, 0.1, 0.5], [-1.0, 1.0, 0.5]])
+    eps = jnp.array([0.2, 0.1, 0.3])
+    low, high = -jnp.ones(3), jnp.ones(3)
+    found = worst_case_goals(mlp_policy, params, obs, goal, eps, steps=30, restarts=4, key=jax.random.key(4),
+                             goal_low=low, goal_high=high, fixed_dims=(2,))
+    e = np.asarray(found.epsilon)
+    assert np.all(np.abs(e) <= np.asarray(eps) + 1e-6) and np.all(e[:, 2] == 0)
+    moved = np.asarray(goal) + e
+    g = np.asarray(goal)
+    # inside the box widened to take in g: goal 2 (x = 1.3, outside) may not move further out
+    assert np.all(moved <= np.maximum(1.0, g) + 1e-6) and np.all(moved >= np.minimum(-1.0, g) - 1e-6)
+    assert e[2, 0] <= 1e-6
+    for i in range(5):
+        assert float(found.kl[i]) == pytest.approx(_kl_by_hand(params, obs[i], goal[i], e[i]), rel=1e-4, abs=1e-7)
+    assert np.all(np.asarray(found.kl) > 0)
+
+
+def test_masked_states_do_not_count_and_jit_gives_the_same():
+    params = _mlp(jax.random.key(5))
+    obs = jax.random.normal(jax.random.key(6), (2, 4, 4))
+    goal = jnp.zeros((2, 3))
+    mask = jnp.array([[True, True, False, False], [True, True, True, True]])
+    run = functools.partial(worst_case_goals, mlp_policy, steps=20, restarts=3, key=jax.random.key(7))
+    masked = run(params, obs, goal, 0.2, mask=mask)
+    alone = run(params, obs[:1, :2], goal[:1], 0.2)  # goal 0 on its two counted states only
+    # each reports the KL of goal 0's two counted states at its own eps*
+    assert float(masked.kl[0]) == pytest.approx(_kl_by_hand(params, obs[0, :2], goal[0], masked.epsilon[0]), rel=1e-4)
+    assert float(alone.kl[0]) == pytest.approx(_kl_by_hand(params, obs[0, :2], goal[0], alone.epsilon[0]), rel=1e-4)
+    jitted = jax.jit(lambda p, o, g: run(p, o, g, 0.2, mask=mask))(params, obs, goal)
+    np.testing.assert_allclose(np.asarray(jitted.epsilon), np.asarray(masked.epsilon), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(jitted.kl), np.asarray(masked.kl), rtol=1e-5)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"steps": 0}, "steps must be a positive"),
+    ({"restarts": 1.5}, "restarts must be a positive"),
+    ({"method": "lbfgs"}, "method must be one of"),
+    ({"fixed_dims": (3,)}, "fixed_dims must be goal dimensions"),
+    ({"epsilon": -0.1}, "epsilon must be >= 0"),
+    ({"mask": jnp.ones((2, 2), bool)}, r"mask must have shape \[K, T\] = \[1, 4\]"),
+])
+def test_bad_options_are_one_line_errors(kwargs, match):
+    args = {"epsilon": 0.1, "key": jax.random.key(0), **kwargs}
+    eps = args.pop("epsilon")
+    with pytest.raises(ValueError, match=match):
+        worst_case_goals(mlp_policy, _mlp(jax.random.key(0)), jnp.zeros((1, 4, 4)), jnp.zeros((1, 3)), eps, **args)
