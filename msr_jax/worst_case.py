@@ -27,11 +27,12 @@ import numpy as np
 from msr_jax.distributions import gaussian_kl
 from msr_jax.msr import _as_goal_vector, _check_box, _check_nonneg, _policy_output
 
-__all__ = ["METHODS", "WorstCase", "worst_case_goals"]
+__all__ = ["DIRECTIONS", "METHODS", "WorstCase", "worst_case_goals"]
 
 # "adam": Adam steps on the box's unit coordinates (smooth, lands on an interior peak);
 # "sign": signed-gradient steps as in adversarial training (one step moves every free dimension).
 METHODS = ("adam", "sign")
+DIRECTIONS = ("clean||perturbed", "perturbed||clean")
 
 
 class WorstCase(NamedTuple):
@@ -56,6 +57,7 @@ def worst_case_goals(
     mask: jax.Array | None = None,
     method: str = "adam",
     step_size: float | None = None,
+    direction: str = "clean||perturbed",
 ) -> WorstCase:
     """The perturbation eps* in the eps'-box that maximises each goal's mean KL over its states.
 
@@ -71,6 +73,8 @@ def worst_case_goals(
       method: ``"adam"`` (default) or ``"sign"``; step_size: in units of eps' (default 0.1 for
         Adam's learning rate, 0.25 for sign steps), decayed to 0 over the steps (cosine) so the
         last iterates settle on the peak.
+      direction: ``"clean||perturbed"`` (default, `msr_loss`'s KL) or ``"perturbed||clean"`` (the
+        evaluation grid's default, the paper's notation).
 
     Returns:
       :class:`WorstCase`: eps* ``[K, G]`` (inside the box, 0 on fixed dimensions), its KL ``[K]``
@@ -80,6 +84,8 @@ def worst_case_goals(
     steps, restarts = _check_count("steps", steps), _check_count("restarts", restarts)
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
     goal = jnp.asarray(goal)
     if goal.ndim != 2 or goal.shape[0] == 0 or goal.shape[1] == 0:
         raise ValueError(f"goal must have shape [K, G] with K, G >= 1, got shape {tuple(goal.shape)}")
@@ -100,7 +106,9 @@ def worst_case_goals(
 
         def d(u):  # the mean KL at eps = u * eps'
             mean_p, log_std_p = _policy_output(policy_fn(params, obs_k, _tile(g_k + u * scale, t)), t)
-            return jnp.sum(weight * gaussian_kl(clean[0], clean[1], mean_p, log_std_p))
+            kl = (gaussian_kl(clean[0], clean[1], mean_p, log_std_p) if direction == "clean||perturbed"
+                  else gaussian_kl(mean_p, log_std_p, clean[0], clean[1]))
+            return jnp.sum(weight * kl)
 
         ascend = _ascent(d, lo_k, hi_k, free, steps, rate, method)
         u_best, d_best = jax.vmap(ascend)(u0_k)  # [R, G], [R]

@@ -116,3 +116,40 @@ def test_bad_options_are_one_line_errors(kwargs, match):
     eps = args.pop("epsilon")
     with pytest.raises(ValueError, match=match):
         worst_case_goals(mlp_policy, _mlp(jax.random.key(0)), jnp.zeros((1, 4, 4)), jnp.zeros((1, 3)), eps, **args)
+
+
+# --------------------------------------------------------------------------- in the evaluation
+
+
+def _steer(params, obs, goal):
+    """A controller that reaches its goals on `point`, with a wiggle in the goal the KL sees."""
+    mean = jnp.clip((goal - obs[..., :2]) / 0.1, -1.0, 1.0) + 0.3 * jnp.sin(40.0 * goal[..., :1])
+    return mean, jnp.full_like(mean, jnp.log(0.3))
+
+
+def test_the_evaluation_adds_the_worst_neighbour_without_changing_the_grid():
+    from envs import make_env
+    from msr_jax.eval.evaluator import Evaluator
+
+    env = make_env("point")
+    params, keys = jnp.zeros((2, 1)), jax.random.split(jax.random.PRNGKey(7), 2)
+    act = lambda p, o, g: jnp.clip(_steer(p, o, g)[0], -1.0, 1.0)  # noqa: E731
+
+    def evaluate(steps):
+        return jax.device_get(Evaluator(env, act, _steer, num_episodes=64, num_goals=6, batch=64,
+                                        worst_steps=steps, worst_restarts=4)(params, keys))
+
+    plain, _ = evaluate(0)
+    got, grids = evaluate(40)
+    assert set(got) == set(plain) | {"kl_worst", "return_gap_worst", "worst_adjacent_success_rate"}
+    for k in plain:
+        np.testing.assert_array_equal(got[k], plain[k], err_msg=k)
+    cm = grids[1.0]
+    delta = np.asarray(env.spec.distance_threshold)
+    for s in range(2):
+        valid = np.asarray(cm["valid"][s])
+        assert valid.sum() == 6
+        assert np.all(np.abs(cm["worst_epsilon"][s][valid]) <= delta + 1e-6)
+        # every grid cell is a candidate of the search: its worst KL tops the grid's largest mean cell
+        assert got["kl_worst"][s] >= np.nanmax(cm["grids"]["kl"][s]) > 0
+        assert 0.0 <= got["worst_adjacent_success_rate"][s] <= 1.0

@@ -33,6 +33,7 @@ import numpy as np
 
 from msr_jax.agents.common import seed_map
 from msr_jax.eval import metrics
+from msr_jax.worst_case import worst_case_goals
 
 
 def default_batch(platform: str | None = None) -> int:
@@ -52,7 +53,7 @@ class Evaluator:
     def __init__(self, env, act: Callable, policy_dist: Callable, *, num_episodes: int, num_goals: int,
                  multipliers: Sequence[float] = (1.0,), size: int = 11, goal_batch: int = 10,
                  max_tries: int | None = None, batch: int | None = None, dims=None,
-                 kl_direction: str = "perturbed||clean"):
+                 kl_direction: str = "perturbed||clean", worst_steps: int = 0, worst_restarts: int = 4):
         self.env, self.act, self.policy_dist = env, act, policy_dist
         self.num_episodes, self.num_goals = int(num_episodes), int(num_goals)
         self.multipliers, self.size, self.goal_batch = tuple(multipliers), int(size), int(goal_batch)
@@ -60,6 +61,8 @@ class Evaluator:
         self.batch = env.num_envs or int(batch or default_batch())
         self.dims = tuple(env.spec.grid_dims if dims is None else dims)
         self.kl_direction = kl_direction
+        # The worst-case neighbour of each achievable goal (0 steps: the grid alone).
+        self.worst_steps, self.worst_restarts = int(worst_steps), int(worst_restarts)
         self.timings: dict = {}
         self._compiled: dict = {}
         self._thread: threading.Thread | None = None
@@ -74,6 +77,7 @@ class Evaluator:
         other = copy.copy(self)
         other.num_episodes, other.num_goals, other.max_tries = int(num_episodes), int(num_goals), 10 * int(num_goals)
         other.timings, other.on_call = {}, None
+        other.worst_steps = 0  # the periodic rows track the grid's numbers only
         return other
 
     # -- the programs (per seed; seed_map adds the seed axis)
@@ -124,6 +128,17 @@ class Evaluator:
         xs = (jnp.moveaxis(obs[:, idx], 1, 0), jnp.moveaxis(alive[:, idx], 1, 0), goals[idx], grid[idx])
         kl = jax.lax.map(lambda x: metrics.cell_kl(self.policy_dist, params, *x, self.kl_direction), xs)
         return kl.reshape(n_chunks * gb, -1)[:n]
+
+    def _worst_one(self, multiplier, params, obs, alive, goals):
+        """(ε* `[n, G]`, its KL `[n]`) of each goal over its trajectory's states, ε in the box
+        ±multiplier·δ on every goal dimension; the starts are fixed, so a re-evaluation agrees."""
+        spec = self.env.spec
+        found = worst_case_goals(self.policy_dist, params, jnp.moveaxis(obs, 0, 1), goals,
+                                 multiplier * jnp.asarray(spec.distance_threshold, jnp.float32),
+                                 steps=self.worst_steps, restarts=self.worst_restarts, key=jax.random.PRNGKey(0),
+                                 goal_low=spec.goal_low, goal_high=spec.goal_high, mask=alive.T,
+                                 direction=self.kl_direction)
+        return found.epsilon, found.kl
 
     def _summary_one(self, multiplier, kl, gap, succ, valid):
         axes = metrics.grid_axes(self.env.spec, multiplier, self.size, self.dims)
@@ -225,11 +240,27 @@ class Evaluator:
             gap = _pad(pert["return"].reshape(S, run, C) - base["return"][:, :, None], n, 0.0)
             succ = _pad(pert["success"].reshape(S, run, C).astype(jnp.float32), n, 0.0)
             cm = self._program("summary", self._summary_one, m)(kl, gap, succ, valid)
+            if self.worst_steps:
+                cm.update(self._worst(m, params, obs, alive, goals, reset_keys, base, valid, run))
             grids[m] = cm
             sfx = "" if len(self.multipliers) == 1 else f"_x{m:g}"
-            for k in ("num_achievable", "kl_adjacent", "return_gap", "adjacent_success_rate"):
-                out[k + sfx] = cm[k]
+            for k in ("num_achievable", "kl_adjacent", "return_gap", "adjacent_success_rate", *WORST):
+                if k in cm:
+                    out[k + sfx] = cm[k]
         return grids
+
+    def _worst(self, m, params, obs, alive, goals, reset_keys, base, valid, run) -> dict:
+        """The worst-case neighbour g + ε* of every achievable goal: ε* by gradient on the KL,
+        then one episode there from the goal's own reset (its success and return gap)."""
+        t0 = time.perf_counter()
+        eps, kl = self._program("worst", self._worst_one, m)(params, obs, alive, goals)
+        n = goals.shape[1]
+        at = self._episodes(params, reset_keys[:, :run], (goals + eps)[:, :run])
+        gap = _pad(at["return"] - base["return"], n, 0.0)
+        succ = _pad(at["success"].astype(jnp.float32), n, 0.0)
+        worst = dict(self._program("worst_summary", metrics.worst_summary)(kl, gap, succ, valid))
+        self.timings["worst_case_s"] = self.timings.get("worst_case_s", 0.0) + time.perf_counter() - t0
+        return {**worst, "worst_epsilon": eps, "worst_kl": kl}
 
     # -- ahead-of-time compilation
 
@@ -266,6 +297,9 @@ class Evaluator:
         """Until a background compilation is done (a process must not exit inside one)."""
         if self._thread is not None:
             self._thread.join()
+
+
+WORST = ("kl_worst", "return_gap_worst", "worst_adjacent_success_rate")
 
 
 def _typed(keys) -> bool:

@@ -6,7 +6,8 @@ the tests' oracle), so a metric changes in one place.
   optionally the trajectory); `episode_summary`: success rate, J(π), episode length.
 - `grid_axes` / `adjacent_grid`: the size × size grid of goals g + ε over two goal dims.
 - `cell_kl`: D_KL per grid cell over the states of a goal's trajectory, in either of
-  `KL_DIRECTIONS`; `grid_summary`: the grids and their means over the achievable goals.
+  `KL_DIRECTIONS`; `grid_summary`: the grids and their means over the achievable goals;
+  `worst_summary`: the same means for each goal's worst-case neighbour (`msr_jax.worst_case`).
 """
 
 from __future__ import annotations
@@ -118,6 +119,15 @@ def cell_kl(policy_dist: Callable, params, obs, alive, goals, grid, kl_direction
     kl = gaussian_kl(m1, s1, m0, s0) if kl_direction == "perturbed||clean" else gaussian_kl(m0, s0, m1, s1)
     w = alive.astype(jnp.float32)[:, :, None]
     return (kl * w).sum(0) / jnp.maximum(w.sum(0), 1.0)
+
+
+def worst_summary(kl, gap, succ, valid) -> dict:
+    """The worst-case neighbour's means over the goals `valid` `[n]` that count: its KL, the
+    return gap g + ε* against g, and the share of goals whose worst neighbour still succeeds."""
+    w = valid.astype(jnp.float32)
+    denom = jnp.where(w.sum() > 0, w.sum(), jnp.nan)
+    return {"kl_worst": (w * kl).sum() / denom, "return_gap_worst": (w * gap).sum() / denom,
+            "worst_adjacent_success_rate": (w * succ).sum() / denom}
 
 
 def grid_summary(kl, gap, succ, valid, axes, size: int) -> dict:

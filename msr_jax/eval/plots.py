@@ -49,6 +49,7 @@ def heatmaps(
     path: str | os.PathLike,
     title: str | None = None,
     dim_names: Sequence[str] = ("Δ goal[0]", "Δ goal[1]"),
+    worst=None,
 ) -> str:
     """Write a 3-panel PNG of the adjacent-goal grids.
 
@@ -59,6 +60,8 @@ def heatmaps(
       offsets: `continuity_metrics(...)["axes"]` `[2, size]`, or the cell
         offsets `[size*size, 2]` of `adjacent_grid`, in goal units.
       dim_names: axis labels of the two grid dims.
+      worst: optional `[n, 2]` worst-case offsets ε* of the goals the grids average over, on the
+        two grid dims, marked on every panel (a neighbour off the grid's points, or outside it).
     """
     if "grids" in grids:
         grids = grids["grids"]
@@ -77,6 +80,9 @@ def heatmaps(
         mesh = ax.pcolormesh(_edges(x), _edges(y), z.T, cmap=cmap, shading="flat", **kw)
         fig.colorbar(mesh, ax=ax, shrink=0.9)
         ax.plot([0.0], [0.0], marker="+", color="k", markersize=10)  # the goal g itself
+        if worst is not None and len(worst):
+            w = np.asarray(worst, np.float64).reshape(-1, 2)
+            ax.scatter(w[:, 0], w[:, 1], marker="x", s=14, c="red", linewidths=0.8, label="worst-case ε*")
         ax.set_title(label)
         ax.set_xlabel(dim_names[0])
         ax.set_ylabel(dim_names[1])

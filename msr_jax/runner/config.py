@@ -42,6 +42,12 @@ class RunConfig:
     kl_direction: Literal["perturbed||clean", "clean||perturbed"] = "perturbed||clean"
     """The grid's D_KL: KL(π_{g+ε} ‖ π_g), the paper's notation, or KL(π_g ‖ π_{g+ε}), what the authors'
     evaluation code computes."""
+    worst_case_steps: int = 20
+    """Gradient steps of the search for each achievable goal's worst-case neighbour g + ε* (ε in
+    ±δ per goal dimension, by the KL over the goal's states; msr_jax.worst_case_goals), then one
+    episode at g + ε*: kl_worst, return_gap_worst, worst_adjacent_success_rate (0: off)."""
+    worst_case_restarts: int = 4
+    """Random starts of that search per goal."""
     eval_every: int = 0
     """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
     time_budget: Optional[float] = None
@@ -70,7 +76,8 @@ class RunConfig:
     def __post_init__(self):
         _positive("run", num_seeds=self.num_seeds, eval_episodes=self.eval_episodes,
                   checkpoint_every=self.checkpoint_every, keep_checkpoints=self.keep_checkpoints)
-        for name in ("continuity_goals", "eval_every", "seed"):
+        _positive("run", worst_case_restarts=self.worst_case_restarts)
+        for name in ("continuity_goals", "eval_every", "seed", "worst_case_steps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
         logger.check(self.log)

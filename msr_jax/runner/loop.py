@@ -153,7 +153,8 @@ def _plots(path: Path, grids, seeds: dict | None = None, spec=None) -> None:
         for seed, name in seeds.items():
             one = jax.tree.map(lambda x: np.asarray(x)[seed], g)  # noqa: B023 - called here, in this iteration
             if int(one["num_achievable"]) > 0:
-                plots.heatmaps(one, one["axes"], path / heatmap_name(seed, m, len(grids), tuple(seeds)),
+                worst = one["worst_epsilon"][one["valid"]][:, list(dims)] if "worst_epsilon" in one else None
+                plots.heatmaps(one, one["axes"], path / heatmap_name(seed, m, len(grids), tuple(seeds)), worst=worst,
                                title=f"{name} (run {seed}): goals g + ε, ε on an 11 × 11 grid of ±{m:g}·δ "
                                      f"in goal dims {dims[0]}, {dims[1]}{delta}; mean over achievable g",
                                dim_names=(f"ε[{dims[0]}]", f"ε[{dims[1]}]"))
@@ -256,7 +257,8 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         run_keys = _run_keys(cfg.num_seeds, seed_index)
         final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
                           num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers,
-                          kl_direction=cfg.kl_direction)
+                          kl_direction=cfg.kl_direction, worst_steps=cfg.worst_case_steps,
+                          worst_restarts=cfg.worst_case_restarts)
         plotting = _import_in_background("msr_jax.eval.plots")  # matplotlib's import, beside the compilation
         with Reporter(cfg.progress and main, log) as rep:
             try:
@@ -483,7 +485,8 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trai
     """(results per seed, the adjacent grids) of the deterministic policies `params`, its size and an
     estimate of its time shown first; Ctrl-C stops it in one line (the state is saved)."""
     T = env.max_episode_steps
-    episodes = cfg.eval_episodes + cfg.continuity_goals * (1 + 121 * len(env.spec.grid_multipliers))
+    per_goal = 1 + (121 + (cfg.worst_case_steps > 0)) * len(env.spec.grid_multipliers)
+    episodes = cfg.eval_episodes + cfg.continuity_goals * per_goal
     # Host simulators bound training and evaluation alike, so the training rate predicts the
     # evaluation's time there; a JAX env evaluates far faster than it trains (no gradients).
     rate = (agent.steps_per_chunk * cfg.num_seeds / np.mean(trained.chunk_s)
