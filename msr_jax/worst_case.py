@@ -12,7 +12,10 @@ take in g itself, as `msr_loss` clips), from several random starts. eps = 0 is D
 stationary point, so no start is placed there. Pure JAX; jit- and vmap-safe, with `steps`,
 `restarts`, `method` and `fixed_dims` static.
 
-Public API: :func:`worst_case_goals`, :class:`WorstCase`, :data:`METHODS`.
+`adversarial_perturbations` is the same idea inside training: MSR's N uniform offsets per
+sample, each pushed by a few signed-gradient steps of its own KL, for `msr_loss(perturbations=...)`.
+
+Public API: :func:`worst_case_goals`, :class:`WorstCase`, :func:`adversarial_perturbations`.
 """
 
 from __future__ import annotations
@@ -25,9 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from msr_jax.distributions import gaussian_kl
-from msr_jax.msr import _as_goal_vector, _check_box, _check_nonneg, _policy_output
+from msr_jax.msr import _as_goal_vector, _check_box, _check_nonneg, _policy_output, sample_goal_perturbations
 
-__all__ = ["DIRECTIONS", "METHODS", "WorstCase", "worst_case_goals"]
+__all__ = ["DIRECTIONS", "METHODS", "WorstCase", "adversarial_perturbations", "worst_case_goals"]
 
 # "adam": Adam steps on the box's unit coordinates (smooth, lands on an interior peak);
 # "sign": signed-gradient steps as in adversarial training (one step moves every free dimension).
@@ -117,6 +120,65 @@ def worst_case_goals(
 
     eps, kl, restart_kl = jax.vmap(one_goal)(obs, goal, mask.astype(jnp.float32), lo, hi, u0)
     return WorstCase(epsilon=eps, kl=kl, restart_kl=restart_kl)
+
+
+def adversarial_perturbations(
+    policy_fn: Callable[..., Any],
+    params: Any,
+    obs: Any,
+    goal: jax.Array,
+    key: jax.Array,
+    *,
+    epsilon: Any,
+    num_perturbations: int,
+    steps: int = 1,
+    step_size: float = 0.5,
+    goal_low: Any = None,
+    goal_high: Any = None,
+    widen_box: bool = True,
+) -> jax.Array:
+    """MSR's offsets `[N, M, G]`, pushed towards each sample's largest KL.
+
+    The N uniform draws of `sample_goal_perturbations(key, ...)` (so ``steps=0`` gives exactly
+    `msr_loss`'s own) each take `steps` signed-gradient steps of ``step_size * eps'`` on
+    KL(pi(.|s, g) || pi(.|s, g + eps)), projected back into the eps'-box (and the goal box, widened
+    to take in g unless ``widen_box=False``, as `msr_loss` clips). No gradient reaches `params`
+    through them: pass the result as `msr_loss(..., perturbations=...)`, whose loss at these
+    offsets is the usual one. Each step is one forward and backward pass over the N*M rows.
+    """
+    goal = jnp.asarray(goal)
+    m, g_dim = goal.shape
+    eps0 = sample_goal_perturbations(key, num_perturbations, (m, g_dim), epsilon)
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+        raise ValueError(f"steps must be a Python int >= 0, got {steps!r}")
+    if steps == 0:
+        return eps0
+    scale = jnp.broadcast_to(_as_goal_vector("epsilon", epsilon, g_dim), (g_dim,)).astype(jnp.float32)
+    params = jax.lax.stop_gradient(params)
+    lo, hi = -scale, scale
+    if widen_box:
+        lo_u, hi_u = _unit_box(goal, scale, scale > 0, goal_low, goal_high)
+        lo, hi = lo_u * scale, hi_u * scale  # [M, G]
+    n = eps0.shape[0]
+    mean_c, log_std_c = jax.lax.stop_gradient(_policy_output(policy_fn(params, obs, goal), m))
+
+    def tile(x):
+        x = jnp.asarray(x)
+        return jnp.broadcast_to(x[None], (n,) + x.shape).reshape((n * m,) + x.shape[1:])
+
+    flat_obs = jax.tree.map(tile, jax.lax.stop_gradient(obs))
+
+    def total_kl(eps):  # each row's KL depends on its own offset: the gradient of the sum is per row
+        mean_p, log_std_p = _policy_output(policy_fn(params, flat_obs, (goal[None] + eps).reshape(n * m, g_dim)),
+                                           n * m)
+        return jnp.sum(gaussian_kl(tile(mean_c), tile(log_std_c), mean_p, log_std_p))
+
+    def step(eps, _):
+        eps = eps + step_size * scale * jnp.sign(jax.grad(total_kl)(eps))
+        return jnp.clip(eps, lo, hi), None
+
+    eps, _ = jax.lax.scan(step, eps0.astype(jnp.float32), None, length=steps)
+    return jax.lax.stop_gradient(eps)
 
 
 def _ascent(d, lo, hi, free, steps: int, rate: float, method: str):

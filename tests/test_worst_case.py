@@ -153,3 +153,28 @@ def test_the_evaluation_adds_the_worst_neighbour_without_changing_the_grid():
         # every grid cell is a candidate of the search: its worst KL tops the grid's largest mean cell
         assert got["kl_worst"][s] >= np.nanmax(cm["grids"]["kl"][s]) > 0
         assert 0.0 <= got["worst_adjacent_success_rate"][s] <= 1.0
+
+
+# --------------------------------------------------------------------------- as MSR's sampler
+
+
+def test_adversarial_perturbations_raise_the_kl_stay_in_the_box_and_start_from_msrs_own():
+    from msr_jax import msr_loss, sample_goal_perturbations
+    from msr_jax.worst_case import adversarial_perturbations
+
+    params = _mlp(jax.random.key(8))
+    obs = jax.random.normal(jax.random.key(9), (32, 4))
+    goal = jax.random.uniform(jax.random.key(10), (32, 3), minval=-1.0, maxval=1.0)
+    eps, key = jnp.array([0.2, 0.1, 0.0]), jax.random.key(11)
+    kw = {"epsilon": eps, "num_perturbations": 6, "goal_low": -jnp.ones(3), "goal_high": jnp.ones(3)}
+    start = adversarial_perturbations(mlp_policy, params, obs, goal, key, steps=0, **kw)
+    np.testing.assert_array_equal(start, sample_goal_perturbations(key, 6, (32, 3), eps))
+    pushed = adversarial_perturbations(mlp_policy, params, obs, goal, key, steps=2, **kw)
+    assert np.all(np.abs(np.asarray(pushed)) <= np.asarray(eps) + 1e-6)
+    assert np.all(np.abs(np.asarray(goal + pushed)) <= 1.0 + 1e-6) and np.all(np.asarray(pushed)[..., 2] == 0)
+
+    def kl(p):
+        return float(msr_loss(mlp_policy, params, obs, goal, None, perturbations=p, beta=0.0, strength=1.0,
+                              goal_low=kw["goal_low"], goal_high=kw["goal_high"])[1]["kl_mean"])
+
+    assert kl(pushed) > 1.5 * kl(start)
