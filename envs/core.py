@@ -103,6 +103,9 @@ class GoalEnv:
     autoresets: bool = False
     # The "data" mesh a host-simulated env's calls are split over (`split_over`), or None.
     mesh = None
+    # An episode is a JAX function of the goal that jax.grad goes through (pure-JAX or MJX
+    # physics; not a host simulator): the evaluation's return attack needs it.
+    differentiable: bool = False
 
     def reset(self, keys: jax.Array) -> State:
         raise NotImplementedError
@@ -173,6 +176,7 @@ class Wrapper(GoalEnv):
     num_envs = property(lambda self: self.env.num_envs)
     autoresets = property(lambda self: self.env.autoresets)
     mesh = property(lambda self: self.env.mesh)
+    differentiable = property(lambda self: self.env.differentiable)
 
     def reset(self, keys):
         return self.env.reset(keys)
@@ -288,6 +292,7 @@ class VmapGoalEnv(GoalEnv):
     def __init__(self, task: JaxGoalTask):
         self.task = task
         self.terminate_on_success = task.terminate_on_success
+        self.differentiable = task.physics in ("jax", "mjx")
         self._reset = jax.vmap(task.reset_one)
         self._step = jax.vmap(lambda s, a: task.with_time_limit(task.step_one(s, a)))
 

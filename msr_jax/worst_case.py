@@ -30,7 +30,7 @@ import numpy as np
 from msr_jax.distributions import gaussian_kl
 from msr_jax.msr import _as_goal_vector, _check_box, _check_nonneg, _policy_output, sample_goal_perturbations
 
-__all__ = ["DIRECTIONS", "METHODS", "WorstCase", "adversarial_perturbations", "worst_case_goals"]
+__all__ = ["DIRECTIONS", "METHODS", "WorstCase", "adversarial_perturbations", "offset_box", "worst_case_goals"]
 
 # "adam": Adam steps on the box's unit coordinates (smooth, lands on an interior peak);
 # "sign": signed-gradient steps as in adversarial training (one step moves every free dimension).
@@ -210,6 +210,15 @@ def _ascent(d, lo, hi, free, steps: int, rate: float, method: str):
         return jnp.where(last > best_d, u, best_u), jnp.maximum(last, best_d)
 
     return run
+
+
+def offset_box(goal, epsilon, goal_low=None, goal_high=None) -> tuple[jax.Array, jax.Array]:
+    """(lo, hi) `[K, G]`: the offsets ε allowed at each goal, [−ε', ε'] cut by the goal box
+    widened to take in g, in goal units (the box `worst_case_goals` searches)."""
+    goal = jnp.asarray(goal)
+    scale = jnp.broadcast_to(_as_goal_vector("epsilon", epsilon, goal.shape[1]), goal.shape[1:]).astype(jnp.float32)
+    lo, hi = _unit_box(goal, scale, scale > 0, goal_low, goal_high)
+    return lo * scale, hi * scale
 
 
 def _unit_box(goal, scale, free, low, high):

@@ -150,6 +150,7 @@ def test_the_evaluation_adds_the_worst_neighbour_without_changing_the_grid():
         valid = np.asarray(cm["valid"][s])
         assert valid.sum() == 6
         assert np.all(np.abs(cm["worst_epsilon"][s][valid]) <= delta + 1e-6)
+        assert np.all(np.abs(cm["attack_epsilon"][s][valid]) <= delta + 1e-6)  # point is differentiable
         # every grid cell is a candidate of the search: its worst KL tops the grid's largest mean cell
         assert got["kl_worst"][s] >= np.nanmax(cm["grids"]["kl"][s]) > 0
         assert 0.0 <= got["worst_adjacent_success_rate"][s] <= 1.0
@@ -178,3 +179,53 @@ def test_adversarial_perturbations_raise_the_kl_stay_in_the_box_and_start_from_m
                               goal_low=kw["goal_low"], goal_high=kw["goal_high"])[1]["kl_mean"])
 
     assert kl(pushed) > 1.5 * kl(start)
+
+
+# --------------------------------------------------------------------------- the return attack
+
+
+def _point_start(n=6, seed=12):
+    from envs import make_env
+
+    env = make_env("point")
+    state = env.reset(jax.random.split(jax.random.PRNGKey(seed), n))
+    return env, state
+
+
+def _steer_act(p, o, g):
+    return jnp.clip(_steer(p, o, g)[0], -1.0, 1.0)
+
+
+def test_the_surrogate_returns_gradient_through_the_simulator_matches_finite_differences():
+    from msr_jax.eval.attack import surrogate_return
+
+    env, state = _point_start()
+
+    def value(eps):
+        return surrogate_return(env, _steer_act, None, state.replace(desired_goal=state.desired_goal + eps))
+
+    eps = jax.random.uniform(jax.random.PRNGKey(13), state.desired_goal.shape, minval=-0.03, maxval=0.03)
+    grad = np.asarray(jax.grad(lambda e: jnp.sum(value(e)))(eps))
+    h = 1e-3
+    for d in range(2):
+        bump = jnp.zeros_like(eps).at[:, d].set(h)
+        fd = (np.asarray(value(eps + bump), np.float64) - np.asarray(value(eps - bump), np.float64)) / (2 * h)
+        np.testing.assert_allclose(grad[:, d], fd, rtol=0.05, atol=0.05 * np.abs(fd).max())
+    assert np.abs(grad).max() > 1.0  # the surrogate does move with the goal
+
+
+def test_the_return_attack_lowers_the_surrogate_and_stays_in_the_box():
+    from msr_jax.eval.attack import return_attack, surrogate_return
+    from msr_jax.worst_case import offset_box
+
+    env, state = _point_start()
+    delta = jnp.asarray(env.spec.distance_threshold)
+    lo, hi = offset_box(state.desired_goal, delta, env.spec.goal_low, env.spec.goal_high)
+    eps = return_attack(env, _steer_act, None, state, jnp.zeros_like(state.desired_goal), lo, hi, 20)
+    assert np.all(np.asarray(eps) >= np.asarray(lo) - 1e-6) and np.all(np.asarray(eps) <= np.asarray(hi) + 1e-6)
+
+    def value(e):
+        return np.asarray(surrogate_return(env, _steer_act, None, state.replace(desired_goal=state.desired_goal + e)))
+
+    assert np.all(value(eps) <= value(jnp.zeros_like(eps)) + 1e-4)
+    assert value(eps).mean() < value(jnp.zeros_like(eps)).mean() - 1.0

@@ -32,8 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from msr_jax.agents.common import seed_map
-from msr_jax.eval import metrics
-from msr_jax.worst_case import worst_case_goals
+from msr_jax.eval import attack, metrics
+from msr_jax.worst_case import offset_box, worst_case_goals
 
 
 def default_batch(platform: str | None = None) -> int:
@@ -139,6 +139,14 @@ class Evaluator:
                                  goal_low=spec.goal_low, goal_high=spec.goal_high, mask=alive.T,
                                  direction=self.kl_direction)
         return found.epsilon, found.kl
+
+    def _attack_one(self, multiplier, params, keys, goals, eps0):
+        """ε `[n, G]` of the return attack from `eps0`, each goal's episode from its own reset."""
+        spec = self.env.spec
+        lo, hi = offset_box(goals, multiplier * jnp.asarray(spec.distance_threshold, jnp.float32), spec.goal_low,
+                            spec.goal_high)
+        state = self.env.reset(keys).replace(desired_goal=goals)
+        return attack.return_attack(self.env, self.act, params, state, eps0, lo, hi, self.worst_steps)
 
     def _summary_one(self, multiplier, kl, gap, succ, valid):
         axes = metrics.grid_axes(self.env.spec, multiplier, self.size, self.dims)
@@ -250,17 +258,25 @@ class Evaluator:
         return grids
 
     def _worst(self, m, params, obs, alive, goals, reset_keys, base, valid, run) -> dict:
-        """The worst-case neighbour g + ε* of every achievable goal: ε* by gradient on the KL,
-        then one episode there from the goal's own reset (its success and return gap)."""
+        """The worst-case neighbours of every achievable goal and one episode at each from the
+        goal's own reset: g + ε* by gradient on the KL, and where the episode is differentiable
+        g + ε_J by the return attack from ε*. The worse of the two counts for the return gap
+        and success: a goal's worst neighbour succeeds only if both do."""
         t0 = time.perf_counter()
         eps, kl = self._program("worst", self._worst_one, m)(params, obs, alive, goals)
-        n = goals.shape[1]
-        at = self._episodes(params, reset_keys[:, :run], (goals + eps)[:, :run])
-        gap = _pad(at["return"] - base["return"], n, 0.0)
-        succ = _pad(at["success"].astype(jnp.float32), n, 0.0)
+        n, keys = goals.shape[1], reset_keys[:, :run]
+        at = self._episodes(params, keys, (goals + eps)[:, :run])
+        gap, succ = at["return"] - base["return"], at["success"]
+        out = {}
+        if self.env.differentiable:
+            eps_j = self._program("attack", self._attack_one, m)(params, keys, goals[:, :run], eps[:, :run])
+            at_j = self._episodes(params, keys, goals[:, :run] + eps_j)
+            gap, succ = jnp.minimum(gap, at_j["return"] - base["return"]), succ & at_j["success"]
+            out["attack_epsilon"] = _pad(eps_j, n, 0.0)
+        gap, succ = _pad(gap, n, 0.0), _pad(succ.astype(jnp.float32), n, 0.0)
         worst = dict(self._program("worst_summary", metrics.worst_summary)(kl, gap, succ, valid))
         self.timings["worst_case_s"] = self.timings.get("worst_case_s", 0.0) + time.perf_counter() - t0
-        return {**worst, "worst_epsilon": eps, "worst_kl": kl}
+        return {**worst, **out, "worst_epsilon": eps, "worst_kl": kl}
 
     # -- ahead-of-time compilation
 
