@@ -1,12 +1,14 @@
 """How the VVC host stack scales over CPU cores.
 
-Three numbers per worker count W (each worker owning `--envs-per-worker` F-16s):
+Four numbers per worker count W (each worker owning `--envs-per-worker` F-16s):
 - raw: one JSBSim aircraft stepped in this process (no pool), agent steps/s;
+- bare: W independent processes, each stepping its F-16s in a plain loop (no pool, no JAX
+  imported, started together at a barrier): what this host's cores allow, the pool's ceiling;
 - pool: `HostPool.step` called from Python, agent steps/s, and parallel
   efficiency = pool(W) / (W · pool(1));
 - jit: the same pool behind the one ordered host callback per step, inside a
   jitted `lax.scan` with auto-reset, as training runs it; the callback
-  overhead is 1 − jit/pool.
+  overhead is 1 − jit/pool; pool / bare is the pool's fraction of what the host allows.
 
     python benchmarks/cpu_scaling.py --workers 1 2 4 8 16
 
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import queue
 import sys
 import time
 from pathlib import Path
@@ -43,6 +46,56 @@ def raw_steps_per_s(steps: int) -> float:
             sim.reset(k)
         sim.step(a)
     return steps / (time.perf_counter() - t0)
+
+
+def _load_sim_module():
+    """envs/vvc/jsbsim_sim.py loaded on its own: the package `envs` would import JAX."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "envs" / "vvc" / "jsbsim_sim.py"
+    spec = importlib.util.spec_from_file_location("bare_jsbsim_sim", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up there
+    spec.loader.exec_module(module)
+    return module
+
+
+def _bare_worker(per_worker: int, steps: int, seed: int, barrier, results) -> None:
+    sims = [_load_sim_module().F16Sim() for _ in range(per_worker)]
+    for i, sim in enumerate(sims):
+        sim.reset(seed * per_worker + i)
+    actions = np.random.default_rng(seed).uniform(-1, 1, (steps, per_worker, 3))
+    barrier.wait()
+    t0 = time.perf_counter()
+    for k in range(steps):
+        for i, sim in enumerate(sims):
+            if k % 400 == 399:
+                sim.reset(k + i)
+            sim.step(actions[k, i])
+    results.put(time.perf_counter() - t0)
+
+
+def bare_steps_per_s(workers: int, per_worker: int, steps: int) -> float:
+    """Agent steps/s of `workers` independent simulator processes, no pool and no JAX: the
+    steps of all over the slowest one's time, all started together."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    barrier, results = ctx.Barrier(workers), ctx.Queue()
+    procs = [ctx.Process(target=_bare_worker, args=(per_worker, steps, w, barrier, results)) for w in range(workers)]
+    for proc in procs:
+        proc.start()
+    times = []
+    while len(times) < workers:
+        try:
+            times.append(results.get(timeout=5))
+        except queue.Empty:
+            dead = [p.exitcode for p in procs if p.exitcode not in (None, 0)]
+            if dead:
+                raise RuntimeError(f"a bare simulator process failed (exit {dead[0]})") from None
+    for proc in procs:
+        proc.join()
+    return workers * per_worker * steps / max(times)
 
 
 def pool_steps_per_s(workers: int, per_worker: int, steps: int) -> float:
@@ -107,14 +160,17 @@ def main(argv=None):
     print(f"raw single process: {result['raw_single_process_steps_per_s']:,.0f} agent steps/s", flush=True)
     base = None
     for w in args.workers:
+        bare = bare_steps_per_s(w, args.envs_per_worker, args.steps)
         pool = pool_steps_per_s(w, args.envs_per_worker, args.steps)
         jit = jit_steps_per_s(w, args.envs_per_worker, args.steps)
         base = base or pool / w
-        row = {"workers": w, "envs": w * args.envs_per_worker, "pool_steps_per_s": pool,
+        row = {"workers": w, "envs": w * args.envs_per_worker, "bare_steps_per_s": bare, "pool_steps_per_s": pool,
                "jit_steps_per_s": jit, "parallel_efficiency": pool / (w * base),
+               "pool_of_bare": pool / bare, "jit_of_bare": jit / bare, "bare_per_worker_steps_per_s": bare / w,
                "callback_overhead": 1.0 - jit / pool}
         result["rows"].append(row)
-        print(f"W={w:2d}: pool {pool:10,.0f}/s  jit {jit:10,.0f}/s  efficiency {row['parallel_efficiency']:.2f}  "
+        print(f"W={w:2d}: bare {bare:10,.0f}/s  pool {pool:10,.0f}/s ({row['pool_of_bare']:.2f} of bare)  "
+              f"jit {jit:10,.0f}/s ({row['jit_of_bare']:.2f})  efficiency {row['parallel_efficiency']:.2f}  "
               f"callback overhead {row['callback_overhead']:+.1%}", flush=True)
     tag = args.tag or f"{os.cpu_count()}core"
     out = Path(args.out) / f"cpu_scaling-{tag}.json"
@@ -127,6 +183,7 @@ def main(argv=None):
 
     ws = [r["workers"] for r in result["rows"]]
     fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(ws, [r["bare_steps_per_s"] for r in result["rows"]], "^-", label="bare simulators")
     ax.plot(ws, [r["pool_steps_per_s"] for r in result["rows"]], "o-", label="pool")
     ax.plot(ws, [r["jit_steps_per_s"] for r in result["rows"]], "s-", label="jitted callback")
     ax.plot(ws, [base * w for w in ws], "k--", lw=0.8, label="linear")
