@@ -3,7 +3,25 @@
 #
 #   bash benchmarks/gpu.sh STEP OUT_DIR [MERGE_JSON ...]
 #
-# Steps:
+# Steps (docs/benchmarks.md says which result file each one made):
+#   msr-overhead  what MSR costs per SAC and PPO training step at N = 1, 4, 16, 64 (msr_overhead.py)
+#   msr-precision MSR-SAC at N = 16 with its perturbed passes in float32 and in bfloat16
+#   msr-profile   where MSR's extra time goes in a SAC step, kernel by kernel (msr_profile.py)
+#   throughput    Reach and Push on MJX up to 65k / 32k envs, and Reach on MJX beside C MuJoCo on the
+#                 host's cores (throughput.py)
+#   mujoco-threads  C MuJoCo Reach at batch 1024 on 1-16 host threads beside bare mujoco.rollout
+#   cpu-scaling   the VVC simulator pool on 1-16 of the host's cores (cpu_scaling.py)
+#   compile-time  the PPO and HER Reach chunks' trace, lower and XLA compile, XLA's defaults against
+#                 --xla_gpu_autotune_level=0, with XLA's compile timers logged (compile_time.py)
+#   default-runs  `python train.py --algo ppo|her|her --msr --task reach` as typed, first run, start to
+#                 summary (default_runs.py); RUNS='...' gives other runs (each the rest of a `--algo`
+#                 command line) and TAG a suffix of the file name
+#   time-to-success  wall time to 90 % success of the six Reach rows (ROWS=her,her-msr: those rows;
+#                 TAG: a suffix of the file name)
+#   reach-table   the six Reach rows x 5 seeds, fast preset (python -m msr_jax.reproduce), into
+#                 benchmarks/results/reproduce-reach-fast-<device>/; ROWS=ppo,ppo-msr trains those rows
+#                 and merges them into the committed table there. Run dirs (no checkpoints) as one .tgz
+#   vs-brax       time to 90 % success on Reach, our PPO beside Brax's PPO on our env (vs_brax.py)
 #   vvc-ab-1   HER on VVC, 5e5 steps, 3 seeds: ours against each of the authors' rules alone and all
 #              together, and at one gradient step per env step (benchmarks/vvc_ab.py; all 21 runs at once on the host's 16 cores, one simulator
 #              process each; a run still short of its steps after 6 min of training stops and says so)
@@ -14,8 +32,9 @@
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
 # KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,
 # after which a run short of its steps stops, evaluates and says so: shorten both for a shorter call.
+# XLA_FLAGS, where set, reaches every step's processes (default_runs.py records it).
 # Everything it writes goes to OUT_DIR in at most 8 files (what a device call brings back):
-# the merged JSON, the run dirs and logs as one .tgz, and this step's log.
+# the result JSONs (and their PNGs), archives of what has more files, and this step's log.
 set -u
 step=${1:?step}
 out=${2:?out dir}
@@ -30,7 +49,53 @@ ab() {  # name, then vvc_ab.py's options
     --json "$out/vvc_ab-$name-$tag.json" --archive "$out/vvc_ab-$name-runs.tgz" "${merge[@]}" \
     2>&1 | tee "$out/vvc_ab-$name-$tag.log"
 }
+bench() {  # a benchmark script, then its options; its files into OUT_DIR
+  local script=$1; shift
+  python "benchmarks/$script.py" "$@" --out "$out"
+}
+logged() {  # a step's commands, their output also in OUT_DIR/<step>-<device>.log
+  "$@" 2>&1 | tee "$out/$step-$tag.log"
+  return "${PIPESTATUS[0]}"
+}
+suffix=${TAG:+-$TAG}
+throughput() {
+  bench throughput --task reach --backend mjx --batches 1024 8192 65536 --steps 25 --repeats 2
+  bench throughput --task push --backend mjx --batches 1024 8192 32768 --steps 25 --repeats 2
+  bench throughput --task reach --backend mjx mujoco --batches 256 1024 4096 --steps 25 --repeats 2 \
+    --tag "$tag-vs-mujoco-$(nproc)core"
+}
+compile_time() {  # XLA's compile timers in the children's logs, archived
+  TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1 \
+    bench compile_time --algo ppo --task reach --chunks 2 --flags "|--xla_gpu_autotune_level=0" \
+    --logs /tmp/compile_time-logs
+  bench compile_time --algo her --task reach --chunks 1 --flags "|--xla_gpu_autotune_level=0"
+  tar czf "$out/compile_time-logs-$tag.tgz" -C /tmp compile_time-logs
+}
+default_runs() {
+  local runs=("ppo" "her" "her --msr")
+  [ -n "${RUNS:-}" ] && IFS=';' read -ra runs <<< "$RUNS"
+  bench default_runs --task reach --runs "${runs[@]}" --timeout 110 --tag "$tag$suffix"
+}
+reach_table() {  # the committed table's dir, so that ROWS merges into it; run dirs archived
+  local table=benchmarks/results/reproduce-reach-fast-$tag
+  python -m msr_jax.reproduce --task reach --seeds 5 --preset fast --force ${ROWS:+--rows "$ROWS" --merge} \
+    --out "$table" --no-progress --no-compile-cache
+  tar czf "$out/reproduce-reach-fast-$tag.tgz" --exclude=checkpoints "$table"
+}
 case $step in
+  msr-overhead) logged bench msr_overhead --repeats 5 --sac-steps 500 --no-flops ;;
+  msr-precision) logged bench msr_overhead --algos sac --n 16 --repeats 3 --precision float32 bfloat16 \
+                   --tag "$tag-precision" ;;
+  msr-profile) logged bench msr_profile --repeats 3 --chunks 3 ;;
+  throughput) logged throughput ;;
+  mujoco-threads) JAX_PLATFORMS=cpu logged bench throughput --task reach --backend mujoco --raw --batches 1024 \
+                    --threads 1 2 4 8 16 --steps 50 --repeats 2 --tag "$tag-mujoco-threads" ;;
+  cpu-scaling) logged bench cpu_scaling --workers 1 2 4 8 16 --steps 40 --envs-per-worker 16 ;;
+  compile-time) logged compile_time ;;
+  default-runs) logged default_runs ;;
+  time-to-success) logged bench time_to_success --task reach ${ROWS:+--rows "$ROWS"} --tag "$tag$suffix" ;;
+  reach-table) logged reach_table ;;
+  vs-brax) logged bench vs_brax --task reach --sides ppo,brax-ppo ;;
   vvc-ab-1) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 \
               --seeds 3 --jobs 21 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget ${TB:-6}" ;;
   vvc-ab-2) ab msr --variants msr msr_no_widen msr_flycraft sac --seeds 3 --jobs 12 \
