@@ -1,7 +1,8 @@
-"""Every command in the README's fenced bash blocks runs, with a tiny budget added, so the
-README cannot drift from the code. A line that is neither `python train.py ...`,
-`python -m msr_jax.reproduce ...` nor the install/test lines fails the test: a new kind of
-command needs a runner here."""
+"""Every command in the fenced bash blocks of the README and of docs/*.md runs, with a tiny
+budget added, so the docs cannot drift from the code. A line that is neither
+`python train.py ...`, `python -m msr_jax.reproduce ...` nor the install/test lines fails the
+test: a new kind of command needs a runner here. Blocks marked `sh` (several processes,
+a cluster launcher) and `python` are read, not run."""
 
 import re
 import shlex
@@ -24,8 +25,12 @@ OVERRIDDEN = {"--total-steps", "--seeds", "--num-seeds", "--num-envs"}
 INSTALL_AND_TEST = "pip install -e '.[test]' && ruff check . && pytest"  # the lint and this very suite: .ci/run
 
 
-def readme_commands() -> list[str]:
-    text = (ROOT / "README.md").read_text()
+DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def doc_commands(path: Path) -> list[str]:
+    """The command lines of `path`'s ```bash blocks, comments dropped."""
+    text = path.read_text()
     lines = []
     for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
         for line in block.splitlines():
@@ -48,13 +53,29 @@ def _argv(line: str, prefix: str) -> list[str]:
     return out
 
 
-COMMANDS = readme_commands()
+README_COMMANDS = doc_commands(ROOT / "README.md")
+# (the page, the line) of every command in the docs: a command moved from the README to docs/ still runs
+DOC_COMMANDS = [(p.relative_to(ROOT).as_posix(), c) for p in DOCS for c in doc_commands(p)]
+COMMANDS = [c for _, c in DOC_COMMANDS]
 
 
-def test_the_readme_has_the_commands_this_file_runs():
-    assert COMMANDS[0] == "pip install -e . && python train.py" and INSTALL_AND_TEST in COMMANDS
+def test_the_readme_opens_with_the_two_commands():
+    assert README_COMMANDS[:2] == ["pip install -e . && python train.py", INSTALL_AND_TEST]
+
+
+def test_the_docs_have_the_commands_this_file_runs():
     assert sum(c.startswith("python train.py") for c in COMMANDS) >= 7  # beside the first, install-and-run line
     assert sum(c.startswith("python -m msr_jax.reproduce") for c in COMMANDS) >= 3
+
+
+def test_commands_are_read_from_every_page_and_only_from_bash_blocks(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("\n".join([
+        "```bash", "python train.py --algo sac  # a comment", "# a comment line", "", "python train.py --help",
+        "```", "```sh", "JAX_PROCESS_ID=0 python train.py", "```", "```python", "import msr_jax", "```",
+    ]))
+    assert doc_commands(page) == ["python train.py --algo sac", "python train.py --help"]
+    assert {"README.md", "docs/devices.md", "docs/training.md"} <= {p for p, _ in DOC_COMMANDS}
 
 
 def test_ci_runs_the_readme_test_command():
@@ -62,8 +83,9 @@ def test_ci_runs_the_readme_test_command():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("line", [c for c in COMMANDS if c != INSTALL_AND_TEST])
-def test_readme_command_runs(line, tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("line", [c for c in COMMANDS if c != INSTALL_AND_TEST],
+                         ids=[f"{p}: {c}" for p, c in DOC_COMMANDS if c != INSTALL_AND_TEST])
+def test_docs_command_runs(line, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     line = line.removeprefix("pip install -e . && ")
     if line.startswith("python train.py"):
@@ -73,7 +95,7 @@ def test_readme_command_runs(line, tmp_path, monkeypatch, capsys):
                 train.main(argv)
             assert e.value.code == 0 and "--algo.msr.beta" in capsys.readouterr().out
             return
-        if "--resume" in argv:  # the README's example dir: a run made here first
+        if "--resume" in argv:  # the docs' example dir: a run made here first
             train.main(["--run-dir", "made", *TINY_TRAIN])
             argv[argv.index("--resume") + 1] = "made"
             out = train.main([*argv, "--no-progress"])
@@ -86,4 +108,4 @@ def test_readme_command_runs(line, tmp_path, monkeypatch, capsys):
         table = reproduce.main([*argv, *TINY_REPRODUCE, "--out", "out"])
         assert table["rows"] and (tmp_path / "out" / "table.md").exists()
     else:
-        pytest.fail(f"README command with no runner in tests/test_readme.py: {line}")
+        pytest.fail(f"docs command with no runner in tests/test_readme.py: {line}")
