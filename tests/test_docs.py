@@ -73,3 +73,28 @@ def test_gpu_steps_in_the_docs_are_the_scripts():
     index = INDEX.read_text()
     unlisted = sorted(s for s in steps if f"`{s}`" not in index and f"gpu.sh {s}" not in index)
     assert not unlisted, f"gpu.sh steps docs/benchmarks.md does not list: {unlisted}"
+
+
+def _layout_diagram() -> str:
+    readme = (ROOT / "README.md").read_text()
+    return re.search(r"## Layout\n.*?```\n(.*?)```", readme, flags=re.S).group(1)
+
+
+def test_the_readme_layout_names_every_module_and_only_modules_that_exist():
+    """Every module of msr_jax/, its sub-packages and envs/ (a sub-package of envs by its
+    folder) is in the README's diagram, and every file or folder it names is in the tree."""
+    drawn = set(re.findall(r"[\w]+\.py|[\w]+/", _layout_diagram()))
+    pkg_dirs = [ROOT / "msr_jax", *[ROOT / "msr_jax" / d for d in ("agents", "eval", "runner")], ROOT / "envs"]
+    modules = {p.name for d in pkg_dirs for p in d.glob("*.py") if p.name != "__init__.py"}
+    folders = {f"{p.name}/" for p in (ROOT / "envs").iterdir() if (p / "__init__.py").exists()}
+    assert not (modules | folders) - drawn, f"modules the README's layout leaves out: {(modules | folders) - drawn}"
+    under = [p for top in ("msr_jax", "envs", "benchmarks") for p in (ROOT / top).rglob("*")]
+    tree = ({p.name for p in [*under, *ROOT.glob("*.py")] if p.suffix == ".py"}
+            | {f"{p.name}/" for p in [*under, *ROOT.iterdir()] if p.is_dir()})
+    assert not drawn - tree, f"the README's layout names what the tree does not hold: {drawn - tree}"
+
+
+def test_paths_the_readme_names_exist():
+    named = set(re.findall(r"`((?:msr_jax|envs|benchmarks|tests|docs)/[\w./]*)`", (ROOT / "README.md").read_text()))
+    missing = sorted(p for p in named if not (ROOT / p).exists())
+    assert named and not missing, f"the README names paths the tree does not hold: {missing}"
