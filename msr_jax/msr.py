@@ -44,6 +44,7 @@ MARGINS = ("sample", "batch")
 # The arithmetic of the perturbed passes: float32 (the loss as defined), or bfloat16 inputs and
 # weights (tensor-core matmuls on GPUs; the clean pass and the KL stay float32).
 PRECISIONS = ("float32", "bfloat16")
+SAMPLERS = ("uniform", "adversarial")
 INDEX_MAX = 2**31 - 1  # XLA indexes the policy's rows with int32
 
 
@@ -441,6 +442,11 @@ class MSRConfig:
     clip_to_goal_box: bool = True
     widen_goal_box: bool = True
     precision: str = "float32"  # of the perturbed passes: "float32" or "bfloat16" (msr_loss)
+    # Where the N perturbations come from: "uniform" (the paper) or "adversarial", the uniform
+    # draws pushed by `adversarial_steps` signed-gradient steps of each sample's KL
+    # (msr_jax.worst_case.adversarial_perturbations), each step one more pass over the N*M rows.
+    sampler: str = "uniform"
+    adversarial_steps: int = 1
 
     def __post_init__(self):
         def real(x):  # finite: an inf eps', beta or lambda only shows up as a NaN loss later
@@ -482,3 +488,8 @@ class MSRConfig:
                 raise ValueError(f"MSRConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"MSRConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if self.sampler not in SAMPLERS:
+            raise ValueError(f"MSRConfig.sampler must be one of {SAMPLERS}, got {self.sampler!r}")
+        k = self.adversarial_steps
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"MSRConfig.adversarial_steps must be an int >= 1, got {k!r}")

@@ -229,3 +229,35 @@ def test_the_return_attack_lowers_the_surrogate_and_stays_in_the_box():
 
     assert np.all(value(eps) <= value(jnp.zeros_like(eps)) + 1e-4)
     assert value(eps).mean() < value(jnp.zeros_like(eps)).mean() - 1.0
+
+
+def test_the_adversarial_sampler_changes_only_where_msr_measures_the_kl():
+    from envs import make_env
+    from msr_jax import MSRConfig, msr_loss
+    from msr_jax.agents.common import msr_term
+    from msr_jax.worst_case import adversarial_perturbations
+
+    spec = make_env("point").spec
+    params = _mlp(jax.random.key(14))
+
+    def policy(p, o, g):  # the 3-goal MLP on point's 2-d goals, padded with a zero goal dimension
+        return mlp_policy(p, o, jnp.concatenate([g, jnp.zeros_like(g[:, :1])], -1))
+
+    obs = jax.random.normal(jax.random.key(15), (16, 4))
+    goal = jax.random.uniform(jax.random.key(16), (16, 2), minval=-1.0, maxval=1.0)
+    hp = {"epsilon": jnp.asarray(spec.msr_epsilon), "beta": jnp.float32(0.0), "strength": jnp.float32(1.0)}
+    key = jax.random.key(17)
+    cfg = MSRConfig(enabled=True, num_perturbations=4, sampler="adversarial", adversarial_steps=2)
+    got, info = msr_term(cfg, hp, spec, policy, params, obs, goal, key)
+    low, high = jnp.asarray(spec.goal_low), jnp.asarray(spec.goal_high)
+    pert = adversarial_perturbations(policy, params, obs, goal, key, epsilon=hp["epsilon"], num_perturbations=4,
+                                     steps=2, goal_low=low, goal_high=high)
+    want, _ = msr_loss(policy, params, obs, goal, key, perturbations=pert, beta=0.0, strength=1.0,
+                       goal_low=low, goal_high=high)
+    np.testing.assert_allclose(float(got), float(want), rtol=1e-6)
+    uniform, _ = msr_term(MSRConfig(enabled=True, num_perturbations=4), hp, spec, policy, params, obs, goal, key)
+    assert float(got) > float(uniform)  # the same draws, pushed up the KL
+    with pytest.raises(ValueError, match="sampler must be one of"):
+        MSRConfig(sampler="grid")
+    with pytest.raises(ValueError, match="adversarial_steps must be an int >= 1"):
+        MSRConfig(adversarial_steps=0)

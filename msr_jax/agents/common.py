@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from msr_jax.msr import MSRConfig, msr_loss
+from msr_jax.worst_case import adversarial_perturbations
 
 
 class Agent(NamedTuple):
@@ -114,8 +115,13 @@ def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
     """(L_MSR, its diagnostics) of the actor `params` on the batch (obs, goal)."""
     low = jnp.asarray(spec.goal_low, jnp.float32) if msr.clip_to_goal_box else None
     high = jnp.asarray(spec.goal_high, jnp.float32) if msr.clip_to_goal_box else None
+    perturbations = None
+    if msr.sampler == "adversarial":  # the same uniform draws, pushed towards each sample's largest KL
+        perturbations = adversarial_perturbations(
+            policy_fn, params, obs, goal, key, epsilon=hp["epsilon"], num_perturbations=msr.num_perturbations,
+            steps=msr.adversarial_steps, goal_low=low, goal_high=high, widen_box=msr.widen_goal_box)
     loss, info = msr_loss(
-        policy_fn, params, obs, goal, key,
+        policy_fn, params, obs, goal, key, perturbations=perturbations,
         epsilon=hp["epsilon"], beta=hp["beta"], num_perturbations=msr.num_perturbations, strength=hp["strength"],
         goal_low=low, goal_high=high, margin=msr.margin, stop_gradient_clean=msr.stop_gradient_clean,
         precision=msr.precision, widen_box=msr.widen_goal_box,

@@ -42,10 +42,11 @@ class RunConfig:
     kl_direction: Literal["perturbed||clean", "clean||perturbed"] = "perturbed||clean"
     """The grid's D_KL: KL(π_{g+ε} ‖ π_g), the paper's notation, or KL(π_g ‖ π_{g+ε}), what the authors'
     evaluation code computes."""
-    worst_case_steps: int = 20
+    worst_case_steps: Optional[int] = None
     """Gradient steps of the search for each achievable goal's worst-case neighbour g + ε* (ε in
     ±δ per goal dimension, by the KL over the goal's states; msr_jax.worst_case_goals), then one
-    episode at g + ε*: kl_worst, return_gap_worst, worst_adjacent_success_rate (0: off)."""
+    episode at g + ε*: kl_worst, return_gap_worst, worst_adjacent_success_rate (0: off; default 20
+    on an accelerator, 0 on a CPU, where compiling the search would double a small evaluation)."""
     worst_case_restarts: int = 4
     """Random starts of that search per goal."""
     eval_every: int = 0
@@ -78,7 +79,7 @@ class RunConfig:
                   checkpoint_every=self.checkpoint_every, keep_checkpoints=self.keep_checkpoints)
         _positive("run", worst_case_restarts=self.worst_case_restarts)
         for name in ("continuity_goals", "eval_every", "seed", "worst_case_steps"):
-            if getattr(self, name) < 0:
+            if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
         logger.check(self.log)
         if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):

@@ -257,7 +257,7 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         run_keys = _run_keys(cfg.num_seeds, seed_index)
         final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
                           num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers,
-                          kl_direction=cfg.kl_direction, worst_steps=cfg.worst_case_steps,
+                          kl_direction=cfg.kl_direction, worst_steps=worst_case_steps(cfg),
                           worst_restarts=cfg.worst_case_restarts)
         plotting = _import_in_background("msr_jax.eval.plots")  # matplotlib's import, beside the compilation
         with Reporter(cfg.progress and main, log) as rep:
@@ -273,6 +273,7 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - t_start, before=before)
             summary["eval_timings"] = dict(final.timings)
+            summary["worst_case_steps"] = final.worst_steps
             write_results(path, params, summary, grids, heatmap_seeds, env.spec)
     finally:
         if own:
@@ -281,6 +282,13 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
             shutil.rmtree(scratch, ignore_errors=True)
     log(_summary_line(summary, cfg, agent, path))
     return {"summary": summary, "state": trained.state}
+
+
+def worst_case_steps(cfg: RunConfig) -> int:
+    """--worst-case-steps, or its default: 20 on an accelerator, 0 on a CPU."""
+    if cfg.worst_case_steps is not None:
+        return cfg.worst_case_steps
+    return 0 if jax.default_backend() == "cpu" else 20
 
 
 def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path) -> str:
@@ -485,7 +493,7 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trai
     """(results per seed, the adjacent grids) of the deterministic policies `params`, its size and an
     estimate of its time shown first; Ctrl-C stops it in one line (the state is saved)."""
     T = env.max_episode_steps
-    per_goal = 1 + (121 + (cfg.worst_case_steps > 0)) * len(env.spec.grid_multipliers)
+    per_goal = 1 + (121 + (final.worst_steps > 0) * (1 + env.differentiable)) * len(env.spec.grid_multipliers)
     episodes = cfg.eval_episodes + cfg.continuity_goals * per_goal
     # Host simulators bound training and evaluation alike, so the training rate predicts the
     # evaluation's time there; a JAX env evaluates far faster than it trains (no gradients).
