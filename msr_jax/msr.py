@@ -219,6 +219,7 @@ def msr_loss(
     clean: tuple[jax.Array, jax.Array] | None = None,
     precision: str = "float32",
     widen_box: bool = True,
+    batch_fraction: float = 1.0,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """MSR loss: hinge on KL(pi(.|s, g) || pi(.|s, g + eps)) over N goal perturbations.
 
@@ -250,17 +251,32 @@ def msr_loss(
       precision: ``"float32"`` (default), or ``"bfloat16"``: the N*M perturbed rows go through
         the policy with its inputs and weights in bfloat16 (their outputs, the clean pass and
         the KL in float32), an approximation of the loss (tests/test_msr.py bounds its error).
+      batch_fraction: a Python float in (0, 1]: the loss over ``ceil(batch_fraction * M)`` rows
+        drawn uniformly without replacement (with ``key``), an unbiased estimate of the full
+        batch's per-sample hinge (a mean over rows) at that share of the cost; ``margin="batch"``
+        (a hinge of the mean, which a subsample would bias) takes only 1. At 1 (default) every
+        row is used and ``key`` draws the perturbations alone, as without the option.
+
+    Goals of a lower-precision float dtype (bfloat16, float16) are perturbed and passed to the
+    policy in float32: at their magnitude a perturbation smaller than the dtype's spacing would
+    round away (a goal of 500 in bfloat16 moves in steps of 2).
 
     Returns:
       ``(loss, info)``, ``info`` = ``kl_mean``, ``kl_max``, ``active_fraction`` (share of (i, j)
       terms with KL > beta; for ``margin="batch"`` 1.0 or 0.0) and ``clean_mean`` /
       ``clean_log_std`` ``[M, A]``: pi(.|s, g) from the same forward pass, gradient attached
-      (also with ``stop_gradient_clean``), for an agent's own loss to reuse.
+      (also with ``stop_gradient_clean``), for an agent's own loss to reuse (with
+      ``batch_fraction < 1``, ``[k, A]`` of the k rows drawn).
     """
-    _check_options(margin, precision, beta=beta, strength=strength, epsilon=epsilon)
+    _check_options(margin, precision, batch_fraction, beta=beta, strength=strength, epsilon=epsilon)
     goal, m, g_dim = _check_batch(obs, goal)
     _check_box(goal_low, goal_high)
+    if batch_fraction < 1 and key is None:
+        raise ValueError("key is required when batch_fraction < 1 (it draws the rows)")
+    k_rows, key = jax.random.split(key) if batch_fraction < 1 else (None, key)
     eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
+    if batch_fraction < 1:
+        obs, goal, eps, clean = _subsample(k_rows, batch_fraction, obs, goal, eps, clean)
     perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, goal_low, goal_high, g_dim, widen_box)
     (mean_c, log_std_c), (mean_p, log_std_p) = _policy_passes(policy_fn, params, obs, goal, perturbed_goal,
                                                                clean, precision)
@@ -278,14 +294,40 @@ def msr_loss(
     return loss, info
 
 
-def _check_options(margin: str, precision: str, **nonneg) -> None:
+def _check_options(margin: str, precision: str, batch_fraction: Any, **nonneg) -> None:
     """One-line errors for msr_loss's choices and for a negative beta, strength or epsilon."""
     if margin not in MARGINS:
         raise ValueError(f"margin must be one of {MARGINS}, got {margin!r}")
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    check_batch_fraction("batch_fraction", batch_fraction, margin)
     for name, value in nonneg.items():
         _check_nonneg(name, value)
+
+
+def check_batch_fraction(name: str, fraction: Any, margin: str) -> None:
+    """`fraction` must be a Python number in (0, 1] (it sets a shape), and 1 for the batch hinge."""
+    if isinstance(fraction, bool) or not isinstance(fraction, (numbers.Real, np.floating, np.integer)) \
+            or not 0 < fraction <= 1:
+        raise ValueError(f"{name} must be a number in (0, 1] (not traced: it sets the rows' count), got {fraction!r}")
+    if fraction < 1 and margin != "sample":
+        raise ValueError(f"{name} < 1 needs margin 'sample': the batch hinge max(mean KL - beta, 0) is not a mean "
+                         f"over rows, so a subsample would bias it (got {fraction!r} with margin {margin!r})")
+
+
+def subsample_rows(m: int, fraction: float) -> int:
+    """How many of `m` rows MSR uses at `fraction`: ceil(fraction * m), at least 1."""
+    return max(1, min(m, math.ceil(fraction * m - 1e-9)))
+
+
+def _subsample(key, fraction: float, obs, goal, eps, clean):
+    """(obs, goal, eps, clean) at `subsample_rows` rows drawn uniformly without replacement:
+    each row is in the subsample with probability k / M, so a mean over the subsample is unbiased."""
+    m = goal.shape[0]
+    rows = jax.random.choice(key, m, (subsample_rows(m, fraction),), replace=False)
+    if clean is not None:
+        clean = tuple(x[rows] for x in _policy_output(clean, m, "clean"))
+    return jax.tree.map(lambda x: jnp.asarray(x)[rows], obs), goal[rows], eps[:, rows], clean
 
 
 def _check_batch(obs, goal):
@@ -303,7 +345,8 @@ def _check_batch(obs, goal):
             raise ValueError(f"every obs leaf must have leading dimension M = {m}, got shape {jnp.shape(leaf)}")
     if not jnp.issubdtype(goal.dtype, jnp.floating):
         goal = goal.astype(jnp.result_type(float))
-    return goal, m, g_dim
+    # At least float32: in bfloat16 / float16 a perturbation below the goal's spacing rounds away.
+    return goal.astype(jnp.promote_types(goal.dtype, jnp.float32)), m, g_dim
 
 
 def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int) -> jax.Array:
@@ -425,7 +468,9 @@ class MSRConfig:
 
     ``epsilon=None`` means "use the task's default eps'" (the agents resolve it).
     ``margin="sample"`` is the per-sample hinge of Algorithm 1 / the authors' code;
-    ``"batch"`` is Eq. 6. ``clip_to_goal_box`` clips perturbed goals to the task's goal box,
+    ``"batch"`` is Eq. 6. ``batch_fraction`` < 1 computes the loss on that share of the
+    batch's rows, drawn afresh each step (an unbiased estimate of the per-sample hinge;
+    ``margin="sample"`` only). ``clip_to_goal_box`` clips perturbed goals to the task's goal box,
     widened per sample to take in its own goal (a relabelled goal outside the box is never
     moved further than its perturbation); ``widen_goal_box=False`` clips to the box itself,
     as the authors' code does (a relabelled goal outside it is moved onto it).
@@ -441,6 +486,8 @@ class MSRConfig:
     clip_to_goal_box: bool = True
     widen_goal_box: bool = True
     precision: str = "float32"  # of the perturbed passes: "float32" or "bfloat16" (msr_loss)
+    # Share of the batch's rows MSR is computed on (an unbiased subsample; msr_loss).
+    batch_fraction: float = 1.0
 
     def __post_init__(self):
         def real(x):  # finite: an inf eps', beta or lambda only shows up as a NaN loss later
@@ -482,3 +529,4 @@ class MSRConfig:
                 raise ValueError(f"MSRConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"MSRConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+        check_batch_fraction("MSRConfig.batch_fraction", self.batch_fraction, self.margin)

@@ -674,3 +674,128 @@ def test_msr_config_refuses_non_finite_values():
         with pytest.raises(ValueError, match=f"MSRConfig.{field} must be .*finite") as err:
             MSRConfig(**kw)
         assert "\n" not in str(err.value)
+
+
+# ----------------------------------------------------------------------------- batch_fraction
+
+M_SUB, N_SUB, K_KEYS = 8, 3, 4096
+
+
+def _subsample_setup():
+    """An MLP, M_SUB rows and fixed perturbations: with the perturbations given, the subsample
+    is the only thing the key draws."""
+    params = init_mlp(jax.random.PRNGKey(3))
+    obs, goal = batch(jax.random.PRNGKey(4), m=M_SUB)
+    pert = sample_goal_perturbations(jax.random.PRNGKey(5), N_SUB, (M_SUB, G), 0.4)
+    return params, obs, goal, pert
+
+
+def _per_row(params, obs, goal, pert, beta):
+    """Each row's own loss h_i (the loss of a batch of that row alone) and its gradient, stacked."""
+    def one(i):
+        return jax.value_and_grad(lambda p: msr_loss(mlp_policy, p, obs[i:i + 1], goal[i:i + 1], None,
+                                                     perturbations=pert[:, i:i + 1], beta=beta)[0])(params)
+
+    hs, gs = zip(*(one(i) for i in range(M_SUB)))
+    return np.array(hs, np.float64), jax.tree.map(lambda *g: np.stack(g).astype(np.float64), *gs)
+
+
+def test_batch_fraction_one_is_the_full_batch_loss_exactly():
+    """At 1 the key draws the perturbations alone, as without the option: bit for bit the
+    loss of those perturbations given explicitly."""
+    params, obs, goal, _ = _subsample_setup()
+    key = jax.random.PRNGKey(11)
+    pert = sample_goal_perturbations(key, N_SUB, (M_SUB, G), 0.4)
+    full = msr_loss(mlp_policy, params, obs, goal, None, perturbations=pert, beta=0.01)[0]
+    for fraction in (1, 1.0):
+        got = msr_loss(mlp_policy, params, obs, goal, key, epsilon=0.4, num_perturbations=N_SUB, beta=0.01,
+                       batch_fraction=fraction)[0]
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(full))
+
+
+def test_batch_fraction_is_an_unbiased_subsample_of_rows():
+    """k = ceil(0.25 * 8) = 2 rows drawn without replacement: the loss is the mean of h_i over
+    2 distinct rows, each row in with probability k / M = 1/4. Over K keys the mean of the
+    losses (and of their gradients) is the full-batch mean of h_i up to sampling noise, whose
+    std is sqrt(s^2 / k * (M - k) / (M - 1) / K) for the population variance s^2 of h_i
+    (sampling without replacement); 5 such stds bound it."""
+    params, obs, goal, pert = _subsample_setup()
+    beta = 0.01
+    h, g = _per_row(params, obs, goal, pert, beta)
+    full, full_grad = jax.value_and_grad(
+        lambda p: msr_loss(mlp_policy, p, obs, goal, None, perturbations=pert, beta=beta)[0])(params)
+    np.testing.assert_allclose(full, h.mean(), rtol=1e-5)  # the loss is a mean over rows
+    assert h.std() > 0.1 * h.mean()  # rows differ: a subsample's loss is not the full one by accident
+
+    def sub(key):
+        (loss, info), grad = jax.value_and_grad(
+            lambda p: msr_loss(mlp_policy, p, obs, goal, key, perturbations=pert, beta=beta, batch_fraction=0.25),
+            has_aux=True)(params)
+        return loss, grad, info["clean_mean"]
+
+    losses, grads, clean = jax.jit(jax.vmap(sub))(jax.random.split(jax.random.PRNGKey(6), K_KEYS))
+    k = 2
+    assert clean.shape == (K_KEYS, k, A)
+    # Which rows each key drew, read off the clean outputs: two distinct rows, and the loss is their mean.
+    rows_mean = np.asarray(mlp_policy(params, obs, goal)[0])
+    drawn = np.argmin(np.abs(np.asarray(clean)[:, :, None, :] - rows_mean[None, None]).sum(-1), axis=-1)
+    assert np.all(drawn[:, 0] != drawn[:, 1])
+    np.testing.assert_allclose(np.asarray(losses), h[drawn].mean(axis=1), rtol=1e-5)
+    share = np.bincount(drawn.ravel(), minlength=M_SUB) / K_KEYS  # binomial: std sqrt(p (1 - p) / K)
+    np.testing.assert_allclose(share, k / M_SUB, atol=5 * math.sqrt(0.25 * 0.75 / K_KEYS))
+
+    def bound(values):  # 5 stds of the mean over K keys of a k-of-M subsample mean
+        return 5 * np.sqrt(values.var(axis=0) / k * (M_SUB - k) / (M_SUB - 1) / K_KEYS)
+
+    assert abs(float(np.mean(losses)) - float(full)) <= bound(h)
+    for got, want, rows in zip(jax.tree.leaves(grads), jax.tree.leaves(full_grad), jax.tree.leaves(g)):
+        np.testing.assert_array_less(np.abs(np.asarray(got, np.float64).mean(axis=0) - np.asarray(want)),
+                                     bound(rows) + 1e-7)
+
+
+def test_batch_fraction_is_refused_in_one_line_where_it_cannot_hold():
+    params, obs, goal, pert = _subsample_setup()
+    key = jax.random.PRNGKey(0)
+    for bad in (0, 0.0, -0.5, 1.5, float("nan"), True, jnp.float32(0.5), "0.5"):
+        with pytest.raises(ValueError, match="batch_fraction must be a number in \\(0, 1\\]") as err:
+            msr_loss(mlp_policy, params, obs, goal, key, epsilon=0.1, batch_fraction=bad)
+        assert "\n" not in str(err.value)
+        with pytest.raises(ValueError, match="MSRConfig.batch_fraction must be a number in"):
+            MSRConfig(batch_fraction=bad)
+    with pytest.raises(ValueError, match="batch_fraction < 1 needs margin 'sample'"):
+        msr_loss(mlp_policy, params, obs, goal, key, epsilon=0.1, margin="batch", batch_fraction=0.5)
+    with pytest.raises(ValueError, match="MSRConfig.batch_fraction < 1 needs margin 'sample'"):
+        MSRConfig(margin="batch", batch_fraction=0.5)
+    with pytest.raises(ValueError, match="key is required when batch_fraction < 1"):
+        msr_loss(mlp_policy, params, obs, goal, None, perturbations=pert, batch_fraction=0.5)
+    assert MSRConfig().batch_fraction == 1.0
+    # The smallest fraction still takes one row; one row of M = 8 at 1/8.
+    loss, info = msr_loss(mlp_policy, params, obs, goal, key, epsilon=0.1, batch_fraction=1e-6)
+    assert info["clean_mean"].shape == (1, A) and np.isfinite(float(loss))
+    assert msr_loss(mlp_policy, params, obs, goal, key, epsilon=0.1, batch_fraction=0.125)[1]["clean_mean"].shape \
+        == (1, A)
+
+
+# ----------------------------------------------------------------------------- low-precision goals
+
+
+@pytest.mark.parametrize("dtype", [jnp.bfloat16, jnp.float16])
+def test_low_precision_goals_are_perturbed_in_float32(dtype):
+    """Goals of magnitude ~500: bfloat16 spaces them 2 apart and float16 0.25-0.5, so offsets of
+    up to 0.1 added in their own dtype round away (the loss was 0). Perturbed in float32, the
+    loss is the float32 goals' to the bit, and the linear policy's hand value
+    mean_ij sum((W d_ij)^2) / (2 sigma^2), which does not depend on where the goal is."""
+    goal32 = jnp.array([[500.0, -300.0], [120.0, 1000.0]], jnp.float32)
+    goal = goal32.astype(dtype)
+    assert np.array_equal(np.asarray(goal.astype(jnp.float32)), np.asarray(goal32))  # exact in both dtypes
+    obs = jnp.zeros((2, 3))
+    got, info = msr_loss(linear_policy, lin_params(), obs, goal, None, perturbations=PERT, beta=0.0)
+    want = msr_loss(linear_policy, lin_params(), obs, goal32, None, perturbations=PERT, beta=0.0)[0]
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    np.testing.assert_allclose(got, KL_HAND.mean(), rtol=1e-2)  # float32 spacing at 1000: 6e-5 of 0.1
+    assert info["clean_mean"].dtype == jnp.float32
+    # Sampled offsets too: the same loss as from float32 goals, and not 0.
+    key = jax.random.PRNGKey(2)
+    sampled = [msr_loss(linear_policy, lin_params(), obs, g, key, epsilon=0.05, beta=0.0)[0] for g in (goal, goal32)]
+    assert float(sampled[0]) > 0
+    np.testing.assert_array_equal(np.asarray(sampled[0]), np.asarray(sampled[1]))

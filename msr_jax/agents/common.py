@@ -118,7 +118,7 @@ def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
         policy_fn, params, obs, goal, key,
         epsilon=hp["epsilon"], beta=hp["beta"], num_perturbations=msr.num_perturbations, strength=hp["strength"],
         goal_low=low, goal_high=high, margin=msr.margin, stop_gradient_clean=msr.stop_gradient_clean,
-        precision=msr.precision, widen_box=msr.widen_goal_box,
+        precision=msr.precision, widen_box=msr.widen_goal_box, batch_fraction=msr.batch_fraction,
     )
     return loss, {"msr_loss": loss, "msr_kl": info["kl_mean"], "msr_active": info["active_fraction"]}
 
