@@ -3,6 +3,7 @@ GoalEnv dict, same-step autoreset) and Brax (its Env API, a full reset with a fr
 and Brax's own PPO training on our env)."""
 
 import functools
+import os
 
 import jax
 import jax.numpy as jnp
@@ -53,6 +54,26 @@ def test_a_vector_env_needs_its_size():
 # ----------------------------------------------------------------------------- brax
 
 from envs.adapters import brax as brax_adapter  # noqa: E402
+
+
+def test_importing_the_brax_adapter_prints_no_warp_notice():
+    """mujoco.mjx, which Brax imports, prints "Failed to import warp" (and mujoco_warp) when the
+    optional warp package is absent; in a fresh process our adapter's import prints nothing."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "import envs.adapters.brax"], capture_output=True, text=True,
+                         timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "warp" not in out.stdout + out.stderr and out.stdout == ""
+
+
+def test_only_the_warp_notices_are_dropped(capsys):
+    with brax_adapter._without_warp_notices():
+        print("Failed to import warp: No module named 'warp'")
+        print("kept: anything else")
+        print("Failed to import mujoco_warp: No module named 'warp'")
+    assert capsys.readouterr().out == "kept: anything else\n"
 
 
 def test_brax_full_reset_gives_a_fresh_goal_where_brax_would_keep_the_first():

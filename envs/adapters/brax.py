@@ -28,13 +28,34 @@ what Brax 0.14.2's trainers need from JAX >= 0.10; importing this module changes
 
 from __future__ import annotations
 
+import contextlib
+import io
+import sys
+
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State, Wrapper
-from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 from envs.adapters import brax_compat
 from envs.core import GoalEnv, JaxGoalTask, VmapGoalEnv
+
+# Without the optional `warp` package, mujoco.mjx (which Brax imports) prints "Failed to import
+# warp: ..." and "Failed to import mujoco_warp: ..." on stdout; we drop exactly those lines.
+WARP_NOTICES = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+@contextlib.contextmanager
+def _without_warp_notices():
+    """stdout as it was, less the lines of `WARP_NOTICES` printed inside the block."""
+    captured = io.StringIO()
+    with contextlib.redirect_stdout(captured):
+        yield
+    kept = [line for line in captured.getvalue().splitlines(keepends=True) if not line.startswith(WARP_NOTICES)]
+    sys.stdout.write("".join(kept))
+
+
+with _without_warp_notices():
+    from brax.envs.base import Env, State, Wrapper
+    from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 OBS_MODES = ("flat", "dict")
 
