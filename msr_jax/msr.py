@@ -312,7 +312,8 @@ def check_batch_fraction(name: str, fraction: Any, margin: str) -> None:
         raise ValueError(f"{name} must be a number in (0, 1] (not traced: it sets the rows' count), got {fraction!r}")
     if fraction < 1 and margin != "sample":
         raise ValueError(f"{name} < 1 needs margin 'sample': the batch hinge max(mean KL - beta, 0) is not a mean "
-                         f"over rows, so a subsample would bias it (got {fraction!r} with margin {margin!r})")
+                         f"over rows, so a subsample would bias it (got {fraction!r} with margin {margin!r}; 1 takes "
+                         "the whole batch)")
 
 
 def subsample_rows(m: int, fraction: float) -> int:
@@ -470,7 +471,8 @@ class MSRConfig:
     ``margin="sample"`` is the per-sample hinge of Algorithm 1 / the authors' code;
     ``"batch"`` is Eq. 6. ``batch_fraction`` < 1 computes the loss on that share of the
     batch's rows, drawn afresh each step (an unbiased estimate of the per-sample hinge;
-    ``margin="sample"`` only). ``clip_to_goal_box`` clips perturbed goals to the task's goal box,
+    ``margin="sample"`` only); None takes the preset's (the whole batch without one).
+    ``clip_to_goal_box`` clips perturbed goals to the task's goal box,
     widened per sample to take in its own goal (a relabelled goal outside the box is never
     moved further than its perturbation); ``widen_goal_box=False`` clips to the box itself,
     as the authors' code does (a relabelled goal outside it is moved onto it).
@@ -486,8 +488,9 @@ class MSRConfig:
     clip_to_goal_box: bool = True
     widen_goal_box: bool = True
     precision: str = "float32"  # of the perturbed passes: "float32" or "bfloat16" (msr_loss)
-    # Share of the batch's rows MSR is computed on (an unbiased subsample; msr_loss).
-    batch_fraction: float = 1.0
+    # Share of the batch's rows MSR is computed on (an unbiased subsample; msr_loss); None: the
+    # preset's choice (msr_jax/presets.py), the whole batch where none is made.
+    batch_fraction: float | None = None
 
     def __post_init__(self):
         def real(x):  # finite: an inf eps', beta or lambda only shows up as a NaN loss later
@@ -529,4 +532,5 @@ class MSRConfig:
                 raise ValueError(f"MSRConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"MSRConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
-        check_batch_fraction("MSRConfig.batch_fraction", self.batch_fraction, self.margin)
+        if self.batch_fraction is not None:
+            check_batch_fraction("MSRConfig.batch_fraction", self.batch_fraction, self.margin)

@@ -6,8 +6,9 @@ learning_starts 10240, τ 0.005, target entropy −3, tanh activations; PPO GAE
 gradient step per env step for SAC/HER, as the paper's SB3 runs.
 `fast`: the same algorithms with many parallel envs, for wall-clock speed, in one
 of two shapes: `cpu` (a few cores: 16 Panda envs and 2 updates per vector step for
-SAC/HER, 1024 PPO envs) or `accelerator` (thousands of PPO envs, hundreds of
-SAC/HER envs with a matching update-to-data ratio and batch; `ACCELERATOR`). The
+SAC/HER with MSR on an eighth of each batch, `CPU_MSR`; 1024 PPO envs) or
+`accelerator` (thousands of PPO envs, hundreds of SAC/HER envs with a matching
+update-to-data ratio and batch; `ACCELERATOR`). The
 shape follows JAX's backend unless asked for (`shape_for`).
 """
 
@@ -29,6 +30,14 @@ ACCELERATOR = {
     ("sac", "panda"): dict(num_envs=512, updates_per_step=8, batch_size=2048, learning_starts=10_240,
                            chunk_steps=512 * 200),
 }
+# MSR in the fast preset's CPU shape of SAC/HER on Panda: the paper's N = 16 perturbations on an
+# unbiased eighth of each batch (32 of 256 rows, drawn afresh every gradient step; the per-sample
+# hinge is a mean over rows, so the expected loss and gradient are the whole batch's). On 2 cores
+# a SAC update is compute-bound and MSR's cost grows with its (N + 1) x rows policy rows: the whole
+# batch (4,352 rows) made MSR-HER 3.3-3.8x slower than HER on Reach; 544 rows keep it under 1.5x
+# (benchmarks/results/msr_cpu-reach-cpu-2core.json) with the grid D_KL still under half of HER's
+# (benchmarks/results/msr_continuity-reach-cpu-2core.json). An accelerator runs the whole batch.
+CPU_MSR = {("sac", "panda"): dict(batch_fraction=0.125)}
 # Env steps per seed of the accelerator shape, per (algo, task).
 ACCELERATOR_STEPS = {("ppo", "reach"): 10_000_000, ("ppo", "push"): 20_000_000, ("sac", "reach"): 1_500_000,
                      ("her", "reach"): 1_500_000, ("sac", "push"): 10_000_000, ("her", "push"): 10_000_000}
@@ -51,7 +60,7 @@ def shape_for(shape: str = "auto", platform: str | None = None) -> str:
 def _ppo(family: str, name: str) -> PPOConfig:
     if family == "vvc":
         cfg = PPOConfig(hidden=(128, 128), gamma=0.995, minibatch_size=4096, n_steps=512, anneal_lr=True,
-                        epochs=5, num_envs=64, total_steps=200_000_000, chunk_steps=64 * 512 * 4)
+                        epochs=5, num_envs=64, total_steps=200_000_000, chunk_steps=64 * 512)
     else:
         cfg = PPOConfig(hidden=(256, 256), gamma=0.95, minibatch_size=512, n_steps=512, epochs=5,
                         num_envs=16, total_steps=10_000_000, chunk_steps=16 * 512 * 8)
@@ -86,8 +95,10 @@ def _sac(family: str, task: str, name: str, her: bool) -> SACConfig:
         return dataclasses.replace(cfg, num_envs=16, updates_per_step=2, learning_starts=2_000,
                                    init_alpha=0.1, total_steps=400_000 if task == "reach" else 2_000_000,
                                    chunk_steps=16 * 1_000)
+    # VVC: 16 envs of the JSBSim pool; a chunk of 500 vector steps (8,000 env steps) is under a minute
+    # on 2 cores (tests/test_presets.py bounds every CPU chunk).
     return dataclasses.replace(cfg, num_envs=16, updates_per_step=4, learning_starts=10_240,
-                               chunk_steps=16 * 1_000)
+                               chunk_steps=16 * 500)
 
 
 def preset(algo: str, family: str, task: str, name: str = "fast", msr: MSRConfig = MSRConfig(),
@@ -105,4 +116,13 @@ def preset(algo: str, family: str, task: str, name: str = "fast", msr: MSRConfig
         cfg = dataclasses.replace(cfg, **ACCELERATOR[kind, family])
         if (algo, task) in ACCELERATOR_STEPS:
             cfg = dataclasses.replace(cfg, total_steps=ACCELERATOR_STEPS[algo, task])
-    return dataclasses.replace(cfg, msr=msr)
+    return dataclasses.replace(cfg, msr=_msr(msr, kind, family, name, shape))
+
+
+def _msr(msr: MSRConfig, kind: str, family: str, name: str, shape: str) -> MSRConfig:
+    """`msr` with the batch share the preset's shape takes (`CPU_MSR`; the whole batch
+    elsewhere) where `msr` leaves it to the preset (None)."""
+    if msr.batch_fraction is not None:
+        return msr
+    own = CPU_MSR.get((kind, family), {}) if name == "fast" and shape == "cpu" else {}
+    return dataclasses.replace(msr, **{"batch_fraction": 1.0, **own})

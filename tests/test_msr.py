@@ -768,7 +768,7 @@ def test_batch_fraction_is_refused_in_one_line_where_it_cannot_hold():
         MSRConfig(margin="batch", batch_fraction=0.5)
     with pytest.raises(ValueError, match="key is required when batch_fraction < 1"):
         msr_loss(mlp_policy, params, obs, goal, None, perturbations=pert, batch_fraction=0.5)
-    assert MSRConfig().batch_fraction == 1.0
+    assert MSRConfig().batch_fraction is None  # the preset chooses; the whole batch without one
     # The smallest fraction still takes one row; one row of M = 8 at 1/8.
     loss, info = msr_loss(mlp_policy, params, obs, goal, key, epsilon=0.1, batch_fraction=1e-6)
     assert info["clean_mean"].shape == (1, A) and np.isfinite(float(loss))

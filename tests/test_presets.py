@@ -1,6 +1,7 @@
 """The fast preset fits the machine: its shape follows JAX's backend (or --shape), the paper
 preset is the paper's everywhere, and config.json records the shape; the compile cache."""
 
+import dataclasses
 import json
 
 import jax
@@ -9,6 +10,7 @@ import pytest
 import train
 from msr_jax import presets
 from msr_jax.experiment import Experiment, to_json
+from msr_jax.msr import MSRConfig, subsample_rows
 from msr_jax.runner import compile_cache
 
 
@@ -25,9 +27,29 @@ def test_the_fast_preset_takes_its_shape_from_the_backend(algo, task):
         assert (cpu.algo.num_envs, cpu.algo.updates_per_step, cpu.algo.batch_size) == (16, 2, 256)
         assert (gpu.algo.num_envs, gpu.algo.updates_per_step, gpu.algo.batch_size) == (512, 8, 2048)
     assert gpu.algo.total_steps == presets.ACCELERATOR_STEPS[algo, task]
-    # Everything but the shape is the same algorithm.
-    for field in ("gamma", "lr", "hidden", "msr"):
+    # Everything but the shape is the same algorithm; MSR runs on a subsample of rows on a CPU.
+    for field in ("gamma", "lr", "hidden"):
         assert getattr(cpu.algo, field) == getattr(gpu.algo, field)
+    assert dataclasses.replace(cpu.algo.msr, batch_fraction=1.0) == gpu.algo.msr
+    assert (cpu.algo.msr.batch_fraction, gpu.algo.msr.batch_fraction) == ((1.0, 1.0) if algo == "ppo" else (0.125, 1.0))
+
+
+def test_the_cpu_shape_runs_msr_on_an_eighth_of_the_batch_unless_told():
+    """SAC/HER's CPU shape: N = 16 on 32 of the 256 rows; an explicit batch fraction (the command
+    line's, or a library caller's) is kept, 1 included."""
+    exp, _ = train.parse(["--algo", "her", "--task", "reach", "--msr", "--shape", "cpu"])
+    msr = exp.algo.msr
+    assert (msr.enabled, msr.num_perturbations, msr.batch_fraction) == (True, 16, 0.125)
+    assert subsample_rows(exp.algo.batch_size, msr.batch_fraction) == 32
+    exp, _ = train.parse(["--algo", "her", "--task", "reach", "--msr", "--shape", "cpu", "--algo.msr.batch-fraction",
+                          "1"])
+    assert exp.algo.msr.batch_fraction == 1.0
+    given = Experiment.from_preset("sac", "push", msr=MSRConfig(enabled=True, batch_fraction=1.0), shape="cpu")
+    assert given.algo.msr.batch_fraction == 1.0
+    # The paper preset, the accelerator shape and the other tasks take the whole batch.
+    for algo, task, preset, shape in (("her", "reach", "paper", "cpu"), ("her", "reach", "fast", "accelerator"),
+                                      ("her", "point", "fast", "cpu"), ("sac", "vvc", "fast", "cpu")):
+        assert Experiment.from_preset(algo, task, preset, msr=True, shape=shape).algo.msr.batch_fraction == 1.0
 
 
 @pytest.mark.parametrize("algo", ["sac", "her", "ppo"])
@@ -69,8 +91,6 @@ def test_the_compile_cache_goes_to_a_user_dir_unless_jax_is_told_otherwise(tmp_p
 
 
 def test_a_run_shorter_than_a_chunk_is_one_chunk_of_its_own_length():
-    import dataclasses
-
     from msr_jax.agents.common import chunk_layout
 
     # The paper preset's SAC chunk is 10,000 steps: 64 asked are 64 trained, in one chunk.

@@ -110,6 +110,11 @@ def validate_msr_epsilon(msr: MSRConfig, goal_dim: int) -> None:
 MSR_OFF = {"msr_loss": 0.0, "msr_kl": 0.0, "msr_active": 0.0}
 
 
+def whole_or(fraction: float | None) -> float:
+    """The batch share MSR runs on: `fraction`, or the whole batch for None (no preset chose)."""
+    return 1.0 if fraction is None else fraction
+
+
 def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
     """(L_MSR, its diagnostics) of the actor `params` on the batch (obs, goal)."""
     low = jnp.asarray(spec.goal_low, jnp.float32) if msr.clip_to_goal_box else None
@@ -118,7 +123,7 @@ def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
         policy_fn, params, obs, goal, key,
         epsilon=hp["epsilon"], beta=hp["beta"], num_perturbations=msr.num_perturbations, strength=hp["strength"],
         goal_low=low, goal_high=high, margin=msr.margin, stop_gradient_clean=msr.stop_gradient_clean,
-        precision=msr.precision, widen_box=msr.widen_goal_box, batch_fraction=msr.batch_fraction,
+        precision=msr.precision, widen_box=msr.widen_goal_box, batch_fraction=whole_or(msr.batch_fraction),
     )
     return loss, {"msr_loss": loss, "msr_kl": info["kl_mean"], "msr_active": info["active_fraction"]}
 
