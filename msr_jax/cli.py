@@ -102,7 +102,8 @@ def main(argv=None) -> dict:
     if distributed.is_main():
         print(ex.describe(exp, agent))
     try:
-        return run(agent, env, exp.run, config=ex.to_json(exp), resume=resume, lock=lock)
+        return run(agent, env, exp.run, config=ex.to_json(exp), resume=resume, lock=lock,
+                   msr_hp=exp.msr_hparams(env.spec))  # a sweep's runs (a reproduce run dir resumed here)
     except (TrainingDiverged, CheckpointError, RunIOError) as err:
         _fail(err, 1)
     except ValueError as err:  # found once the run dir is read (e.g. --total-steps below what it trained)

@@ -26,6 +26,7 @@ import tyro
 from envs.registry import BACKENDS, TASKS, check_backend, task_info
 from envs.vvc.pool import FLYCRAFT, VVCSemantics
 from msr_jax import presets
+from msr_jax.agents.common import stack_msr_hparams
 from msr_jax.agents.ppo import PPOConfig
 from msr_jax.agents.sac import SACConfig
 from msr_jax.msr import MSRConfig
@@ -34,7 +35,12 @@ from msr_jax.runner.jsonable import to_jsonable
 
 CONFIG_VERSION = 2
 ALGOS = ("sac", "her", "ppo")
-ALGO_NAMES = {"sac": "GC-SAC", "her": "HER", "ppo": "GC-PPO"}
+ALGO_NAMES = {"sac": "GC-SAC", "her": "HER", "ppo": "GC-PPO"}  # the paper's names
+
+
+def paper_name(algo: str, msr: bool) -> str:
+    """The paper's name of `algo` with or without MSR: GC-PPO, MSR-GC-PPO, HER, MSR-HER..."""
+    return ("MSR-" if msr else "") + ALGO_NAMES[algo]
 
 
 AlgoConfig = Union[SACConfig, PPOConfig]
@@ -58,6 +64,11 @@ class Experiment:
     vvc: VVCSemantics = VVCSemantics()
     """The vvc task's rules where ours and the authors' FlyCraft code differ (docs/tasks.md); the paper
     preset takes the authors'."""
+    sweep: Annotated[tuple[MSRConfig, ...], tyro.conf.Suppress] = ()
+    """Each run's own MSR config, one per seed-axis run, where the runs of one program differ (a sweep of
+    ε', β or λ; a row beside its MSR twin, MSR off in one half): the record of what each run trained with.
+    They share `algo.msr.static()`, and `algo.msr` is then the first with MSR on (`with_sweep`). Empty:
+    every run trains with `algo.msr`."""
 
     def __post_init__(self):
         info = task_info(self.task)
@@ -69,6 +80,8 @@ class Experiment:
                              "seed per run")
         if self.task != "vvc" and self.vvc != VVCSemantics():
             raise ValueError(f"--vvc.*: options of the vvc task, not of {self.task}")
+        if self.sweep:
+            _check_sweep(self.sweep, self.algo.msr, self.run.num_seeds)
 
     def env_options(self) -> dict:
         """The task's own options for `make_env`."""
@@ -118,6 +131,33 @@ class Experiment:
     def with_run(self, **changes) -> Experiment:
         return dataclasses.replace(self, run=dataclasses.replace(self.run, **changes))
 
+    def with_sweep(self, sweep) -> Experiment:
+        """One MSR config per run (`sweep`), on as many seed-axis runs; `algo.msr` becomes the
+        first with MSR on (the program compiles MSR where any run has it)."""
+        sweep = tuple(sweep)
+        first = next((m for m in sweep if m.enabled), sweep[0])
+        exp = dataclasses.replace(self, algo=dataclasses.replace(self.algo, msr=first), sweep=())
+        return dataclasses.replace(exp, run=dataclasses.replace(self.run, num_seeds=len(sweep)), sweep=sweep)
+
+    @property
+    def msr_per_run(self) -> tuple[MSRConfig, ...]:
+        """The MSR config each seed-axis run trains with."""
+        return self.sweep or (self.algo.msr,) * self.run.num_seeds
+
+    def msr_hparams(self, spec):
+        """The traced MSR hyper-parameters of a sweep's runs for the run loop (`run(msr_hp=...)`),
+        stacked on the run axis; None without a sweep (every run's are `algo.msr`'s)."""
+        return stack_msr_hparams(self.sweep, spec) if self.sweep else None
+
+
+def _check_sweep(sweep, msr: MSRConfig, num_seeds: int) -> None:
+    if len(sweep) != num_seeds:
+        raise ValueError(f"sweep: needs one MSR config per run ({num_seeds}), got {len(sweep)}")
+    if any(m.static() != msr.static() for m in sweep):
+        raise ValueError("sweep: the runs of one program differ only in ε', β, λ and whether MSR is on")
+    if msr != next((m for m in sweep if m.enabled), sweep[0]):
+        raise ValueError("sweep: algo.msr must be the first run's with MSR on (Experiment.with_sweep)")
+
 
 # What a resumed run may take from the command line (config.json then records it); any other
 # change is refused. A larger --total-steps trains the run on (PPO's decaying learning rate, where
@@ -127,15 +167,21 @@ RESUMABLE = ("algo.total_steps", "run.progress", "run.time_budget", "run.compile
              "run.target_success", "run.log", "run.devices", "run.kl_direction")
 
 
+def rounded_steps(exp: Experiment, num_chunks: int, steps_per_chunk: int) -> str:
+    """Why `num_chunks` chunks of `steps_per_chunk` env steps train more than `exp` asked ('' where they don't)."""
+    asked = exp.algo.total_steps
+    if num_chunks * steps_per_chunk == asked:
+        return ""
+    unit = "rollouts" if isinstance(exp.algo, PPOConfig) else "vector steps"
+    return (f"asked {asked:,}: {num_chunks} chunks of {steps_per_chunk:,}, a whole number of {unit} of "
+            f"{exp.algo.num_envs} envs")
+
+
 def describe(exp: Experiment, agent) -> str:
     """The run's header: what will train, with the steps that will actually run."""
-    steps = agent.num_chunks * agent.steps_per_chunk
-    asked = exp.algo.total_steps
-    why = ("" if steps == asked else
-           f" (asked {asked:,}: {agent.num_chunks} chunks of {agent.steps_per_chunk:,}, a whole number of "
-           f"{'rollouts' if isinstance(exp.algo, PPOConfig) else 'vector steps'} of {exp.algo.num_envs} envs)")
-    return (f"{exp.name}: {steps:,} env steps per seed{why} × {exp.run.num_seeds} seed(s), preset {exp.preset} "
-            f"({exp.shape} shape)")
+    why = rounded_steps(exp, agent.num_chunks, agent.steps_per_chunk)
+    return (f"{exp.name}: {agent.num_chunks * agent.steps_per_chunk:,} env steps per seed{f' ({why})' if why else ''}"
+            f" × {exp.run.num_seeds} seed(s), preset {exp.preset} ({exp.shape} shape)")
 
 
 def _flag(path: str) -> str:
@@ -224,8 +270,10 @@ def from_json(data: dict) -> Experiment:
         raise ValueError(f"config version {data['version']} is newer than this msr-jax ({CONFIG_VERSION})")
     e = dict(data["experiment"])
     vvc = _dataclass_from(VVCSemantics, e["vvc"]) if "vvc" in e else VVCSemantics()  # runs before it: ours
+    sweep = tuple(_dataclass_from(MSRConfig, m) for m in e.get("sweep", ()))  # runs before it: no sweep recorded
     return Experiment(task=e["task"], backend=e["backend"], preset=e["preset"], shape=e.get("shape", "cpu"),
-                      algo=_algo_from(data["algo"], e["algo"]), run=_dataclass_from(RunConfig, e["run"]), vvc=vvc)
+                      algo=_algo_from(data["algo"], e["algo"]), run=_dataclass_from(RunConfig, e["run"]), vvc=vvc,
+                      sweep=sweep)
 
 
 def load(run_dir: str | Path, for_resume: bool = False) -> Experiment:

@@ -24,7 +24,7 @@ import dataclasses
 import math
 import numbers
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -429,7 +429,13 @@ class MSRConfig:
     widened per sample to take in its own goal (a relabelled goal outside the box is never
     moved further than its perturbation); ``widen_goal_box=False`` clips to the box itself,
     as the authors' code does (a relabelled goal outside it is moved onto it).
+
+    ε', β and λ (`TRACED`) are traced: the agents read them from the train state, one value per
+    run, so runs that differ only in them (a sweep; a row and its MSR twin, whose plain half has
+    MSR off, i.e. λ = 0) train in one vmapped program. The other fields fix that program (`static`).
     """
+
+    TRACED: ClassVar[tuple[str, ...]] = ("epsilon", "beta", "strength")
 
     enabled: bool = False
     epsilon: tuple[float, ...] | float | None = None
@@ -482,3 +488,9 @@ class MSRConfig:
                 raise ValueError(f"MSRConfig.{name} must be True or False, got {getattr(self, name)!r}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"MSRConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
+
+    def static(self) -> MSRConfig:
+        """What fixes the compiled program: this config with the traced fields and `enabled` (a run
+        of a program with MSR may have it off) at their defaults. Runs of one program share it."""
+        defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in (*self.TRACED, "enabled")}
+        return dataclasses.replace(self, **defaults)

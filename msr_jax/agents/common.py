@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from msr_jax.msr import MSRConfig, msr_loss
@@ -92,10 +93,19 @@ class EpisodeStats:
 
 
 def msr_hparams(msr: MSRConfig, spec) -> dict:
-    """The traced MSR hyper-parameters (vmappable: one value per run)."""
+    """The traced MSR hyper-parameters of one run (`MSRConfig.TRACED`, the task's ε' where it
+    is None): the leaves `TrainState.msr_hp` holds. A run with MSR off has λ = 0, which a
+    program with MSR leaves out of that run's gradient (`add_msr_grad`)."""
     eps = spec.msr_epsilon if msr.epsilon is None else msr.epsilon
     eps = jnp.broadcast_to(jnp.asarray(eps, jnp.float32), (spec.goal_dim,))
-    return {"epsilon": eps, "beta": jnp.float32(msr.beta), "strength": jnp.float32(msr.strength)}
+    strength = msr.strength if msr.enabled else 0.0
+    return {"epsilon": eps, "beta": jnp.float32(msr.beta), "strength": jnp.float32(strength)}
+
+
+def stack_msr_hparams(configs: Sequence[MSRConfig], spec) -> dict:
+    """`msr_hparams` of each run's config on a leading run axis: what a sweep's vmapped init takes."""
+    hps = [msr_hparams(m, spec) for m in configs]
+    return jax.tree.map(lambda *x: np.stack([np.asarray(y) for y in x]), *hps)
 
 
 def validate_msr_epsilon(msr: MSRConfig, goal_dim: int) -> None:
