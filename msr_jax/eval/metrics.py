@@ -7,6 +7,7 @@ the tests' oracle), so a metric changes in one place.
 - `grid_axes` / `adjacent_grid`: the size × size grid of goals g + ε over two goal dims.
 - `cell_kl`: D_KL per grid cell over the states of a goal's trajectory, in either of
   `KL_DIRECTIONS`; `grid_summary`: the grids and their means over the achievable goals.
+- `nan_mean_std`: a metric's mean and std over seeds, as summary.json and the tables give them.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from msr_jax.distributions import gaussian_kl
 
@@ -140,3 +142,14 @@ def grid_summary(kl, gap, succ, valid, axes, size: int) -> dict:
         "num_achievable": count,
         "valid": valid,
     }
+
+
+# --------------------------------------------------------------------------- over seeds
+
+
+def nan_mean_std(v) -> tuple[float, float]:
+    """Mean and population std over seeds, ignoring NaN (a seed with no finished episode); NaN if none."""
+    v = np.asarray(v, np.float64)
+    if not np.isfinite(v).any():
+        return float("nan"), float("nan")
+    return float(np.nanmean(v)), float(np.nanstd(v))

@@ -4,7 +4,9 @@
 tensorboardX (`tensorboard --logdir runs/`); `--log wandb` logs to Weights & Biases
 (the `wandb` extra; offline unless `WANDB_MODE` says otherwise, so nothing needs an
 account); `--log none` writes neither. Every number of a `metrics.csv` row is one
-scalar, tagged by its column, at step `env_steps`, on the host between chunks.
+scalar, tagged by its column, at step `env_steps`, on the host between chunks. A run whose
+groups (a row and its MSR twin) each have a metrics.csv gives TensorBoard one run per group
+(its sub-dir); W&B, which holds one run per process, a section per group (`<group>/<column>`).
 """
 
 from __future__ import annotations
@@ -57,18 +59,20 @@ class Logger:
             self._wandb = wandb.init(dir=str(run_dir), name=Path(run_dir).name, config=config or {},
                                      resume="allow", reinit=True)
 
-    def write(self, row: dict) -> None:
+    def write(self, row: dict, prefix: str = "") -> None:
+        """The row's numbers at its step, tagged `prefix + column` (a group's section of a shared run)."""
         scalars = _scalars(row)
         step = int(scalars.get("env_steps", row.get("chunk", 0)))
         if self._tb is not None:
             for tag, x in scalars.items():
-                self._tb.add_scalar(tag, x, step)
+                self._tb.add_scalar(prefix + tag, x, step)
             self._tb.flush()
         if self._wandb is not None:
-            self._wandb.log(scalars, step=step)
+            self._wandb.log({prefix + k: x for k, x in scalars.items()}, step=step)
 
     def close(self) -> None:
         if self._tb is not None:
             self._tb.close()
         if self._wandb is not None:
             self._wandb.finish()
+        self._tb = self._wandb = None

@@ -5,7 +5,9 @@ chunk the loop checks that losses and parameters are finite, writes one row of
 `metrics.csv` (mean and std over seeds; a deterministic function of config and
 seed), the same scalars to TensorBoard or W&B (`--log`), and one row of `timing.csv`
 (wall clock), advances a progress bar, and every
-`checkpoint_every` chunks saves the whole train state. SIGINT/SIGTERM finish
+`checkpoint_every` chunks saves the whole train state. Runs that are different things
+trained in one program (a row and its MSR twin, a sweep's values) are `groups`: each gets
+its own metrics.csv, TensorBoard run and curves in `<run_dir>/<group>/`. SIGINT/SIGTERM finish
 the chunk in flight, save a checkpoint and exit; `resume=True` continues from
 the latest checkpoint. At the end the deterministic policy of every seed is
 evaluated, and `summary.json` and the final actor parameters are written.
@@ -30,6 +32,7 @@ from flax import serialization
 
 from msr_jax.agents.common import seed_map
 from msr_jax.eval.evaluator import Evaluator
+from msr_jax.eval.metrics import nan_mean_std
 from msr_jax.runner import distributed
 from msr_jax.runner.config import RunConfig
 from msr_jax.runner.devices import (
@@ -93,13 +96,68 @@ class Compiling:
         return self._out
 
 
-def _seed_stats(metrics: dict) -> dict:
-    """Mean over seeds of every metric; the headline ones also get their std."""
+def _seed_stats(metrics: dict, runs=None) -> dict:
+    """Mean over seeds (those in `runs`, default all) of every metric; the headline ones also get their std."""
     row = {}
     for k, v in metrics.items():
-        row[k], std = nan_mean_std(v)
+        row[k], std = nan_mean_std(v if runs is None else np.asarray(v)[runs])
         if k in HEADLINE:
             row[k + "_std"] = std
+    return row
+
+
+def check_groups(groups: dict | None, num_seeds: int) -> None:
+    """One-line ValueError for groups that are not names of sub-dirs over runs of the seed axis."""
+    for name, runs in (groups or {}).items():
+        if not name or name.startswith(".") or "/" in name or name == "checkpoints":
+            raise ValueError(f"groups: {name!r} cannot name a sub-dir of the run dir")
+        if not runs or any(not 0 <= r < num_seeds for r in runs):
+            raise ValueError(f"groups: {name!r} needs runs in 0 .. {num_seeds - 1}, got {list(runs)}")
+
+
+@dataclasses.dataclass
+class _Stream:
+    """Where one group's chunk scalars go (the whole run's, with `runs` None)."""
+
+    runs: list | None
+    csv: CsvLog
+    logger: Logger
+    prefix: str = ""  # tags of a logger the groups share (W&B holds one run per process)
+
+    def write(self, metrics: dict, ev: dict | None, periodic: bool, i: int) -> dict:
+        row = _chunk_row(metrics, ev, periodic, i, self.runs)
+        _io(self.csv.write, row)
+        _io(self.logger.write, row, self.prefix)
+        return row
+
+
+def _streams(cfg: RunConfig, path: Path, start: int, groups: dict | None, log) -> list[_Stream]:
+    """metrics.csv and a TensorBoard / W&B run in the run dir, or one of each per group under it."""
+    if not groups:
+        return [_Stream(None, CsvLog(path / "metrics.csv", start, log), Logger(cfg.log, path))]
+    shared = Logger(cfg.log, path) if cfg.log == "wandb" else None
+    out = []
+    for name, runs in groups.items():
+        (path / name).mkdir(parents=True, exist_ok=True)
+        out.append(_Stream(list(runs), CsvLog(path / name / "metrics.csv", start, log),
+                           shared or Logger(cfg.log, path / name), f"{name}/" if shared else ""))
+    return out
+
+
+def _close(streams: list[_Stream]) -> None:
+    for stream in streams:
+        stream.csv.close()
+    for logger in {id(s.logger): s.logger for s in streams}.values():  # W&B's is shared by the groups
+        logger.close()
+
+
+def _chunk_row(metrics: dict, ev: dict | None, periodic: bool, i: int, runs=None) -> dict:
+    """One metrics.csv row over the seeds in `runs`: the chunk's metrics and, with the periodic
+    evaluation on, its eval_* columns (NaN where it was not due)."""
+    row = {"chunk": i, **_seed_stats(metrics, runs)}
+    if periodic:
+        row.update({"eval_" + name: _seed_stats({name: ev[name]}, runs)[name]
+                    if ev is not None and name in ev else float("nan") for name in PERIODIC})
     return row
 
 
@@ -126,23 +184,16 @@ def _nonfinite(state, metrics):
     return out
 
 
-def nan_mean_std(v) -> tuple[float, float]:
-    """Mean and population std over seeds, ignoring NaN (a seed with no finished episode); NaN if none."""
-    v = np.asarray(v, np.float64)
-    if not np.isfinite(v).any():
-        return float("nan"), float("nan")
-    return float(np.nanmean(v)), float(np.nanstd(v))
-
-
 def heatmap_name(seed: int, multiplier: float, multipliers: int, seeds: tuple = (0,)) -> str:
     """heatmap[_s<seed>][_x<m>].png: the seed where several are drawn, the multiplier where a task has several."""
     return ("heatmap" + ("" if seeds == (0,) else f"_s{seed}") + ("" if multipliers == 1 else f"_x{multiplier:g}")
             + ".png")
 
 
-def _plots(path: Path, grids, seeds: dict | None = None, spec=None) -> None:
+def _plots(path: Path, grids, seeds: dict | None = None, spec=None, groups: dict | None = None) -> None:
     """Heatmaps of the adjacent grids of `seeds` ({run index: name}; default run 0, named
-    after the run dir) and the training curves; `spec` (the env's GoalSpec) names δ."""
+    after the run dir) and the training curves (each group's in its sub-dir); `spec` (the
+    env's GoalSpec) names δ."""
     from msr_jax.eval import plots
 
     seeds = seeds or {0: path.name}
@@ -157,10 +208,11 @@ def _plots(path: Path, grids, seeds: dict | None = None, spec=None) -> None:
                                title=f"{name} (run {seed}): goals g + ε, ε on an 11 × 11 grid of ±{m:g}·δ "
                                      f"in goal dims {dims[0]}, {dims[1]}{delta}; mean over achievable g",
                                dim_names=(f"ε[{dims[0]}]", f"ε[{dims[1]}]"))
-    try:
-        plots.training_curves(path / "metrics.csv", path / "curves.png", title=path.name)
-    except ValueError:
-        pass  # no plottable column yet
+    for where, title in ([(path / g, f"{path.name}: {g}") for g in groups] if groups else [(path, path.name)]):
+        try:
+            plots.training_curves(where / "metrics.csv", where / "curves.png", title=title)
+        except ValueError:
+            pass  # no plottable column yet
 
 
 @contextmanager
@@ -193,7 +245,7 @@ class Trained:
     train_time_s: float = 0.0
     compile_time_s: float = 0.0
     chunk_s: list = dataclasses.field(default_factory=list)  # the chunks trained in this process
-    msr_active_max: float = 0.0  # the largest hinge-active fraction of any chunk
+    msr_active_max: object = 0.0  # per run, the largest hinge-active fraction of any chunk
     traces: int = 0  # compilations of the chunk
 
 
@@ -213,7 +265,8 @@ def _import_in_background(module: str) -> threading.Thread:
 
 
 def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool = False, msr_hp=None,
-        seed_index=None, heatmap_seeds: dict | None = None, lock: RunDirLock | None = None, log=print) -> dict:
+        seed_index=None, heatmap_seeds: dict | None = None, groups: dict | None = None,
+        lock: RunDirLock | None = None, log=print) -> dict:
     """Train `cfg.num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`, in
     `cfg.run_dir` (locked for the run; pass `lock` when the caller holds it), then
     evaluate them and write the summary; `config` is what config.json records.
@@ -225,6 +278,9 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     seed start from the same key and are evaluated on the same goals, so they
     differ only by their hyper-parameters. `heatmap_seeds`: {run index: name} of the
     runs whose adjacent grids are drawn (default: run 0, named after the run dir).
+    `groups`: {name: run indices} of runs that are different things (a row and its MSR
+    twin, a sweep's values): each gets its own metrics.csv, TensorBoard run and
+    curves.png in `<run_dir>/<name>/`, and its own line in the summary printed at the end.
 
     `cfg.time_budget`: stop after the first chunk that ends past that many minutes of
     training (compilation before it and the evaluation after it come on top),
@@ -234,6 +290,7 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         raise ValueError("run: needs cfg.run_dir")
     if not env.vmappable and cfg.num_seeds != 1:
         raise ValueError("num_seeds: a host-simulated env trains one seed per run")
+    check_groups(groups, cfg.num_seeds)
     if not env.vmappable and jax.process_count() > 1 and agent.host_mesh is None:
         raise ValueError("several processes: a host-simulated env needs its simulators split over them; build the "
                          "agent with msr_jax.experiment.make_agent")
@@ -261,7 +318,7 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         with Reporter(cfg.progress and main, log) as rep:
             try:
                 trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume,
-                                     rep=rep, t_start=t_start, checkpoints=Path(cfg.run_dir))
+                                     rep=rep, t_start=t_start, checkpoints=Path(cfg.run_dir), groups=groups)
             finally:
                 final.wait()
                 plotting.join()
@@ -271,24 +328,52 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - t_start, before=before)
             summary["eval_timings"] = dict(final.timings)
-            write_results(path, params, summary, grids, heatmap_seeds, env.spec)
+            if groups:
+                summary["groups"] = {name: list(runs) for name, runs in groups.items()}
+            write_results(path, params, summary, grids, heatmap_seeds, env.spec, groups)
     finally:
         if own:
             lock.release()
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
-    log(_summary_line(summary, cfg, agent, path))
+    log(_summary_line(summary, cfg, agent, path, trained, msr_hp, groups))
     return {"summary": summary, "state": trained.state}
 
 
-def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path) -> str:
-    msr = ""
-    if agent.msr:
-        msr = (f"  MSR KL {summary['train_msr_kl']:.3g}, hinge active {100 * summary['train_msr_active']:.1f} %"
-               + ("" if summary["msr_ever_active"] else " (never active: KL stayed below β; MSR changed nothing)"))
-    return (f"success {summary['success_rate']:.3f} ± {summary['success_rate_std']:.3f}  "
-            f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}{msr}\n"
-            f"{summary['steps']:,} steps per seed × {cfg.num_seeds} seed(s) in {summary['wall_time_s']:.0f} s "
+def _result_line(summary: dict, agent, trained: Trained, msr_hp, runs=None) -> str:
+    """Success, J and (where MSR acts) its strength, over the seeds in `runs` (default all)."""
+    per_seed, last = summary["per_seed"], summary.get("final_chunk_per_seed", {})
+
+    def stat(v):
+        return nan_mean_std(v if runs is None else np.asarray(v, np.float64)[runs])
+
+    (succ, succ_sd), (ret, ret_sd) = stat(per_seed["success_rate"]), stat(per_seed["return_mean"])
+    line = f"success {succ:.3f} ± {succ_sd:.3f}  J {ret:.2f} ± {ret_sd:.2f}"
+    strength = None if msr_hp is None else np.asarray(msr_hp["strength"])
+    if not agent.msr or (strength is not None and not (strength if runs is None else strength[runs]).any()):
+        return line  # no run here adds L_MSR (λ = 0: the MSR-off half of a twin)
+    if runs is None:
+        ever = summary["msr_ever_active"]
+    else:  # this process's chunks only: a resumed group's earlier sessions are not known per group
+        active = np.broadcast_to(np.asarray(trained.msr_active_max), (len(per_seed["success_rate"]),))
+        ever = bool(active[runs].max() > 0)
+    kl, hinge = stat(last.get("msr_kl", [np.nan]))[0], stat(last.get("msr_active", [np.nan]))[0]
+    return (line + f"  MSR KL {kl:.3g}, hinge active {100 * hinge:.1f} %"
+            + ("" if ever else " (never active: KL stayed below β; MSR changed nothing)"))
+
+
+def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path, trained: Trained, msr_hp=None,
+                  groups: dict | None = None) -> str:
+    if groups:
+        lines = [f"{name} ({len(runs)} seed{'s' if len(runs) != 1 else ''}): "
+                 + _result_line(summary, agent, trained, msr_hp, list(runs)) for name, runs in groups.items()]
+        sizes = {len(r) for r in groups.values()}
+        seeds = (f"{sizes.pop()} seed(s) for each of {', '.join(groups)}" if len(sizes) == 1 else
+                 ", ".join(f"{len(r)} seed(s) for {name}" for name, r in groups.items()))
+    else:
+        lines, seeds = [_result_line(summary, agent, trained, msr_hp)], f"{cfg.num_seeds} seed(s)"
+    return ("\n".join(lines) + "\n"
+            f"{summary['steps']:,} steps per seed × {seeds} in {summary['wall_time_s']:.0f} s "
             f"(compile {summary['compile_time_s']:.0f} s, training {summary['train_time_s']:.0f} s, evaluation "
             f"{summary['eval_time_s']:.0f} s); {summary['steps_per_second']:,.0f} env steps/s over all seeds\n"
             f"results in {path}/")
@@ -296,7 +381,7 @@ def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path) -> str:
 
 def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
                resume=False, rep: Reporter | None = None, t_start: float | None = None,
-               checkpoints: Path | None = None) -> Trained:
+               checkpoints: Path | None = None, groups: dict | None = None) -> Trained:
     """The chunks, each followed by the finiteness check, the CSV rows, the progress, a
     checkpoint when due, and the signal, time-budget and target checks. The chunk and
     `final` compile in background threads from the start, beside the init (XLA compiles
@@ -332,8 +417,7 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
         raise
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
     periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
-    logs = (CsvLog(path / "metrics.csv", start, rep.line), CsvLog(path / "timing.csv", start, rep.line),
-            Logger(cfg.log, path))
+    timing, streams = CsvLog(path / "timing.csv", start, rep.line), _streams(cfg, path, start, groups, rep.line)
     out = Trained(state, start, start)
     try:
         with _stop_on_signals() as stop:
@@ -347,7 +431,7 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
                 out.state, metrics = compiled(out.state)
                 metrics = _checked(out.state, metrics, i, ckpt)
                 dt = time.perf_counter() - t0
-                row = _log_chunk(agent, cfg, out, logs, periodic, run_keys, i, metrics, dt, t_start)
+                row = _log_chunk(agent, cfg, out, timing, streams, periodic, run_keys, i, metrics, dt, t_start)
                 eta = (agent.num_chunks - i - 1) * float(np.mean(out.chunk_s))
                 rep.chunk(i, agent.num_chunks, (i + 1) * agent.steps_per_chunk,
                           agent.num_chunks * agent.steps_per_chunk, row["rate"], row["return_mean"],
@@ -357,8 +441,8 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
         out.train_time_s = float(np.sum(out.chunk_s))
     finally:
         chunk.wait()
-        for f in logs:
-            f.close()
+        timing.close()
+        _close(streams)
         ckpt.close()
     out.traces = chunk_fn.traces
     return out
@@ -390,22 +474,21 @@ def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, 
     return state, start, ckpt
 
 
-def _log_chunk(agent, cfg: RunConfig, out: Trained, logs, periodic, run_keys, i: int, metrics, dt: float,
-               t_start: float) -> dict:
-    """Record chunk i: its rate, the periodic evaluation where due, one row of metrics.csv
-    and one of timing.csv; returns the row (with its rate over all seeds)."""
+def _log_chunk(agent, cfg: RunConfig, out: Trained, timing: CsvLog, streams: list[_Stream], periodic, run_keys,
+               i: int, metrics, dt: float, t_start: float) -> dict:
+    """Record chunk i: its rate, the periodic evaluation where due, one row of each metrics.csv
+    (the run's, or each group's) and one of timing.csv; returns the row over all seeds (with their rate)."""
     rate = agent.steps_per_chunk * cfg.num_seeds / dt
     out.chunk_s.append(dt)
-    row = {"chunk": i, **_seed_stats(metrics)}
-    out.msr_active_max = max(out.msr_active_max, float(np.max(metrics.get("msr_active", 0.0))))
+    out.msr_active_max = np.maximum(out.msr_active_max, np.asarray(metrics.get("msr_active", 0.0), np.float64))
     t_eval = time.perf_counter()
-    if periodic is not None:
-        due = (i + 1) % cfg.eval_every == 0 or i + 1 == agent.num_chunks
-        row.update(_periodic_row(periodic, agent, out.state, run_keys(cfg.seed + 20_000 + i), due))
+    due = periodic is not None and ((i + 1) % cfg.eval_every == 0 or i + 1 == agent.num_chunks)
+    ev = _periodic_eval(periodic, agent, out.state, run_keys(cfg.seed + 20_000 + i)) if due else None
     eval_s = time.perf_counter() - t_eval
-    _io(logs[0].write, row)
-    _io(logs[2].write, row)
-    _io(logs[1].write, {"chunk": i, "wall_time_s": time.perf_counter() - t_start, "chunk_s": dt, "eval_s": eval_s,
+    for stream in streams:
+        stream.write(metrics, ev, periodic is not None, i)
+    row = _chunk_row(metrics, ev, periodic is not None, i)
+    _io(timing.write, {"chunk": i, "wall_time_s": time.perf_counter() - t_start, "chunk_s": dt, "eval_s": eval_s,
                         "steps_per_second": rate})
     out.last, out.done = metrics, i + 1
     return {**row, "rate": rate}
@@ -471,11 +554,9 @@ def _checked(state, metrics, i: int, ckpt) -> dict:
     return jax.device_get(distributed.gathered(metrics))
 
 
-def _periodic_row(periodic: Evaluator, agent, state, keys, due: bool) -> dict:
-    """eval_* columns of metrics.csv: the periodic evaluation where due, NaN elsewhere."""
-    ev = jax.device_get(periodic(on_one_device(agent.params_of(state)), keys)[0]) if due else None
-    return {"eval_" + name: _seed_stats({name: ev[name]})[name] if ev is not None and name in ev else float("nan")
-            for name in PERIODIC}
+def _periodic_eval(periodic: Evaluator, agent, state, keys) -> dict:
+    """The periodic evaluation's results per seed (metrics.csv's eval_* columns)."""
+    return jax.device_get(periodic(on_one_device(agent.params_of(state)), keys)[0])
 
 
 def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trained, params, run_keys,
@@ -528,12 +609,13 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
         **({"final_chunk_per_seed": {k: np.asarray(v).tolist() for k, v in last.items()}} if last else {}),
         "train_msr_kl": nan_mean_std(last.get("msr_kl", np.nan))[0],
         "train_msr_active": nan_mean_std(last.get("msr_active", np.nan))[0],
-        "msr_ever_active": trained.msr_active_max > 0 or bool(before and before.get("msr_ever_active")),
+        "msr_ever_active": bool(np.max(trained.msr_active_max) > 0) or bool(before and before.get("msr_ever_active")),
         "eval_time_s": eval_time_s,
         "eval_episodes": cfg.eval_episodes,
         "num_seeds": cfg.num_seeds,
         "steps": int(trained.done * agent.steps_per_chunk),  # per seed
         "planned_steps": int(total),
+        "steps_per_chunk": int(agent.steps_per_chunk),
         "stopped_by_time_budget": trained.out_of_time,
         "stopped_at_target_success": trained.reached_target,
         "resumed_at_chunk": trained.start,
@@ -554,8 +636,8 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
 
 
 def write_results(path: Path, params, summary: dict, grids, heatmap_seeds: dict | None = None,
-                  spec=None) -> None:
-    """summary.json, the final actor parameters, the heatmaps and the training curves."""
+                  spec=None, groups: dict | None = None) -> None:
+    """summary.json, the final actor parameters, the heatmaps and the training curves (each group's)."""
     _write(path / "summary.json", json.dumps(to_jsonable(summary), indent=2))
     _io((path / "params.msgpack").write_bytes, serialization.to_bytes(jax.device_get(params)))
-    _plots(path, grids, heatmap_seeds, spec)
+    _plots(path, grids, heatmap_seeds, spec, groups)
