@@ -29,7 +29,7 @@ import jax
 
 import envs
 from msr_jax.experiment import Experiment, build, to_json
-from msr_jax.reproduce import ROWS, parse_rows
+from msr_jax.plan import ROWS, parse_rows
 from msr_jax.runner import compile_cache
 from msr_jax.runner.devices import device_tag, machine_info
 from msr_jax.runner.loop import run

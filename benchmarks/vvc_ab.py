@@ -71,7 +71,7 @@ def read_run(run_dir: Path) -> dict | None:
 
 def stats(values: list[float]) -> dict:
     """Mean and population std over the seeds that have the value, as reproduce's tables."""
-    from msr_jax.reproduce import mean_std
+    from msr_jax.eval.table import mean_std
 
     values = [float("nan") if v is None else v for v in values]
     mean, std = mean_std(values)

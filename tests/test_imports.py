@@ -1,6 +1,7 @@
 """The packages' floors: imports run down, never up and never in a circle.
 
-    benchmarks -> train.py, msr_jax.cli -> msr_jax.experiment, presets, reproduce -> msr_jax.runner
+    benchmarks -> train.py, msr_jax.cli, msr_jax.reproduce -> msr_jax.plan -> msr_jax.experiment, presets
+    -> msr_jax.runner
     -> msr_jax.agents, msr_jax.eval -> the pure pieces (msr, distributions, networks, replay) -> envs
 
 Every module under msr_jax/ and envs/ is parsed (not imported) and every import in it counts,
@@ -23,7 +24,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("msr_jax", "envs")
 PURE = {f"msr_jax.{m}" for m in ("msr", "distributions", "networks", "replay")}
-CONFIG = {"msr_jax.experiment", "msr_jax.presets"}
+CONFIG = {"msr_jax.experiment", "msr_jax.presets", "msr_jax.plan"}
 ENTRY = {"msr_jax.cli", "msr_jax.reproduce"}
 
 
@@ -125,8 +126,13 @@ def test_the_runner_imports_no_config_and_no_entry_point():
     assert _arrows(lambda a: _under(a, "msr_jax.runner"), lambda b: b in CONFIG | ENTRY) == []
 
 
-def test_the_config_and_reproduce_never_import_the_command_line():
-    assert _arrows(lambda a: a in CONFIG | {"msr_jax.reproduce"}, lambda b: b == "msr_jax.cli") == []
+def test_the_config_and_the_plan_import_no_entry_point():
+    assert _arrows(lambda a: a in CONFIG, lambda b: b in ENTRY) == []
+
+
+def test_the_entry_points_import_each_other_only_to_run_one():
+    # `msr-reproduce` (msr_jax.cli.reproduce_command) runs reproduce's main; nothing else crosses
+    assert _arrows(lambda a: a in ENTRY, lambda b: b in ENTRY) == ["msr_jax.cli -> msr_jax.reproduce"]
 
 
 def test_nothing_in_the_packages_imports_train_or_benchmarks():
