@@ -261,3 +261,21 @@ def test_the_adversarial_sampler_changes_only_where_msr_measures_the_kl():
         MSRConfig(sampler="grid")
     with pytest.raises(ValueError, match="adversarial_steps must be an int >= 1"):
         MSRConfig(adversarial_steps=0)
+
+
+def test_the_tables_gain_the_worst_case_columns_where_the_runs_have_them():
+    from msr_jax.eval import table
+
+    def row(per_seed):
+        return table.RowResult(key="her", name="HER", per_seed=per_seed, steps=10, wall_time_s=1.0, run_dirs=[])
+
+    base = table.columns_for((1.0,))
+    plain = [row({"success_rate": [1.0, 0.5]})]
+    assert table.with_worst(base, plain, (1.0,)) == base
+    searched = [row({"success_rate": [1.0, 0.5], "kl_worst": [0.2, 0.4], "worst_adjacent_success_rate": [1.0, 0.0]})]
+    cols = table.with_worst(base, searched, (1.0,))
+    built = table.build_table(searched, cols, None, {})
+    got = built["rows"][0]["metrics"]
+    assert got["kl_worst"]["mean"] == pytest.approx(0.3) and got["kl_worst"]["std"] == pytest.approx(0.1)
+    assert got["worst_adjacent_success_rate"]["mean"] == pytest.approx(50.0)  # in per cent, as the paper's
+    assert [c.key for c in table.worst_columns((0.1, 1.0))][:2] == ["kl_worst_x0.1", "return_gap_worst_x0.1"]

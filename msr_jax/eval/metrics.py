@@ -8,6 +8,7 @@ the tests' oracle), so a metric changes in one place.
 - `cell_kl`: D_KL per grid cell over the states of a goal's trajectory, in either of
   `KL_DIRECTIONS`; `grid_summary`: the grids and their means over the achievable goals;
   `worst_summary`: the same means for each goal's worst-case neighbour (`msr_jax.worst_case`).
+- `nan_mean_std`: a metric's mean and std over seeds, as summary.json and the tables give them.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from msr_jax.distributions import gaussian_kl
 
@@ -150,3 +152,14 @@ def grid_summary(kl, gap, succ, valid, axes, size: int) -> dict:
         "num_achievable": count,
         "valid": valid,
     }
+
+
+# --------------------------------------------------------------------------- over seeds
+
+
+def nan_mean_std(v) -> tuple[float, float]:
+    """Mean and population std over seeds, ignoring NaN (a seed with no finished episode); NaN if none."""
+    v = np.asarray(v, np.float64)
+    if not np.isfinite(v).any():
+        return float("nan"), float("nan")
+    return float(np.nanmean(v)), float(np.nanstd(v))
