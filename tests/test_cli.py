@@ -94,6 +94,7 @@ def test_a_bad_option_in_a_fresh_process_is_refused_without_a_traceback(tmp_path
 def test_a_run_dir_holding_a_run_is_not_overwritten(tmp_path):
     run = tmp_path / "r"
     run.mkdir()
+    (run / ".msr-jax-run").write_text("")  # a run dir of ours
     (run / "summary.json").write_text("{}")
     p, _ = _cli("--run-dir", str(run))
     assert p.returncode == 2 and "already holds a run" in p.stderr
@@ -157,3 +158,42 @@ def _tensorboard_scalars(run_dir) -> dict:
             for v in event.summary.value:
                 out[(v.tag, event.step)] = v.simple_value
     return out
+
+
+def test_a_dir_that_is_not_a_run_of_ours_is_refused_untouched_even_with_overwrite(tmp_path):
+    mine = tmp_path / "d"
+    mine.mkdir()
+    (mine / "config.json").write_text('{"my": "settings"}')
+    for extra in ([], ["--overwrite"]):
+        err = _refused(mine, *extra)
+        assert err.startswith(f"error: run dir {mine}: not a run dir of msr-jax (it holds config.json)"), err
+    assert sorted(p.name for p in mine.iterdir()) == ["config.json"]  # not even a lock file
+    assert (mine / "config.json").read_text() == '{"my": "settings"}'
+
+
+def test_only_an_empty_marked_or_pre_mark_run_dir_is_reused_and_overwrite_clears_it_whole(tmp_path):
+    import shutil
+
+    from msr_jax.runner.rundir import MARK, RunDirError, prepare_run_dir
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert prepare_run_dir(empty) == empty and (empty / MARK).is_file()
+    (empty / "config.json").write_text("{}")  # a run of ours that stopped before its first chunk
+    prepare_run_dir(empty)
+    assert [p.name for p in empty.iterdir()] == [MARK]
+    # A run written before the mark: only a run's files and its own config.json.
+    old = tmp_path / "v1"
+    shutil.copytree(ROOT / "tests" / "data" / "v1-run", old)
+    with pytest.raises(RunDirError, match="already holds a run"):
+        prepare_run_dir(old)
+    (old / "heatmap.png").write_bytes(b"png")
+    (old / "events.out.tfevents.1.host").write_bytes(b"tb")
+    prepare_run_dir(old, overwrite=True)
+    assert [p.name for p in old.iterdir()] == [MARK]
+    # The same files beside one a run never writes: not ours, whatever the flag.
+    shutil.copytree(ROOT / "tests" / "data" / "v1-run", tmp_path / "v1b")
+    (tmp_path / "v1b" / "notes.txt").write_text("mine")
+    with pytest.raises(RunDirError, match="not a run dir of msr-jax"):
+        prepare_run_dir(tmp_path / "v1b", overwrite=True)
+    assert (tmp_path / "v1b" / "notes.txt").read_text() == "mine"

@@ -44,7 +44,7 @@ from msr_jax.runner.devices import (
 from msr_jax.runner.jsonable import to_jsonable
 from msr_jax.runner.logger import Logger
 from msr_jax.runner.progress import Reporter
-from msr_jax.runner.rundir import CsvLog, RunDirError, RunDirLock, open_run_dir, prepare_run_dir
+from msr_jax.runner.rundir import CsvLog, RunDirError, RunDirLock, claim, open_run_dir, prepare_run_dir
 
 __all__ = ["run", "train_loop", "RunDirError", "RunDirLock", "RunIOError", "TrainingDiverged", "open_run_dir",
            "prepare_run_dir", "nan_mean_std"]
@@ -242,6 +242,8 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     # scratch dir and only their shards of each checkpoint to the run dir.
     main = distributed.is_main()
     own = lock is None and main
+    if own and not resume:
+        claim(cfg.run_dir)  # before the lock file: a dir that is not ours is left as it was
     lock = RunDirLock(cfg.run_dir) if own else lock
     scratch = None if main else tempfile.mkdtemp(prefix="msr-jax-process-")
     log = log if main else (lambda *_: None)
