@@ -15,6 +15,10 @@ Installed with the package, `msr-train` is this same command line.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
+import os
+import re
 import sys
 import time
 from dataclasses import dataclass
@@ -48,9 +52,16 @@ class Train:
         return exp if self.total_steps is None else exp.with_algo(total_steps=self.total_steps)
 
 
+class _FirstPass(argparse.ArgumentParser):
+    """The options that pick the defaults, read before tyro; a bad one is a one-line ValueError."""
+
+    def error(self, message):
+        raise ValueError(message)
+
+
 def _defaults(argv) -> Train:
     """What --algo, --task, --preset, --shape, --backend, --msr and --resume make the defaults of the rest."""
-    p = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    p = _FirstPass(add_help=False, allow_abbrev=False)
     for flag in ("--algo", "--task", "--preset", "--shape", "--backend", "--resume"):
         p.add_argument(flag)
     p.add_argument("--msr", action="store_true")
@@ -64,10 +75,60 @@ def _defaults(argv) -> Train:
     return Train(algorithm=exp.algo_name, msr=a.msr, exp=exp)
 
 
+def _box_line(box: str) -> str:
+    """The message of a tyro error box as one line: what stands between its first rule (the
+    top border, or the line under the title where tyro draws in ASCII) and the next; the
+    field path tyro puts before our own checks' messages ("Error parsing exp.run: ") left out."""
+    words, inside = [], False
+    for row in box.splitlines():
+        row = row.strip().strip("│|").strip()
+        if row.startswith(("╭", "╰", "+")) or (row and set(row) <= {"─", "-"}):
+            if inside:
+                break
+            inside = True
+        elif inside and row:
+            words.append(row)
+    return re.sub(r"^Error parsing exp(\.\w+)*: ", "", " ".join(" ".join(words).split()))
+
+
+@contextlib.contextmanager
+def _wide_columns():
+    """A terminal width no message wraps at (tyro lays its boxes out to it)."""
+    old = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "10000"
+    try:
+        yield
+    finally:
+        if old is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = old
+
+
+def _tyro_cli(default: Train, argv):
+    """tyro's parse, its error box (an unknown option, a bad value) turned into a one-line ValueError."""
+    captured = io.StringIO()
+    try:
+        with _wide_columns(), contextlib.redirect_stderr(captured):
+            return tyro.cli(Train, default=default, args=argv, description=__doc__,
+                            config=(tyro.conf.AvoidSubcommands,))
+    except SystemExit as exit_:
+        if exit_.code in (0, None):
+            raise  # --help
+        line = _box_line(captured.getvalue())
+        if not line:
+            sys.stderr.write(captured.getvalue())
+            raise
+        raise ValueError(line) from None
+    finally:
+        if captured.getvalue() and sys.exc_info()[0] is None:
+            sys.stderr.write(captured.getvalue())  # a warning of a parse that went through
+
+
 def parse(argv) -> tuple[ex.Experiment, bool]:
     """(the experiment, whether it resumes); ValueError in one line on bad input."""
     default = _defaults(argv)
-    cli = tyro.cli(Train, default=default, args=argv, description=__doc__, config=(tyro.conf.AvoidSubcommands,))
+    cli = _tyro_cli(default, argv)
     exp = cli.experiment()
     if cli.resume is None:
         return exp, False

@@ -231,6 +231,8 @@ def from_json(data: dict) -> Experiment:
 def load(run_dir: str | Path, for_resume: bool = False) -> Experiment:
     """The Experiment a run dir was started with; ValueError in one line if there is
     none (`for_resume`: nor a checkpoint to continue from)."""
+    if not str(run_dir).strip():
+        raise ValueError("--resume: must name a run dir, got an empty path")
     path = Path(run_dir) / "config.json"
     if not path.exists():
         raise ValueError(f"--resume {run_dir}: no run there (missing {path})")

@@ -24,7 +24,9 @@ BAD_OPTIONS = [
     (["--bogus-option", "1"], "bogus"),
     (["--algo.batch-size", "0"], "batch_size"),
     (["--algo.nonsense", "3"], "nonsense"),
-    (["--algo.batch-size", "abc"], "batch-size"),
+    (["--algo.batch-size", "abc"], "Error parsing --algo.batch-size: invalid literal for int() with base 10: 'abc'"),
+    (["--kl-direction", "foo"], "invalid choice 'foo' for argument '--kl-direction'. Expected one of"),
+    (["--task"], "argument --task: expected one argument"),
     (["--msr", "--algo.msr.num-perturbations", "0"], "num_perturbations"),
     (["--msr", "--algo.msr.beta", "-1"], "beta"),
     (["--msr", "--algo.msr.strength", "-0.5"], "strength"),
@@ -77,11 +79,9 @@ def _keep_capsys(capsys):
 
 
 def _last_err() -> str:
-    """stderr: tyro's own box for what it cannot parse, else our one line."""
+    """stderr: one line, tyro's own errors (what it cannot parse) included."""
     err = _CAPSYS["it"].readouterr().err.strip()
-    assert "Traceback" not in err
-    if err.startswith("error: "):
-        assert "\n" not in err, err
+    assert err.startswith("error: ") and "\n" not in err, err
     return err
 
 
@@ -197,3 +197,15 @@ def test_only_an_empty_marked_or_pre_mark_run_dir_is_reused_and_overwrite_clears
     with pytest.raises(RunDirError, match="not a run dir of msr-jax"):
         prepare_run_dir(tmp_path / "v1b", overwrite=True)
     assert (tmp_path / "v1b" / "notes.txt").read_text() == "mine"
+
+
+def test_an_empty_run_dir_or_resume_path_is_refused_not_taken_for_the_current_dir(tmp_path, monkeypatch):
+    import train
+
+    monkeypatch.chdir(tmp_path)  # where an empty path would write
+    for argv, needle in ((["--run-dir", ""], "--run-dir: must name a directory"),
+                         (["--resume", ""], "--resume: must name a run dir")):
+        with pytest.raises(SystemExit) as e:
+            train.main([*argv, "--no-progress"])
+        assert e.value.code == 2 and _last_err().startswith(f"error: {needle}")
+    assert list(tmp_path.iterdir()) == []

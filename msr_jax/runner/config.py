@@ -74,6 +74,8 @@ class RunConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
         logger.check(self.log)
+        if self.run_dir is not None and not self.run_dir.strip():
+            raise ValueError("--run-dir: must name a directory, got an empty path")
         if self.devices != "all" and not (self.devices.isdigit() and int(self.devices) >= 1):
             raise ValueError(f"--devices: must be 'all' or a count >= 1, got {self.devices!r}")
         if self.seed > SEED_MAX:  # the run's keys come from seed + up to ~1e6 (evaluation, chunks)
