@@ -151,6 +151,13 @@ def prepare_run_dir(run_dir: str | os.PathLike, overwrite: bool = False) -> Path
     return path
 
 
+def _check_files(path: Path) -> None:
+    """Refuse a resume whose run files are not files (before anything compiles)."""
+    for name in RUN_FILES:
+        if (path / name).exists() and not (path / name).is_file():
+            raise RunDirError(f"{path / name}: not a file; move it away to resume")
+
+
 def open_run_dir(run_dir: str | os.PathLike, overwrite: bool = False, resume: bool = False) -> RunDirLock:
     """Lock `run_dir` and, unless resuming, prepare it (before anything compiles); the lock
     is the caller's to release. A fresh run's dir is claimed before the lock file is made."""
@@ -160,8 +167,10 @@ def open_run_dir(run_dir: str | os.PathLike, overwrite: bool = False, resume: bo
     try:
         if not resume:
             prepare_run_dir(run_dir, overwrite)
-        elif not (Path(run_dir) / MARK).exists():
-            mark(run_dir)  # a run from before the mark: --resume has read its config
+        else:
+            _check_files(Path(run_dir))
+            if not (Path(run_dir) / MARK).exists():
+                mark(run_dir)  # a run from before the mark: --resume has read its config
     except OSError as err:
         lock.release()
         raise _fs_error(Path(run_dir), err) from None
@@ -172,36 +181,83 @@ def open_run_dir(run_dir: str | os.PathLike, overwrite: bool = False, resume: bo
 
 
 class CsvLog:
-    """Appends rows; on resume keeps only the rows of chunks already checkpointed (and
-    drops rows it cannot read, saying how many)."""
+    """Appends rows; on resume keeps only the rows of chunks already checkpointed (and drops
+    rows it cannot read, saying how many). A row with a column the file lacks (`--eval-every`
+    given on resume) rewrites the file with the column added, earlier rows empty there.
+    Every rewrite goes through a temporary file, so a kill leaves the old file or the new."""
 
     def __init__(self, path: Path, keep_chunks: int, log=print):
         self.path = path
-        rows, bad = [], 0
-        if keep_chunks and path.exists():
-            with open(path, newline="", errors="replace") as f:
-                for r in csv.DictReader(f):
-                    try:
-                        if int(r["chunk"]) < keep_chunks:
-                            rows.append(r)
-                    except (KeyError, TypeError, ValueError):
-                        bad += 1
-        if bad:
-            log(f"{path}: {bad} unreadable row(s) left out")
-        self.fieldnames = list(rows[0]) if rows else None
-        self.file = open(path, "w", newline="")
-        self.writer = None
-        for r in rows:
-            self.write(r)
+        if path.exists() and not path.is_file():
+            raise RunDirError(f"{path}: not a file; move it away to resume")
+        self.fieldnames, self.rows = _readable_rows(path, keep_chunks, log) if keep_chunks else (None, [])
+        self.file = None
+        self._rewrite()
 
     def write(self, row: dict) -> None:
-        if self.writer is None:
-            self.fieldnames = self.fieldnames or list(row)
-            # A resumed run keeps its header: a column added since it started is left out.
-            self.writer = csv.DictWriter(self.file, fieldnames=self.fieldnames, extrasaction="ignore")
-            self.writer.writeheader()
-        self.writer.writerow(row)
-        self.file.flush()
+        self.rows.append(row)
+        new = [k for k in row if k not in (self.fieldnames or ())]
+        if new:
+            self.fieldnames = [*(self.fieldnames or ()), *new]
+            self._rewrite()
+        else:
+            csv.DictWriter(self.file, fieldnames=self.fieldnames, extrasaction="ignore").writerow(row)
+            self.file.flush()
+
+    def _rewrite(self) -> None:
+        if self.file is not None:
+            self.file.close()
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            if self.fieldnames:
+                writer = csv.DictWriter(f, fieldnames=self.fieldnames, restval="", extrasaction="ignore")
+                writer.writeheader()
+                writer.writerows(self.rows)
+        os.replace(tmp, self.path)
+        self.file = open(self.path, "a", newline="")
 
     def close(self) -> None:
         self.file.close()
+
+
+def _number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return text == ""  # a column added after the row was written
+    return True
+
+
+def _readable_rows(path: Path, keep_chunks: int, log) -> tuple[list[str] | None, list[dict]]:
+    """(the header, the rows of chunks below `keep_chunks`): each row read alone, so one bad
+    line (cut, garbled, a field too large for csv) costs only itself; a row is kept when it has
+    every column, numbers only, and a chunk not seen before."""
+    try:
+        lines = path.read_bytes().decode("utf-8", errors="replace").splitlines()
+    except FileNotFoundError:
+        return None, []
+    header, rows, seen, bad = _fields(lines[0]) if lines else None, [], set(), 0
+    if header is None or "chunk" not in header:
+        bad, lines = len(lines) - 1 if lines else 0, []
+    for line in lines[1:]:
+        fields = _fields(line)
+        if fields is None or len(fields) != len(header) or not all(map(_number, fields)):
+            bad += 1
+            continue
+        row = dict(zip(header, fields))
+        chunk = float(row["chunk"])
+        if not (chunk.is_integer() and 0 <= chunk) or chunk in seen:
+            bad += 1
+        elif chunk < keep_chunks:
+            seen.add(chunk)
+            rows.append(row)
+    if bad:
+        log(f"{path}: {bad} unreadable row(s) left out")
+    return (header if header is not None and "chunk" in header else None), rows
+
+
+def _fields(line: str) -> list[str] | None:
+    try:
+        return next(csv.reader([line]), None)
+    except csv.Error:  # e.g. a field past csv's size limit
+        return None
