@@ -42,3 +42,19 @@ def test_a_log_that_is_a_directory_is_one_line(tmp_path):
     (tmp_path / "metrics.csv").mkdir()
     with pytest.raises(RunDirError, match="metrics.csv: not a file; move it away to resume"):
         CsvLog(tmp_path / "metrics.csv", keep_chunks=1)
+
+
+def test_overwrite_leaves_nothing_of_the_run_before_not_its_plots_nor_its_tensorboard_events(tmp_path):
+    from msr_jax.runner.rundir import LOCK, MARK, RunDirLock, prepare_run_dir
+
+    run = prepare_run_dir(tmp_path / "r")
+    for name in ("config.json", "summary.json", "heatmap.png", "heatmap_s1_x2.png", "curves.png",
+                 "events.out.tfevents.1797517873.vm", "timing.csv.tmp"):
+        (run / name).write_text("old")
+    (run / "checkpoints" / "4").mkdir(parents=True)
+    (run / "wandb" / "run-1").mkdir(parents=True)
+    with RunDirLock(run):
+        with pytest.raises(RunDirError, match="already holds a run"):
+            prepare_run_dir(run)
+        prepare_run_dir(run, overwrite=True)
+        assert sorted(p.name for p in run.iterdir()) == [LOCK, MARK]
