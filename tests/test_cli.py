@@ -101,11 +101,24 @@ def test_a_run_dir_holding_a_run_is_not_overwritten(tmp_path):
     assert (run / "summary.json").read_text() == "{}"
 
 
-def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_path, capsys):
+def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_path, capsys, monkeypatch):
     import re
 
     import train
+    from msr_jax.runner import loop
 
+    result = loop.Compiling.result
+
+    def said_when_run(self):  # the chunk's executable, printing a line when it starts to run
+        chunk = result(self)
+
+        def run(*args):
+            print("<the first chunk starts>")
+            return chunk(*args)
+
+        return run
+
+    monkeypatch.setattr(loop.Compiling, "result", said_when_run)
     out = train.main(["--algo", "ppo", "--msr", "--total-steps", "100", "--eval-episodes", "20",
                       "--continuity-goals", "0", "--no-progress", "--run-dir", str(tmp_path / "r")])
     s, log = out["summary"], capsys.readouterr().out
@@ -116,8 +129,9 @@ def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_pa
     assert int(header[1].replace(",", "")) == s["steps"] == s["planned_steps"] > 100
     lines = log.splitlines()
     at = {k: next(i for i, line in enumerate(lines) if line.startswith(k))
-          for k in ("compiling: the training chunk", "compiling: done in", "chunk 1/1:", "evaluating: 20 episodes",
-                    "evaluating: done in", "success ")}
+          for k in ("compiling: the training chunk", "compiling: done in", "training: 1 chunk(s) to go",
+                    "<the first chunk starts>", "chunk 1/1:", "evaluating: 20 episodes", "evaluating: done in",
+                    "success ")}
     assert list(at.values()) == sorted(at.values()), log  # the phases in order, each in its own line
     assert re.search(r"chunk 1/1: .* ETA 0:00", log)
     # PPO's KL on `point` stays far below beta = 0.1: MSR never acts, and the run says so.

@@ -344,6 +344,10 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
             t_train = time.perf_counter()
             out.setup_time_s = t_train - t_start
             _announce(agent, cfg, rep, start)
+            if start < agent.num_chunks:  # compilation ends here: the first chunk is training, shown as such
+                total = agent.num_chunks * agent.steps_per_chunk
+                rep.phase("training", total=total, info=f"{agent.num_chunks - start} chunk(s) to go")
+                rep.step(start * agent.steps_per_chunk, total)
             for i in range(start, agent.num_chunks):
                 t0 = time.perf_counter()
                 out.state, metrics = compiled(out.state)
