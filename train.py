@@ -5,9 +5,9 @@ with the package as `msr-train`); this file only runs it from a checkout.
 
 from __future__ import annotations
 
-from msr_jax.cli import Train, main, parse
+from msr_jax.cli import command, main, parse  # light: JAX loads once `main` runs, after its signal handler
 
-__all__ = ["Train", "main", "parse"]
+__all__ = ["main", "parse"]
 
 if __name__ == "__main__":
-    main()
+    command()

@@ -24,9 +24,17 @@ def _version() -> str:
         return project.get("version", "0+unknown") if project.get("name") == "msr-jax" else "0+unknown"
 
 
-__version__ = _version()  # before the imports below: modules they load may read it
+__version__ = _version()
 del _version
 
-from msr_jax.msr import MSRConfig, gaussian_kl, msr_loss, sample_goal_perturbations  # noqa: E402
-
 __all__ = ["MSRConfig", "gaussian_kl", "msr_loss", "sample_goal_perturbations"]
+
+
+def __getattr__(name: str):
+    """The library face, imported on first use: `import msr_jax.runner.signals` (what a
+    command puts in place first, so a Ctrl-C while JAX loads is one line) loads no JAX."""
+    if name in __all__:
+        from msr_jax import msr
+
+        return getattr(msr, name)
+    raise AttributeError(f"module 'msr_jax' has no attribute {name!r}")

@@ -12,10 +12,12 @@ row per chunk), summary.json (success rate, J, continuity, speed), params.msgpac
 Installed with the package, `msr-train` is this same command line.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: `options()` builds the options' class in a function,
+# its annotations evaluated there, so that importing this module loads neither tyro nor JAX
+# (a command puts its signal handler in place before they load).
 import argparse
 import contextlib
+import functools
 import io
 import os
 import re
@@ -24,32 +26,44 @@ import time
 from dataclasses import dataclass
 from typing import Annotated, Literal, Optional
 
-import tyro
-
-import envs
-from msr_jax import experiment as ex
+from msr_jax.runner import signals
 
 ALGO = Literal["sac", "her", "ppo"]
 
 
-@dataclass(frozen=True)
-class Train:
-    algorithm: Annotated[ALGO, tyro.conf.arg(name="algo")] = "her"
-    """GC-SAC, HER (SAC + hindsight relabelling) or GC-PPO; picks the --algo.* defaults."""
-    msr: bool = False
-    """Add the MSR regulariser (the paper's MSR-* rows); the same as --algo.msr.enabled."""
-    total_steps: Optional[int] = None
-    """Env steps per seed; the same as --algo.total-steps."""
-    num_envs: Optional[int] = None
-    """Parallel envs per seed; the same as --algo.num-envs."""
-    resume: Optional[str] = None
-    """Continue the run in this dir from its latest checkpoint, with its own config."""
-    exp: Annotated[ex.Experiment, tyro.conf.arg(name="")] = ex.Experiment()
+@functools.cache
+def options():
+    """`Train`, the command line's options (tyro parses it; `exp` is the Experiment)."""
+    import tyro
 
-    def experiment(self) -> ex.Experiment:
-        exp = self.exp.with_msr(enabled=True) if self.msr else self.exp
-        exp = exp if self.num_envs is None else exp.with_num_envs(self.num_envs)
-        return exp if self.total_steps is None else exp.with_algo(total_steps=self.total_steps)
+    from msr_jax import experiment as ex
+
+    @dataclass(frozen=True)
+    class Train:
+        algorithm: Annotated[ALGO, tyro.conf.arg(name="algo")] = "her"
+        """GC-SAC, HER (SAC + hindsight relabelling) or GC-PPO; picks the --algo.* defaults."""
+        msr: bool = False
+        """Add the MSR regulariser (the paper's MSR-* rows); the same as --algo.msr.enabled."""
+        total_steps: Optional[int] = None
+        """Env steps per seed; the same as --algo.total-steps."""
+        num_envs: Optional[int] = None
+        """Parallel envs per seed; the same as --algo.num-envs."""
+        resume: Optional[str] = None
+        """Continue the run in this dir from its latest checkpoint, with its own config."""
+        exp: Annotated[ex.Experiment, tyro.conf.arg(name="")] = ex.Experiment()
+
+        def experiment(self) -> ex.Experiment:
+            exp = self.exp.with_msr(enabled=True) if self.msr else self.exp
+            exp = exp if self.num_envs is None else exp.with_num_envs(self.num_envs)
+            return exp if self.total_steps is None else exp.with_algo(total_steps=self.total_steps)
+
+    return Train
+
+
+def __getattr__(name: str):
+    if name == "Train":  # as `from msr_jax.cli import Train` always gave it
+        return options()
+    raise AttributeError(f"module 'msr_jax.cli' has no attribute {name!r}")
 
 
 class _FirstPass(argparse.ArgumentParser):
@@ -59,8 +73,12 @@ class _FirstPass(argparse.ArgumentParser):
         raise ValueError(message)
 
 
-def _defaults(argv) -> Train:
-    """What --algo, --task, --preset, --shape, --backend, --msr and --resume make the defaults of the rest."""
+def _defaults(argv):
+    """The `Train` whose values --algo, --task, --preset, --shape, --backend, --msr and --resume
+    make the defaults of the rest."""
+    from msr_jax import experiment as ex
+
+    Train = options()
     p = _FirstPass(add_help=False, allow_abbrev=False)
     for flag in ("--algo", "--task", "--preset", "--shape", "--backend", "--resume"):
         p.add_argument(flag)
@@ -105,12 +123,14 @@ def _wide_columns():
             os.environ["COLUMNS"] = old
 
 
-def _tyro_cli(default: Train, argv):
+def _tyro_cli(default, argv):
     """tyro's parse, its error box (an unknown option, a bad value) turned into a one-line ValueError."""
+    import tyro
+
     captured = io.StringIO()
     try:
         with _wide_columns(), contextlib.redirect_stderr(captured):
-            return tyro.cli(Train, default=default, args=argv, description=__doc__,
+            return tyro.cli(options(), default=default, args=argv, description=__doc__,
                             config=(tyro.conf.AvoidSubcommands,))
     except SystemExit as exit_:
         if exit_.code in (0, None):
@@ -125,8 +145,10 @@ def _tyro_cli(default: Train, argv):
             sys.stderr.write(captured.getvalue())  # a warning of a parse that went through
 
 
-def parse(argv) -> tuple[ex.Experiment, bool]:
+def parse(argv) -> "tuple[Experiment, bool]":  # noqa: F821 - msr_jax.experiment's, loaded here on use
     """(the experiment, whether it resumes); ValueError in one line on bad input."""
+    from msr_jax import experiment as ex
+
     default = _defaults(argv)
     cli = _tyro_cli(default, argv)
     exp = cli.experiment()
@@ -143,30 +165,55 @@ def _fail(err, code: int):
 
 
 def main(argv=None) -> dict:
+    """Parse, train, evaluate: the summary. Bad input is one line and SystemExit(2); a
+    SIGINT or SIGTERM at any point one line and SystemExit(130 / 143)."""
+    with signals.handled():
+        try:
+            return _main(sys.argv[1:] if argv is None else list(argv))
+        except signals.Interrupted as sig:  # before the run loop took over (it says its own line)
+            print(f"{sig.signame}: {sig.note or 'stopped while ' + signals.current_phase() + '; nothing was written'}")
+            raise SystemExit(sig.code) from None
+
+
+def _main(argv: list) -> dict:
+    signals.phase("importing")
+    import envs
+
     envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
-    argv = sys.argv[1:] if argv is None else list(argv)
+    from msr_jax import experiment as ex
     from msr_jax.runner import compile_cache, distributed
     from msr_jax.runner.checkpoint import CheckpointError
     from msr_jax.runner.loop import RunIOError, TrainingDiverged, open_run_dir, run
 
+    signals.check()
+    signals.phase("parsing the options")
     try:
         distributed.initialize()  # several processes, where a launcher started them (before JAX starts)
         exp, resume = parse(argv)
         compile_cache.enable(exp.run.compile_cache)
         if exp.run.run_dir is None:
             exp = exp.with_run(run_dir=f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
+        signals.check()
+        signals.phase("building the env")
         agent, env = ex.build(exp)
-        # refused if another run holds it; process 0 of several holds it for all
-        lock = open_run_dir(exp.run.run_dir, exp.run.overwrite, resume) if distributed.is_main() else None
     except (ValueError, TypeError) as err:
         _fail(err, 2)
-    if distributed.is_main():
-        print(ex.describe(exp, agent))
+    lock = None
     try:
+        signals.check()
+        signals.phase("preparing the run dir")
+        # refused if another run holds it; process 0 of several holds it for all
+        lock = open_run_dir(exp.run.run_dir, exp.run.overwrite, resume) if distributed.is_main() else None
+        if distributed.is_main():
+            print(ex.describe(exp, agent))
+        signals.check()
         return run(agent, env, exp.run, config=ex.to_json(exp), resume=resume, lock=lock)
+    except signals.Interrupted as sig:
+        sig.note = sig.note or (_untouched(exp.run.run_dir, resume) if lock is not None else None)
+        raise
     except (TrainingDiverged, CheckpointError, RunIOError) as err:
         _fail(err, 1)
-    except ValueError as err:  # found once the run dir is read (e.g. --total-steps below what it trained)
+    except (ValueError, TypeError) as err:  # the run dir, or found once it is read
         _fail(err, 2)
     finally:
         if lock is not None:
@@ -174,9 +221,25 @@ def main(argv=None) -> dict:
         env.close()
 
 
-def train_command() -> None:
-    """`msr-train`: `main` as a console command (exit status 0, not the summary it returns)."""
-    main()
+def _untouched(run_dir: str, resume: bool) -> str:
+    if resume:
+        return f"stopped before the run resumed; {run_dir} is as it was: python train.py --resume {run_dir} continues"
+    return f"stopped before the run started; {run_dir} holds nothing yet (the same command starts there)"
+
+
+def command() -> None:
+    """`python train.py` and `msr-train`: `main` as a process, exit status 0 (not the summary
+    it returns). After a signal the process ends at once, its line said: a compilation in
+    flight (XLA's threads) would otherwise hold the exit for as long as it runs."""
+    try:
+        main()
+    except SystemExit as exit_:
+        if signals.received():
+            signals.exit_now(exit_.code if isinstance(exit_.code, int) else 1)
+        raise
+
+
+train_command = command  # the console command's name in pyproject.toml
 
 
 def reproduce_command() -> None:

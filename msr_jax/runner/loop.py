@@ -5,10 +5,12 @@ chunk the loop checks that losses and parameters are finite, writes one row of
 `metrics.csv` (mean and std over seeds; a deterministic function of config and
 seed), the same scalars to TensorBoard or W&B (`--log`), and one row of `timing.csv`
 (wall clock), advances a progress bar, and every
-`checkpoint_every` chunks saves the whole train state. SIGINT/SIGTERM finish
-the chunk in flight, save a checkpoint and exit; `resume=True` continues from
-the latest checkpoint. At the end the deterministic policy of every seed is
-evaluated, and `summary.json` and the final actor parameters are written.
+`checkpoint_every` chunks saves the whole train state. SIGINT/SIGTERM during
+training finish the chunk in flight, save a checkpoint and exit (130 / 143); in
+any other phase they stop it at once, and either way one line says what is left
+(`msr_jax.runner.signals`); `resume=True` continues from the latest checkpoint.
+At the end the deterministic policy of every seed is evaluated, and `summary.json`
+and the final actor parameters are written.
 """
 
 from __future__ import annotations
@@ -16,11 +18,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
-import signal
 import tempfile
 import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import jax
@@ -30,7 +30,7 @@ from flax import serialization
 
 from msr_jax.agents.common import seed_map
 from msr_jax.eval.evaluator import Evaluator
-from msr_jax.runner import distributed
+from msr_jax.runner import distributed, signals
 from msr_jax.runner.config import RunConfig
 from msr_jax.runner.devices import (
     TraceCounter,
@@ -91,6 +91,25 @@ class Compiling:
         if self._err is not None:
             raise self._err
         return self._out
+
+
+def _waited(fn, *args):
+    """`fn(*args)` (a jitted call: its compilation included) in a thread, waited on: a signal
+    interrupts the wait at once, where it would wait for a compilation in the main thread."""
+    box = {}
+
+    def work():
+        try:
+            box["out"] = fn(*args)
+        except BaseException as err:  # noqa: BLE001 - re-raised in the caller's thread
+            box["err"] = err
+
+    thread = threading.Thread(target=work, name="init", daemon=True)
+    thread.start()
+    thread.join()
+    if "err" in box:
+        raise box["err"]
+    return box["out"]
 
 
 def _seed_stats(metrics: dict) -> dict:
@@ -163,22 +182,6 @@ def _plots(path: Path, grids, seeds: dict | None = None, spec=None) -> None:
         pass  # no plottable column yet
 
 
-@contextmanager
-def _stop_on_signals():
-    """SIGINT/SIGTERM set a flag that the loop checks between chunks."""
-    flag = {"signal": None}
-
-    def handler(signum, _frame):
-        flag["signal"] = signal.Signals(signum).name
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield flag
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 @dataclasses.dataclass
 class Trained:
     """What the training loop hands to the evaluation and the summary."""
@@ -237,6 +240,44 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     if not env.vmappable and jax.process_count() > 1 and agent.host_mesh is None:
         raise ValueError("several processes: a host-simulated env needs its simulators split over them; build the "
                          "agent with msr_jax.experiment.make_agent")
+    log = log if distributed.is_main() else (lambda *_: None)
+    with signals.handled():
+        try:
+            return _run(agent, env, cfg, config=config, resume=resume, msr_hp=msr_hp, seed_index=seed_index,
+                        heatmap_seeds=heatmap_seeds, lock=lock, log=log)
+        except KeyboardInterrupt as sig:  # ours (signals.Interrupted), or a plain one where another handler is
+            name = getattr(sig, "signame", "SIGINT")
+            log(f"{name}: {getattr(sig, 'note', None) or left_behind(Path(cfg.run_dir), signals.current_phase())}")
+            raise SystemExit(signals.EXIT_CODES.get(name, 130)) from None
+
+
+def left_behind(path: Path, phase: str) -> str:
+    """What an interruption in `phase` leaves in the run dir, and the command that goes on from it."""
+    resume = f"python train.py --resume {path}"
+    if phase == "evaluating":
+        return f"interrupted during the final evaluation; the trained state is saved: {resume} evaluates it"
+    if phase == "writing results":
+        return f"interrupted while writing the results; the trained state is saved: {resume} evaluates it again"
+    if phase == "restoring":
+        return f"stopped while restoring the checkpoint; {path} is as it was: {resume} continues"
+    latest = newest_checkpoint(path)
+    if latest is None:
+        return (f"stopped while {phase}, before the first checkpoint: nothing trained is kept; the same command "
+                f"starts over in {path} (or remove it)")
+    return f"stopped while {phase}; the checkpoint of chunk {latest} is kept: {resume} continues"
+
+
+def newest_checkpoint(path: Path) -> int | None:
+    """The newest complete (digest written) checkpoint's chunk in `path`, from its listing."""
+    try:
+        done = [int(p.name) for p in (path / "checkpoints").iterdir()
+                if p.name.isdigit() and (p / "sha256.json").exists()]
+    except OSError:
+        return None
+    return max(done, default=None)
+
+
+def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heatmap_seeds, lock, log) -> dict:
     t_start = time.perf_counter()
     # Several processes: process 0 writes the run dir; the others write their own logs to a
     # scratch dir and only their shards of each checkpoint to the run dir.
@@ -246,7 +287,6 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
         claim(cfg.run_dir)  # before the lock file: a dir that is not ours is left as it was
     lock = RunDirLock(cfg.run_dir) if own else lock
     scratch = None if main else tempfile.mkdtemp(prefix="msr-jax-process-")
-    log = log if main else (lambda *_: None)
     try:
         if main:
             path = Path(cfg.run_dir) if resume else prepare_run_dir(cfg.run_dir, cfg.overwrite)
@@ -265,11 +305,14 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
                 trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume,
                                      rep=rep, t_start=t_start, checkpoints=Path(cfg.run_dir))
             finally:
-                final.wait()
-                plotting.join()
+                if not signals.received():  # after a signal, nothing waits on a compilation
+                    final.wait()
+                    plotting.join()
+            signals.check()
             t_eval = time.perf_counter()
             params = on_one_device(agent.params_of(trained.state))
             results, grids = final_evaluation(agent, env, cfg, final, trained, params, run_keys, rep, path)
+            signals.check()
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - t_start, before=before)
             summary["eval_timings"] = dict(final.timings)
@@ -328,9 +371,13 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     chunk = Compiling(chunk_jit, abstract)
     final.compile_in_background(agent.params_of(abstract))
     try:
-        state, start, ckpt = _initial_state(agent, env, cfg, checkpoints or path, init(*init_args), resume, rep.line)
+        signals.phase("initialising")
+        state = _waited(init, *init_args)
+        signals.check()
+        state, start, ckpt = _initial_state(agent, env, cfg, checkpoints or path, state, resume, rep.line)
     except BaseException:
-        chunk.wait()  # a process must not exit inside a compilation
+        if not signals.received():
+            chunk.wait()  # a process must not exit inside a compilation (a signal's exit is os._exit)
         raise
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
     periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
@@ -338,11 +385,14 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
             Logger(cfg.log, path))
     out = Trained(state, start, start)
     try:
-        with _stop_on_signals() as stop:
-            compiled = chunk.result()
-            out.compile_time_s = chunk.seconds
-            t_train = time.perf_counter()
-            out.setup_time_s = t_train - t_start
+        signals.phase("compiling")
+        compiled = chunk.result()
+        signals.check()
+        out.compile_time_s = chunk.seconds
+        t_train = time.perf_counter()
+        out.setup_time_s = t_train - t_start
+        with signals.deferred():  # a signal lets the chunk in flight finish, then checkpoints
+            signals.phase("training")
             _announce(agent, cfg, rep, start)
             if start < agent.num_chunks:  # compilation ends here: the first chunk is training, shown as such
                 total = agent.num_chunks * agent.steps_per_chunk
@@ -358,11 +408,12 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
                 rep.chunk(i, agent.num_chunks, (i + 1) * agent.steps_per_chunk,
                           agent.num_chunks * agent.steps_per_chunk, row["rate"], row["return_mean"],
                           row["success_rate"], eta)
-                if _stop_after_chunk(agent, cfg, out, row, ckpt, stop, time.perf_counter() - t_train, path, rep):
+                if _stop_after_chunk(agent, cfg, out, row, ckpt, time.perf_counter() - t_train, path, rep):
                     break
         out.train_time_s = float(np.sum(out.chunk_s))
     finally:
-        chunk.wait()
+        if not signals.received():
+            chunk.wait()
         for f in logs:
             f.close()
         ckpt.close()
@@ -382,10 +433,19 @@ def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, 
     """(the state to start from, its chunk, the checkpointer): `state`, or the latest checkpoint."""
     from msr_jax.runner.checkpoint import Checkpointer  # orbax is heavy: load it only to train
 
-    ckpt = Checkpointer(path, cfg.keep_checkpoints)
+    with signals.deferred():  # orbax's calls are never cut in the middle
+        ckpt = Checkpointer(path, cfg.keep_checkpoints)
+    signals.check()
     if not resume:
         return state, 0, ckpt
-    state, start = ckpt.restore(state)
+    if ckpt.latest() is None:  # stopped before its first checkpoint was complete: nothing to continue from
+        log(f"no checkpoint in {ckpt.directory} yet (the run stopped before its first was complete): training "
+            "from the start")
+        return state, 0, ckpt
+    signals.phase("restoring")
+    with signals.deferred():
+        state, start = ckpt.restore(state)
+    signals.check()
     for skipped in ckpt.skipped:
         log(skipped)
     if start > agent.num_chunks:
@@ -417,24 +477,24 @@ def _log_chunk(agent, cfg: RunConfig, out: Trained, logs, periodic, run_keys, i:
     return {**row, "rate": rate}
 
 
-def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, stop, trained_s: float, path,
+def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, trained_s: float, path,
                       rep: Reporter) -> bool:
-    """Checkpoint when due; True to stop (time budget or target reached); SystemExit on a signal."""
+    """Checkpoint when due; True to stop (time budget or target reached); `signals.Interrupted` on a signal."""
     out.out_of_time = (cfg.time_budget_s is not None and out.done < agent.num_chunks
                        and trained_s >= cfg.time_budget_s)
     out.reached_target = (cfg.target_success is not None and out.done < agent.num_chunks
                           and row.get("eval_success_rate", float("nan")) >= cfg.target_success)
     # Several processes stop together: on a signal to any, at the first one out of time.
-    signalled, out.out_of_time, out.reached_target = distributed.agree(stop["signal"] is not None, out.out_of_time,
-                                                                       out.reached_target)
+    signalled, out.out_of_time, out.reached_target = distributed.agree(signals.received() is not None,
+                                                                       out.out_of_time, out.reached_target)
     if (out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or signalled or out.out_of_time
             or out.reached_target):
         _io(ckpt.save, out.done, out.state, what=f"checkpoint {out.done} in {ckpt.directory}")
     if signalled:
-        name = stop["signal"] or "a signal to another process"
-        rep.line(f"{name}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
-                 f"continue with: python train.py --resume {path}")
-        raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
+        raise signals.Interrupted(signals.received() or "SIGTERM",
+                                  f"checkpoint saved at chunk {out.done}/{agent.num_chunks}"
+                                  + ("" if signals.received() else " (another process was signalled)")
+                                  + f"; continue with: python train.py --resume {path}")
     if out.out_of_time:
         rep.line(f"time budget of {cfg.time_budget:g} min of training reached after chunk "
                  f"{out.done}/{agent.num_chunks} ({trained_s:.0f} s); evaluating now "
@@ -498,14 +558,11 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trai
     rep.phase("evaluating", info=f"{cfg.eval_episodes:,} episodes and {cfg.continuity_goals} achievable goals' "
                                  f"grids (up to {episodes:,} episodes of {T} steps per seed{est})")
     final.on_call = rep.step
-    try:
-        results, grids = jax.device_get(final(params,
-                                              run_keys(cfg.seed + 10_000)))
-    except KeyboardInterrupt:
-        rep.line(f"interrupted during the final evaluation; the trained state is saved: python train.py "
-                 f"--resume {path} evaluates it")
-        raise SystemExit(130) from None
+    signals.phase("evaluating")
+    results, grids = jax.device_get(final(params, run_keys(cfg.seed + 10_000)))
+    signals.check()
     rep.phase("writing results")
+    signals.phase("writing results")
     return results, grids
 
 

@@ -37,6 +37,8 @@ class Reporter:
         return self
 
     def __exit__(self, *exc):
+        if exc[0] is not None:
+            self._phase = None  # a phase cut short is not "done"; what stopped it says so
         self._end_phase()
         if self._progress is not None:
             self._progress.__exit__(*exc)
