@@ -152,15 +152,20 @@ def test_corrupt_checkpoint_fails_with_a_message_not_a_traceback(tmp_path):
     assert sorted(p.name for p in ckpt.iterdir() if p.is_dir()) == ["2", "3", "4"]  # nothing deleted or moved
 
 
-def test_time_budget_stops_early_evaluates_and_resume_finishes_bit_identical(tmp_path, full_runs):
+def test_time_budget_stops_early_evaluates_and_resume_finishes_bit_identical(tmp_path, full_runs, capsys):
     # A budget of ~0: the first chunk already spends it.
     out = _main(tmp_path / "cut", *SMALL["ppo"], "--time-budget", "1e-6")
     s = out["summary"]
     assert s["stopped_by_time_budget"] and s["steps"] == 8192 and s["planned_steps"] == 32768
     assert 0.0 <= s["success_rate"] <= 1.0 and (tmp_path / "cut" / "checkpoints" / "1").is_dir()
+    capsys.readouterr()
     out = train.main(["--resume", str(tmp_path / "cut"), "--no-progress", "--time-budget", "60"])
     s = out["summary"]
-    assert not s["stopped_by_time_budget"] and s["steps"] == 32768
+    assert not s["stopped_by_time_budget"] and s["steps"] == 32768 and s["steps_this_process"] == 3 * 8192
+    # The summary line counts what this process trained, and its speed over those chunks.
+    assert (f"\n24,576 steps per seed from 8,192 (now 32,768) × 1 seed(s) in {s['wall_time_s']:.0f} s "
+            f"(compile {s['compile_time_s']:.0f} s, training {s['train_time_s']:.0f} s, evaluation "
+            f"{s['eval_time_s']:.0f} s); {s['steps_per_second']:,.0f} env steps/s") in capsys.readouterr().out
     _same_run(full_runs("ppo"), tmp_path / "cut")
     # The resumed process's speed is over the 3 chunks it trained, as timing.csv has them.
     import csv
@@ -171,10 +176,18 @@ def test_time_budget_stops_early_evaluates_and_resume_finishes_bit_identical(tmp
     assert s["steps_per_second"] == pytest.approx(3 * 8192 / s["train_time_s"])
 
 
-def test_resuming_a_finished_run_evaluates_again_and_keeps_its_speed(tmp_path, full_runs):
+def test_resuming_a_finished_run_evaluates_again_and_keeps_its_speed(tmp_path, full_runs, capsys):
     run = tmp_path / "done"
     shutil.copytree(full_runs("ppo"), run)
     before = json.loads((run / "summary.json").read_text())
+    (run / "summary.json").unlink()  # as after a Ctrl-C in the final evaluation: no speed to keep
+    capsys.readouterr()
+    out = train.main(["--resume", str(run), "--no-progress"])["summary"]
+    log = capsys.readouterr().out
+    assert "nan" not in log and "steps/s" not in log
+    said = f"\nevaluated the policy trained before (32,768 steps per seed × 1 seed(s)) in {out['wall_time_s']:.0f} s"
+    assert said in log
+    (run / "summary.json").write_text(json.dumps(before))
     out = train.main(["--resume", str(run), "--no-progress"])["summary"]
     assert out["resumed_at_chunk"] == 4 and out["steps"] == 32768
     for k in ("steps_per_second", "steps_per_second_per_seed", "compile_time_s", "train_time_s"):
@@ -195,6 +208,7 @@ def test_ctrl_c_in_the_final_evaluation_exits_130_and_resume_total_steps_trains_
         _main(tmp_path / "r", *half)
     out = capsys.readouterr().out
     assert e.value.code == 130 and "interrupted during the final evaluation" in out and "Traceback" not in out
+    assert "evaluating: done" not in out  # the phase was cut short
     monkeypatch.undo()
     # The checkpoint of chunk 2 was saved before the evaluation; a larger --total-steps trains on
     # from it, to what a run of that length from the start gives.

@@ -327,16 +327,25 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
 
 
 def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path) -> str:
+    """What this process did: the steps it trained (a resume's apart from the run's), or that it
+    only evaluated; its own times."""
     msr = ""
     if agent.msr:
         msr = (f"  MSR KL {summary['train_msr_kl']:.3g}, hinge active {100 * summary['train_msr_active']:.1f} %"
                + ("" if summary["msr_ever_active"] else " (never active: KL stayed below β; MSR changed nothing)"))
+    here, seeds = summary["steps_this_process"], f"{cfg.num_seeds} seed(s)"
+    times = (f"(compile {summary['compile_time_s']:.0f} s, training {summary['train_time_s']:.0f} s, evaluation "
+             f"{summary['eval_time_s']:.0f} s)")
+    if here == 0:
+        work = (f"evaluated the policy trained before ({summary['steps']:,} steps per seed × {seeds}) in "
+                f"{summary['wall_time_s']:.0f} s (evaluation {summary['eval_time_s']:.0f} s)")
+    else:
+        start = summary["resumed_at_chunk"] * agent.steps_per_chunk
+        resumed = f" from {start:,} (now {summary['steps']:,})" if start else ""
+        work = (f"{here:,} steps per seed{resumed} × {seeds} in {summary['wall_time_s']:.0f} s {times}; "
+                f"{summary['steps_per_second']:,.0f} env steps/s over all seeds")
     return (f"success {summary['success_rate']:.3f} ± {summary['success_rate_std']:.3f}  "
-            f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}{msr}\n"
-            f"{summary['steps']:,} steps per seed × {cfg.num_seeds} seed(s) in {summary['wall_time_s']:.0f} s "
-            f"(compile {summary['compile_time_s']:.0f} s, training {summary['train_time_s']:.0f} s, evaluation "
-            f"{summary['eval_time_s']:.0f} s); {summary['steps_per_second']:,.0f} env steps/s over all seeds\n"
-            f"results in {path}/")
+            f"J {summary['return_mean']:.2f} ± {summary['return_std']:.2f}{msr}\n{work}\nresults in {path}/")
 
 
 def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
@@ -596,6 +605,7 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
         "eval_episodes": cfg.eval_episodes,
         "num_seeds": cfg.num_seeds,
         "steps": int(trained.done * agent.steps_per_chunk),  # per seed
+        "steps_this_process": int(len(trained.chunk_s) * agent.steps_per_chunk),  # per seed, trained here
         "planned_steps": int(total),
         "stopped_by_time_budget": trained.out_of_time,
         "stopped_at_target_success": trained.reached_target,
