@@ -187,3 +187,42 @@ def test_a_checkpoint_from_before_digests_restores_and_stays_accepted(tmp_path):
     assert again.verify(1) is None and again.verify(2) is None
     assert (tmp_path / "v1" / "checkpoints" / "2" / "sha256.json").exists()
     assert again.restore(like)[1] == 2 and again.restore(like, chunk=1)[1] == 1
+
+
+def test_a_checkpoint_of_another_shape_is_said_to_misfit_the_config_not_to_be_corrupt(tmp_path, capfd):
+    ckdir = _saved(tmp_path, chunks=(1, 2))
+    like = _state(0)
+    like["params"]["w"] = jnp.zeros((64, 16))  # config.json edited: a narrower layer
+    with pytest.raises(CheckpointError) as err:
+        Checkpointer(tmp_path).restore(like)
+    assert str(err.value) == (f"checkpoint {ckdir / '2'}: does not fit this config: this config's state has an array "
+                              "of shape (64, 16) where the checkpoint holds (64, 32) (its digest verifies: config.json "
+                              "was changed after the run wrote it)")
+    assert sorted(p.name for p in ckdir.iterdir()) == ["1", "2", checkpoint.FORMAT]  # nothing set aside
+    assert capfd.readouterr().err == ""  # neither orbax's log nor its coroutines' reports
+
+
+# A disk that fills inside orbax's write (RLIMIT_FSIZE makes every write past 2 kB fail, as a
+# full disk does, in this process alone): one line, and nothing of orbax's log on stderr.
+FULL_DISK = """
+import resource, signal, sys
+import numpy as np
+from msr_jax.runner import loop
+from msr_jax.runner.checkpoint import Checkpointer
+ckpt = Checkpointer(sys.argv[1])
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (2000, resource.RLIM_INFINITY))
+try:
+    loop._io(ckpt.save, 1, {"a": np.arange(100_000.0)}, what="checkpoint 1")
+except loop.RunIOError as err:
+    print(err)
+"""
+
+
+def test_a_disk_that_fills_inside_orbax_is_one_line_and_orbax_says_nothing(tmp_path):
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", FULL_DISK, str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert (p.stdout, p.stderr) == ("checkpoint 1 could not be written: File too large\n", "")

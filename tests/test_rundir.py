@@ -58,3 +58,26 @@ def test_overwrite_leaves_nothing_of_the_run_before_not_its_plots_nor_its_tensor
             prepare_run_dir(run)
         prepare_run_dir(run, overwrite=True)
         assert sorted(p.name for p in run.iterdir()) == [LOCK, MARK]
+
+
+def test_a_full_disk_while_writing_results_names_the_file_and_leaves_it_whole_or_absent(tmp_path, monkeypatch):
+    import errno
+    import io
+    import os
+
+    from msr_jax.runner import loop
+
+    class FullDisk(io.BytesIO):
+        def write(self, data):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    real_open = open
+    monkeypatch.setattr(loop, "open", lambda path, mode="r", *a, **k: FullDisk() if "w" in mode
+                        else real_open(path, mode, *a, **k), raising=False)
+    (tmp_path / "summary.json").write_text('{"before": 1}')
+    for name in ("summary.json", "params.msgpack"):
+        with pytest.raises(loop.RunIOError) as err:
+            loop._write(tmp_path / name, "{}")
+        assert str(err.value) == f"{tmp_path / name} could not be written: No space left on device"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
+    assert (tmp_path / "summary.json").read_text() == '{"before": 1}'

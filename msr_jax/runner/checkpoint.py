@@ -17,10 +17,15 @@ verifies; a bad one is moved to `checkpoints/set-aside/`, never deleted.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import hashlib
+import inspect
 import json
 import logging
 import os
+import re
+import sys
 from pathlib import Path
 
 import jax
@@ -39,6 +44,41 @@ SET_ASIDE = "set-aside"  # in checkpoints/: skipped checkpoints, kept for inspec
 
 class CheckpointError(RuntimeError):
     pass
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Orbax's log and the 'Exception ignored' reports of the coroutines a failed call leaves
+    kept off stderr while the block runs: what went wrong comes as our own one line."""
+    loggers = [logging.getLogger(name) for name in ("absl", "orbax")]
+    levels = [logger.level for logger in loggers]
+    hook = sys.unraisablehook
+
+    def unraisable(report):
+        if not inspect.iscoroutine(report.object):
+            hook(report)
+
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL + 1)
+    sys.unraisablehook = unraisable
+    try:
+        yield
+    finally:
+        gc.collect()  # what a failure left unreferenced goes now, its reports dropped
+        sys.unraisablehook = hook
+        for logger, level in zip(loggers, levels):
+            logger.setLevel(level)
+
+
+def _mismatch_detail(err: Exception) -> str | None:
+    """The state's shape or structure orbax found different, in words; None for any other error."""
+    text = str(err)
+    shapes = re.search(r"Requested shape: (\(.*?\)) is not compatible with the stored shape: (\(.*?\))", text)
+    if shapes:
+        return f"this config's state has an array of shape {shapes[1]} where the checkpoint holds {shapes[2]}"
+    if "tree structure" in text.lower() or "do not match" in text.lower():
+        return "this config's state has another structure than the checkpoint's"
+    return None
 
 
 def _file_digests(step_dir: Path, sync: bool = False) -> dict[str, str]:
@@ -78,6 +118,19 @@ def _mismatch(expected: dict, actual: dict) -> str | None:
         if expected[name] != actual[name]:
             return f"digest mismatch in {name}"
     return None
+
+
+MISFIT = "does not fit this config"
+
+
+def _unreadable(err: Exception, verified: bool) -> str:
+    """Why a checkpoint did not restore: one that verifies and has another shape than the state
+    is intact and written by another config (config.json changed since), not corrupt."""
+    misfit = _mismatch_detail(err)
+    if misfit is not None and verified:
+        return f"{MISFIT}: {misfit} (its digest verifies: config.json was changed after the run wrote it)"
+    detail = str(err).splitlines()[0][:160] if str(err) else "no detail"
+    return f"could not be read ({type(err).__name__}: {detail}); it may be corrupt or from another config"
 
 
 def _saved_leaf(raw, path, leaf):
@@ -130,10 +183,11 @@ class Checkpointer:
         if keep < 1:
             raise ValueError(f"checkpoint keep: must be >= 1, got {keep}")
         self.directory = Path(run_dir).resolve() / "checkpoints"
-        self.manager = ocp.CheckpointManager(
-            self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False),
-        )
+        with _quiet():
+            self.manager = ocp.CheckpointManager(
+                self.directory,
+                options=ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=False),
+            )
         self.format = _Format(self.directory)
         self.skipped: list[str] = []
 
@@ -150,10 +204,11 @@ class Checkpointer:
             for s in stale:
                 self._set_aside(s)
         distributed.barrier(f"checkpoint {chunk}: set aside")
-        if stale:
-            self.manager.reload()
-        self.manager.save(chunk, args=ocp.args.StandardSave(state), force=True)
-        self.manager.wait_until_finished()
+        with _quiet():
+            if stale:
+                self.manager.reload()
+            self.manager.save(chunk, args=ocp.args.StandardSave(state), force=True)
+            self.manager.wait_until_finished()
         if main:
             step_dir = self._step_dir(chunk)
             _write_json_atomic(step_dir / DIGEST, _file_digests(step_dir, sync=True))
@@ -217,11 +272,14 @@ class Checkpointer:
             self.skipped.append(f"chunk {step}: restored without a digest (cut before its digest was written)")
             return state, step
         newest = steps[0]
+        if reasons[newest].startswith(MISFIT):
+            raise CheckpointError(f"checkpoint {self._step_dir(newest)}: {reasons[newest]}")
         raise CheckpointError(f"checkpoints in {self.directory} could not be read: none of {len(steps)} verifies "
                               f"and restores (the newest, chunk {newest}: {reasons[newest]})")
 
     def close(self) -> None:
-        self.manager.close()
+        with _quiet():
+            self.manager.close()
 
     # ------------------------------------------------------------------ internals
 
@@ -236,16 +294,14 @@ class Checkpointer:
         `.reason`) if not."""
         reason = self.verify(chunk) if self._step_dir(chunk).is_dir() else "no such checkpoint"
         if reason is None or (unverified and reason == NO_DIGEST):
-            reason = None
-            try:
-                if not (self._step_dir(chunk) / DIGEST).exists() and not unverified:  # predates digests
-                    return self._restore_by_name(like, chunk)
-                abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-                return self.manager.restore(chunk, args=ocp.args.StandardRestore(abstract))
-            except Exception as err:  # orbax raises many kinds; the user needs one message
-                detail = str(err).splitlines()[0][:200] if str(err) else "no detail"
-                reason = (f"could not be read ({type(err).__name__}: {detail}); it may be corrupt or from "
-                          "another config")
+            with _quiet():
+                try:
+                    if not (self._step_dir(chunk) / DIGEST).exists() and not unverified:  # predates digests
+                        return self._restore_by_name(like, chunk)
+                    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+                    return self.manager.restore(chunk, args=ocp.args.StandardRestore(abstract))
+                except Exception as err:  # orbax raises many kinds; the user needs one message
+                    reason = _unreadable(err, verified=not unverified)
         error = CheckpointError(f"checkpoint {self._step_dir(chunk)}: {reason}")
         error.reason = reason
         raise error

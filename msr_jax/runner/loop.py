@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import re
 import shutil
 import tempfile
 import threading
@@ -524,14 +526,30 @@ def _io(fn, *args, what: str | None = None):
         cause = err
         while cause is not None and not isinstance(cause, OSError):
             cause = cause.__cause__ or cause.__context__
-        if cause is None and "No space left" not in str(err) and "Read-only" not in str(err):
+        code = re.search(r"os_error_code='(\d+)'", str(err))  # tensorstore's report of the OSError
+        if cause is None and code is None and "No space left" not in str(err) and "Read-only" not in str(err):
             raise
-        reason = cause.strerror if cause is not None and cause.strerror else str(err).splitlines()[0][:200]
+        reason = (cause.strerror if cause is not None and cause.strerror else
+                  os.strerror(int(code[1])) if code else str(err).splitlines()[0][:200])
         raise RunIOError(f"{what or 'a run file'} could not be written: {reason}") from None
 
 
-def _write(path: Path, text: str) -> None:
-    _io(path.write_text, text)
+def _write(path: Path, data: str | bytes) -> None:
+    """Write `path` through a temporary file renamed over it: a full disk leaves the file as it
+    was (or absent), never cut short or empty, and the error names it."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise RunIOError(f"{path} could not be written: {err.strerror or err}") from None
 
 
 def _checked(state, metrics, i: int, ckpt) -> dict:
@@ -629,6 +647,6 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
 def write_results(path: Path, params, summary: dict, grids, heatmap_seeds: dict | None = None,
                   spec=None) -> None:
     """summary.json, the final actor parameters, the heatmaps and the training curves."""
-    _write(path / "summary.json", json.dumps(to_jsonable(summary), indent=2))
-    _io((path / "params.msgpack").write_bytes, serialization.to_bytes(jax.device_get(params)))
-    _plots(path, grids, heatmap_seeds, spec)
+    _write(path / "params.msgpack", serialization.to_bytes(jax.device_get(params)))
+    _io(_plots, path, grids, heatmap_seeds, spec, what=f"the plots in {path}")
+    _write(path / "summary.json", json.dumps(to_jsonable(summary), indent=2))  # last: the run is complete
