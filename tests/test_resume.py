@@ -307,3 +307,20 @@ def test_resume_refuses_options_it_would_otherwise_ignore(full_runs, capsys):
     assert e.value.code == 2 and "--algo.lr" in err and "--algo.gamma" in err and err.count("\n") == 1
     refused = err.split("cannot change")[0]
     assert "--eval-episodes" not in refused  # the evaluation's size may change on resume
+
+
+def test_a_run_killed_inside_its_first_checkpoint_resumes_from_the_start(tmp_path, full_runs, capsys):
+    # What a SIGKILL inside the very first checkpoint write leaves: the config, chunk 0's row,
+    # and in checkpoints/ only the format file's temporary copy.
+    full, run = full_runs("sac"), tmp_path / "cut"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "format.json.tmp").write_text('{"version": 1')
+    for name in ("config.json", ".msr-jax-run"):
+        shutil.copy(full / name, run / name)
+    (run / "metrics.csv").write_text("\n".join((full / "metrics.csv").read_text().splitlines()[:2]) + "\n")
+    capsys.readouterr()
+    out = train.main(["--resume", str(run), "--no-progress"])["summary"]
+    assert (f"no checkpoint in {run / 'checkpoints'} yet (the run stopped before its first was complete): training "
+            "from the start") in capsys.readouterr().out
+    assert out["resumed_at_chunk"] == 0 and out["steps_this_process"] == out["steps"] == 8000
+    _same_run(full, run)
