@@ -24,6 +24,7 @@ import re
 import sys
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 from msr_jax.runner import signals
@@ -183,7 +184,7 @@ def _main(argv: list) -> dict:
     from msr_jax import experiment as ex
     from msr_jax.runner import compile_cache, distributed
     from msr_jax.runner.checkpoint import CheckpointError
-    from msr_jax.runner.loop import RunIOError, TrainingDiverged, open_run_dir, run
+    from msr_jax.runner.loop import RunIOError, TrainingDiverged, newest_checkpoint, open_run_dir, refuse_shorter, run
 
     signals.check()
     signals.phase("parsing the options")
@@ -202,6 +203,8 @@ def _main(argv: list) -> dict:
     try:
         signals.check()
         signals.phase("preparing the run dir")
+        if resume:  # before anything compiles
+            refuse_shorter(exp.run.run_dir, agent, newest_checkpoint(Path(exp.run.run_dir)))
         # refused if another run holds it; process 0 of several holds it for all
         lock = open_run_dir(exp.run.run_dir, exp.run.overwrite, resume) if distributed.is_main() else None
         if distributed.is_main():

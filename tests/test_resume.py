@@ -216,7 +216,13 @@ def test_ctrl_c_in_the_final_evaluation_exits_130_and_resume_total_steps_trains_
     assert out["resumed_at_chunk"] == 2 and out["steps"] == 32768
     _same_run(full_runs("ppo"), tmp_path / "r")
     assert json.loads((tmp_path / "r" / "config.json").read_text())["experiment"]["algo"]["total_steps"] == 32768
-    with pytest.raises(SystemExit) as e:  # shorter than trained: refused in one line
+    from msr_jax.runner import loop
+
+    def compiled(*_):
+        raise AssertionError("compiled before refusing")
+
+    monkeypatch.setattr(loop.Compiling, "__init__", compiled)
+    with pytest.raises(SystemExit) as e:  # shorter than trained: refused in one line, before compiling
         train.main(["--resume", str(tmp_path / "r"), "--no-progress", "--total-steps", "8192"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "has trained 32,768 steps per seed already" in err and err.count("\n") == 1

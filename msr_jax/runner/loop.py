@@ -269,6 +269,15 @@ def left_behind(path: Path, phase: str) -> str:
     return f"stopped while {phase}; the checkpoint of chunk {latest} is kept: {resume} continues"
 
 
+def refuse_shorter(path: Path, agent, trained: int | None) -> None:
+    """RunDirError if the run in `path` has trained more than `agent`'s chunks (`trained` of
+    them): a resume cannot train backwards. The command line checks the newest checkpoint
+    before compiling; the loop, the one it restored."""
+    if trained is not None and trained > agent.num_chunks:
+        raise RunDirError(f"--total-steps: the run in {path} has trained {trained * agent.steps_per_chunk:,} steps "
+                          f"per seed already, more than the {agent.num_chunks * agent.steps_per_chunk:,} asked")
+
+
 def newest_checkpoint(path: Path) -> int | None:
     """The newest complete (digest written) checkpoint's chunk in `path`, from its listing."""
     try:
@@ -459,9 +468,7 @@ def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, 
     signals.check()
     for skipped in ckpt.skipped:
         log(skipped)
-    if start > agent.num_chunks:
-        raise RunDirError(f"--total-steps: the run in {path} has trained {start * agent.steps_per_chunk:,} steps "
-                          f"per seed already, more than the {agent.num_chunks * agent.steps_per_chunk:,} asked")
+    refuse_shorter(path, agent, start)
     log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
         + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
     return state, start, ckpt
