@@ -184,6 +184,7 @@ def _main(argv: list) -> dict:
     from msr_jax import experiment as ex
     from msr_jax.runner import compile_cache, distributed
     from msr_jax.runner.checkpoint import CheckpointError
+    from msr_jax.runner.devices import check_devices
     from msr_jax.runner.loop import RunIOError, TrainingDiverged, newest_checkpoint, open_run_dir, refuse_shorter, run
 
     signals.check()
@@ -192,6 +193,7 @@ def _main(argv: list) -> dict:
         distributed.initialize()  # several processes, where a launcher started them (before JAX starts)
         exp, resume = parse(argv)
         compile_cache.enable(exp.run.compile_cache)
+        check_devices(exp.run.devices)
         if exp.run.run_dir is None:
             exp = exp.with_run(run_dir=f"runs/{exp.name}-{time.strftime('%Y%m%d-%H%M%S')}")
         signals.check()

@@ -223,3 +223,18 @@ def test_an_empty_run_dir_or_resume_path_is_refused_not_taken_for_the_current_di
             train.main([*argv, "--no-progress"])
         assert e.value.code == 2 and _last_err().startswith(f"error: {needle}")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_more_devices_than_the_machine_has_are_refused_and_fewer_used_are_said(tmp_path):
+    import jax
+
+    from msr_jax.runner.devices import fewer_than_asked
+
+    n = len(jax.devices())
+    err = _refused(tmp_path / "r", "--devices", str(n + 2), "--num-seeds", "4")
+    assert err == f"error: --devices {n + 2}: this machine has {n} {jax.default_backend()} device(s)"
+    assert not (tmp_path / "r").exists()
+    # 4 seeds on --devices 3: gcd(3, 4) = 1 device for the seeds, and 8 envs split over at most 2 of 3.
+    assert fewer_than_asked("3", 2, 4, 8) == ("--devices 3: running on 2 of them, the most that divide the 4 "
+                                              "seed(s) evenly (or, for one seed, its 8 envs)")
+    assert fewer_than_asked("3", 3, 3, 8) is None and fewer_than_asked("all", 1, 4, 8) is None

@@ -46,8 +46,24 @@ def device_tag() -> str:
 
 def _usable_devices(devices: str = "all") -> list:
     """The devices (of every process) a run may use: all of them, or the first `devices`."""
+    check_devices(devices)
     every = jax.devices()
     return every if devices == "all" else every[: int(devices)]
+
+
+def check_devices(devices: str) -> None:
+    """One-line ValueError for a --devices count this machine does not have (before compiling)."""
+    every = jax.devices()
+    if devices != "all" and int(devices) > len(every):
+        raise ValueError(f"--devices {devices}: this machine has {len(every)} {jax.default_backend()} device(s)")
+
+
+def fewer_than_asked(devices: str, used: int, num_seeds: int, num_envs: int) -> str | None:
+    """The line a run says when it lays itself out on fewer devices than --devices gave; None if it uses them all."""
+    if devices == "all" or used >= int(devices):
+        return None
+    return (f"--devices {devices}: running on {used} of them, the most that divide the {num_seeds} seed(s) evenly "
+            f"(or, for one seed, its {num_envs} envs)")
 
 
 def seed_mesh(num_seeds: int, devices: str = "all"):
@@ -118,5 +134,5 @@ class TraceCounter:
         return self.fn(*args)
 
 
-__all__ = ["TraceCounter", "data_mesh", "data_shardings", "device_tag", "machine_info", "on_mesh", "on_one_device",
-           "seed_mesh"]
+__all__ = ["TraceCounter", "check_devices", "data_mesh", "data_shardings", "device_tag", "fewer_than_asked",
+           "machine_info", "on_mesh", "on_one_device", "seed_mesh"]

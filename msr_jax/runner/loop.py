@@ -38,6 +38,7 @@ from msr_jax.runner.devices import (
     TraceCounter,
     data_mesh,
     data_shardings,
+    fewer_than_asked,
     machine_info,
     on_mesh,
     on_one_device,
@@ -372,6 +373,10 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     # A host-simulated env's calls are split where the agent was built (`msr_jax.experiment.make_agent`).
     data = None if mesh is not None or agent.env_axes is None else (
         data_mesh(agent.num_envs, cfg.devices) if env.vmappable else agent.host_mesh)
+    used = mesh.size if mesh is not None else data.size if data is not None else 1
+    note = fewer_than_asked(cfg.devices, used, cfg.num_seeds, agent.num_envs)
+    if note is not None:
+        rep.line(note)
     chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk, env.vmappable), mesh))
     init_fn = on_mesh(seed_map(agent.init, env.vmappable), mesh)
     keys = run_keys(cfg.seed)
