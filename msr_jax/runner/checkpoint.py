@@ -46,26 +46,42 @@ class CheckpointError(RuntimeError):
     pass
 
 
+def _orbax_leftover(report) -> bool:
+    """An 'Exception ignored' report of what a failed orbax call leaves behind: its coroutines,
+    closed unawaited, and its threads' calls into an event loop already closed."""
+    closed = isinstance(report.exc_value, RuntimeError) and "Event loop is closed" in str(report.exc_value)
+    return inspect.iscoroutine(report.object) or closed
+
+
+def _without_leftovers(hook):
+    def unraisable(report):
+        if not _orbax_leftover(report):
+            hook(report)
+
+    unraisable.drops_orbax_leftovers = True
+    return unraisable
+
+
 @contextlib.contextmanager
 def _quiet():
-    """Orbax's log and the 'Exception ignored' reports of the coroutines a failed call leaves
-    kept off stderr while the block runs: what went wrong comes as our own one line."""
+    """Orbax's log and the 'Exception ignored' reports of what a failed call leaves kept off
+    stderr: what went wrong comes as our own one line. After a failure the reports stay
+    filtered (orbax's threads may still report once the block is left)."""
     loggers = [logging.getLogger(name) for name in ("absl", "orbax")]
     levels = [logger.level for logger in loggers]
     hook = sys.unraisablehook
-
-    def unraisable(report):
-        if not inspect.iscoroutine(report.object):
-            hook(report)
-
     for logger in loggers:
         logger.setLevel(logging.CRITICAL + 1)
-    sys.unraisablehook = unraisable
+    sys.unraisablehook = hook if getattr(hook, "drops_orbax_leftovers", False) else _without_leftovers(hook)
+    failed = True
     try:
         yield
+        failed = False
     finally:
-        gc.collect()  # what a failure left unreferenced goes now, its reports dropped
-        sys.unraisablehook = hook
+        if failed:
+            gc.collect()  # what the failure left unreferenced goes now, its reports dropped
+        else:
+            sys.unraisablehook = hook
         for logger, level in zip(loggers, levels):
             logger.setLevel(level)
 

@@ -77,7 +77,8 @@ def handled():
         yield
     finally:
         _state["depth"] = 0
-        sys.unraisablehook = _state["unraisable"]
+        if sys.unraisablehook is _unraisable:  # one wrapped around ours since (checkpoint's filter) stays
+            sys.unraisablehook = _state["unraisable"]
         for s, h in old.items():
             signal.signal(s, h)
 
