@@ -155,6 +155,11 @@ class GoalEnv:
     def close(self) -> None:
         """Release host resources (worker processes); nothing to do for pure-JAX envs."""
 
+    def fault_summary(self) -> str | None:
+        """What went wrong with host resources over the env's life (worker deaths, hangs), in a
+        line; None when nothing did (always, for pure-JAX envs)."""
+        return None
+
 
 class Wrapper(GoalEnv):
     """A GoalEnv around another: every attribute it does not define is the inner
@@ -197,6 +202,9 @@ class Wrapper(GoalEnv):
 
     def close(self) -> None:
         self.env.close()
+
+    def fault_summary(self) -> str | None:
+        return self.env.fault_summary()
 
 
 class JaxGoalTask:

@@ -27,7 +27,9 @@ per env, so results do not depend on the worker count.
 
 Faults: a worker that dies (EOF on its pipe) or hangs (no answer within
 `step_timeout`) is killed, restarted, its envs reset (with this call's seeds)
-and flagged in the result's `restarted` bool array. A Python exception inside a
+and flagged in the result's `restarted` bool array. Each fault is said once, in
+one line (`on_fault`, stderr by default), and counted (`faults`, `fault_summary`
+for the end of a run). A Python exception inside a
 simulator is not a fault of the process: it is re-raised here as
 `HostSimError` with the worker's traceback.
 
@@ -58,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["HostPool", "HostSimError", "split_jax_step", "split_slices"]
+__all__ = ["HostPool", "HostSimError", "fault_line", "split_jax_step", "split_slices"]
 
 _ALIGN = 64
 _INPUTS = ("actions", "seeds", "reset_mask", "step_mask")
@@ -66,6 +68,26 @@ _INPUTS = ("actions", "seeds", "reset_mask", "step_mask")
 
 class HostSimError(RuntimeError):
     """A host simulator raised inside a worker (its traceback is in the message)."""
+
+
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def fault_line(pools) -> str | None:
+    """The faults of `pools` (HostPools) added up, in a line; None if there was none."""
+    died, hung = (sum(p.faults[k] for p in pools) for k in ("died", "hung"))
+    if not died + hung:
+        return None
+    return f"host simulators: {died} worker death(s), {hung} hang(s), {sum(p.num_restarts for p in pools)} restart(s)"
+
+
+def _exit_code(proc: subprocess.Popen | None) -> int | None:
+    """A dead worker's exit status (its pipe closes an instant before it is reaped); None if unknown."""
+    try:
+        return None if proc is None else proc.wait(timeout=1.0)
+    except subprocess.TimeoutExpired:
+        return None
 
 
 def split_slices(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
@@ -377,6 +399,7 @@ class HostPool:
       start_timeout: seconds a worker may take to build its simulators.
       max_restarts: consecutive failed restarts of one worker before giving up.
       worker_env: extra environment variables for the workers.
+      on_fault: called with one line for each worker death or hang (default: printed on stderr).
     """
 
     def __init__(
@@ -392,6 +415,7 @@ class HostPool:
         start_timeout: float = 300.0,
         max_restarts: int = 3,
         worker_env: Mapping[str, str] | None = None,
+        on_fault: Callable[[str], None] | None = None,
     ):
         if num_envs <= 0:
             raise ValueError(f"HostPool: num_envs must be > 0, got {num_envs}")
@@ -413,6 +437,8 @@ class HostPool:
         self.slices = split_slices(self.num_envs, self.num_workers)
         self.num_calls = 0  # completed step() calls (one per host callback)
         self.num_restarts = 0
+        self.faults = {"died": 0, "hung": 0}
+        self.on_fault = on_fault or _say
         self._factory_bytes = pickle.dumps(factory)
         self._worker_env = {**os.environ, **(worker_env or {})}
         self._lock = threading.Lock()
@@ -533,29 +559,44 @@ class HostPool:
             else:
                 np.copyto(v["seeds"], np.asarray(seeds).reshape(B), casting="unsafe")
             restarted = np.zeros(B, bool)
-            for w in self._call_workers(stale):
+            for w, why in self._call_workers(stale):
+                code = _exit_code(w.proc) if why == "died" else None
                 self._restart(w)
                 restarted[w.lo : w.hi] = True
+                self._said(w, why, code)
             self.num_calls += 1
             out = {name: v["r:" + name].copy() for name in self.result_spec}
             out["restarted"] = restarted
             return out
 
-    def _call_workers(self, failed: list[_Worker]) -> list[_Worker]:
-        """Signal every worker (but the `failed`), wait for all; return those that died or hung."""
+    def _said(self, w: _Worker, why: str, code: int | None) -> None:
+        """One line for a worker fault, its count kept for `fault_summary`."""
+        self.faults[why] += 1
+        what = (f"died (exit code {code})" if why == "died" and code is not None else why if why == "died"
+                else f"hung (no answer in {self.step_timeout:g} s)")
+        self.on_fault(f"host simulator worker {w.index} (envs {w.lo}..{w.hi - 1}) {what}; restarted, its envs "
+                      f"reset ({self.faults['died'] + self.faults['hung']} fault(s) so far)")
+
+    def fault_summary(self) -> str | None:
+        """What the workers' faults came to, in a line; None if there was none."""
+        return fault_line([self])
+
+    def _call_workers(self, failed: list) -> list[tuple[_Worker, str]]:
+        """Signal every worker (but the `failed`), wait for all; return those that died or hung, and which."""
         self._seq += 1
         tag = self._seq.to_bytes(8, "little")
+        busy = {w.index for w, _ in failed}
         for w in self._res.workers:
-            if w in failed:
+            if w.index in busy:
                 continue
             try:
                 w.conn.send_bytes(b"S" + tag)
                 self._inflight[w.index] = tag
             except (OSError, ValueError):
-                failed.append(w)
+                failed.append((w, "died"))
         return failed + self._collect()
 
-    def _collect(self) -> list[_Worker]:
+    def _collect(self) -> list[tuple[_Worker, str]]:
         """Wait for the answers to the calls in flight (at most `step_timeout`).
 
         Answers carry the call's tag, so an answer to an earlier call that was
@@ -580,7 +621,7 @@ class HostPool:
                     msg = conn.recv_bytes()
                 except (EOFError, OSError):
                     del self._inflight[w.index]
-                    failed.append(w)
+                    failed.append((w, "died"))
                     continue
                 if msg[1:9] != self._inflight[w.index]:
                     continue  # stale answer
@@ -588,13 +629,13 @@ class HostPool:
                 if msg[:1] == b"E":
                     errors.append(f"worker {w.index} (envs {w.lo}..{w.hi - 1}):\n{msg[9:].decode()}")
         for k in list(self._inflight):
-            failed.append(workers[k])
+            failed.append((workers[k], "hung"))
             del self._inflight[k]
         if errors:
             raise HostSimError("host simulator raised:\n" + "\n".join(errors))
         return failed
 
-    def _drain(self) -> list[_Worker]:
+    def _drain(self) -> list[tuple[_Worker, str]]:
         """Finish calls left in flight by an interrupted step before touching the inputs."""
         return self._collect() if self._inflight else []
 

@@ -119,6 +119,10 @@ def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_pa
         return run
 
     monkeypatch.setattr(loop.Compiling, "result", said_when_run)
+    from envs.core import GoalEnv
+
+    faults = "host simulators: 2 worker death(s), 1 hang(s), 3 restart(s)"  # what a host env would count
+    monkeypatch.setattr(GoalEnv, "fault_summary", lambda self: faults)
     out = train.main(["--algo", "ppo", "--msr", "--total-steps", "100", "--eval-episodes", "20",
                       "--continuity-goals", "0", "--no-progress", "--run-dir", str(tmp_path / "r")])
     s, log = out["summary"], capsys.readouterr().out
@@ -131,8 +135,9 @@ def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_pa
     at = {k: next(i for i, line in enumerate(lines) if line.startswith(k))
           for k in ("compiling: the training chunk", "compiling: done in", "training: 1 chunk(s) to go",
                     "<the first chunk starts>", "chunk 1/1:", "evaluating: 20 episodes", "evaluating: done in",
-                    "success ")}
+                    faults, "success ")}
     assert list(at.values()) == sorted(at.values()), log  # the phases in order, each in its own line
+    assert s["host_faults"] == faults  # said at the end of the run, and kept in summary.json
     assert re.search(r"chunk 1/1: .* ETA 0:00", log)
     # PPO's KL on `point` stays far below beta = 0.1: MSR never acts, and the run says so.
     assert not s["msr_ever_active"] and s["train_msr_active"] == 0.0 and 0 < s["train_msr_kl"] < 0.1

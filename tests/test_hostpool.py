@@ -159,8 +159,10 @@ def test_jax_step_inside_jit_and_scan_is_one_callback_per_step(pool2):
 
 
 def test_killed_worker_is_restarted_and_its_envs_flagged():
-    B = 4
-    with HostPool(ToySimFactory(dim=1, work_s=0.002), B, num_workers=2, step_timeout=20.0) as pool:
+    B, said = 4, []
+    with HostPool(ToySimFactory(dim=1, work_s=0.002), B, num_workers=2, step_timeout=20.0,
+                  on_fault=said.append) as pool:
+        assert pool.fault_summary() is None
         pool.reset(seeds=np.arange(B))
         for _ in range(3):
             pool.step(np.ones((B, 1)))
@@ -170,6 +172,8 @@ def test_killed_worker_is_restarted_and_its_envs_flagged():
         assert r["restarted"].tolist() == [False, False, True, True]
         assert r["t"].tolist() == [4, 4, 0, 0]  # the restarted envs are fresh resets
         assert victim not in pool.worker_pids() and pool.num_restarts == 1
+        assert said == ["host simulator worker 1 (envs 2..3) died (exit code -9); restarted, its envs reset "
+                        "(1 fault(s) so far)"]
         r = pool.step(np.ones((B, 1)))
         assert not r["restarted"].any() and r["t"].tolist() == [5, 5, 1, 1]
 
@@ -181,11 +185,13 @@ def test_killed_worker_is_restarted_and_its_envs_flagged():
             flagged |= pool.step(np.ones((B, 1)))["restarted"]
         assert flagged.tolist() == [True, True, False, False]
         assert _wait_gone([victim]) == []
+        assert len(said) == 2 and said[1].startswith("host simulator worker 0 (envs 0..1) died")  # once each
+        assert pool.fault_summary() == "host simulators: 2 worker death(s), 0 hang(s), 2 restart(s)"
 
 
 def test_hung_worker_is_detected_within_the_timeout():
-    B = 2
-    with HostPool(ToySimFactory(dim=1), B, num_workers=2, step_timeout=1.0) as pool:
+    B, said = 2, []
+    with HostPool(ToySimFactory(dim=1), B, num_workers=2, step_timeout=1.0, on_fault=said.append) as pool:
         pool.step(np.ones((B, 1)))
         victim = pool.worker_pids()[0]
         os.kill(victim, signal.SIGSTOP)
@@ -194,6 +200,9 @@ def test_hung_worker_is_detected_within_the_timeout():
         assert time.monotonic() - t0 < 10.0
         assert r["restarted"].tolist() == [True, False]
         assert _wait_gone([victim]) == []
+        assert said == ["host simulator worker 0 (envs 0..0) hung (no answer in 1 s); restarted, its envs reset "
+                        "(1 fault(s) so far)"]
+        assert pool.fault_summary() == "host simulators: 0 worker death(s), 1 hang(s), 1 restart(s)"
 
 
 def test_simulator_exception_is_raised_with_its_traceback():

@@ -206,6 +206,16 @@ class VVCEnv(GoalEnv):
             self._initial = initial_result(self.config.sim)
         return self._initial
 
+    def _pools(self) -> list:
+        """Every HostPool this env and its twins started."""
+        mine = [p for p in [self._pool, *(self._shards or [])] if p is not None]
+        return mine + [p for twin in self._twins for p in twin._pools()]
+
+    def fault_summary(self) -> str | None:
+        from envs.hostpool import fault_line
+
+        return fault_line(self._pools())
+
     def close(self) -> None:
         for pool in [self._pool, *(self._shards or [])]:
             if pool is not None:

@@ -328,12 +328,15 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - t_start, before=before)
             summary["eval_timings"] = dict(final.timings)
+            summary["host_faults"] = env.fault_summary()  # each was said when it happened
             write_results(path, params, summary, grids, heatmap_seeds, env.spec)
     finally:
         if own:
             lock.release()
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+    if summary["host_faults"]:
+        log(summary["host_faults"])
     log(_summary_line(summary, cfg, agent, path))
     return {"summary": summary, "state": trained.state}
 
