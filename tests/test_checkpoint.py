@@ -226,3 +226,39 @@ def test_a_disk_that_fills_inside_orbax_is_one_line_and_orbax_says_nothing(tmp_p
     p = subprocess.run([sys.executable, "-c", FULL_DISK, str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     assert (p.stdout, p.stderr) == ("checkpoint 1 could not be written: File too large\n", "")
+
+
+# A state laid out over 4 (forced CPU) devices, seeds on the "seed" axis as the run lays them out.
+SAVE_ON_FOUR = """
+import sys
+import jax, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from msr_jax.runner.checkpoint import Checkpointer
+mesh = Mesh(np.array(jax.devices()[:4]), ("seed",))
+seeds = NamedSharding(mesh, PartitionSpec("seed"))
+values = {"w": np.random.default_rng(0).standard_normal((4, 64, 32)).astype(np.float32),
+          "step": np.arange(4, dtype=np.int32)}
+state = {k: jax.device_put(v, seeds) for k, v in values.items()}
+assert len(state["w"].sharding.device_set) == 4
+ckpt = Checkpointer(sys.argv[1])
+ckpt.save(1, state)
+ckpt.close()
+np.savez(sys.argv[1] + "/values.npz", **values)
+"""
+
+
+def test_a_checkpoint_written_on_four_devices_restores_bit_for_bit_onto_one(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"}
+    p = subprocess.run([sys.executable, "-c", SAVE_ON_FOUR, str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    saved = np.load(tmp_path / "values.npz")
+    like = {"w": jnp.zeros((4, 64, 32), jnp.float32), "step": jnp.zeros((4,), jnp.int32)}
+    state, chunk = Checkpointer(tmp_path).restore(like)
+    assert chunk == 1 and len(state["w"].sharding.device_set) == 1
+    for k in like:
+        assert np.asarray(state[k]).tobytes() == saved[k].tobytes()
