@@ -128,6 +128,9 @@ def _tyro_cli(default, argv):
     """tyro's parse, its error box (an unknown option, a bad value) turned into a one-line ValueError."""
     import tyro
 
+    if "-h" in argv or "--help" in argv:  # laid out for the terminal, on stdout
+        return tyro.cli(options(), default=default, args=argv, description=__doc__,
+                        config=(tyro.conf.AvoidSubcommands,))
     captured = io.StringIO()
     try:
         with _wide_columns(), contextlib.redirect_stderr(captured):
