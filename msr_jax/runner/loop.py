@@ -324,7 +324,6 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
             t_eval = time.perf_counter()
             params = on_one_device(agent.params_of(trained.state))
             results, grids = final_evaluation(agent, env, cfg, final, trained, params, run_keys, rep, path)
-            signals.check()
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - t_start, before=before)
             summary["eval_timings"] = dict(final.timings)
