@@ -187,3 +187,78 @@ def test_a_checkpoint_from_before_digests_restores_and_stays_accepted(tmp_path):
     assert again.verify(1) is None and again.verify(2) is None
     assert (tmp_path / "v1" / "checkpoints" / "2" / "sha256.json").exists()
     assert again.restore(like)[1] == 2 and again.restore(like, chunk=1)[1] == 1
+
+
+def test_a_checkpoint_of_another_shape_is_said_to_misfit_the_config_not_to_be_corrupt(tmp_path, capfd):
+    ckdir = _saved(tmp_path, chunks=(1, 2))
+    like = _state(0)
+    like["params"]["w"] = jnp.zeros((64, 16))  # config.json edited: a narrower layer
+    with pytest.raises(CheckpointError) as err:
+        Checkpointer(tmp_path).restore(like)
+    assert str(err.value) == (f"checkpoint {ckdir / '2'}: does not fit this config: this config's state has an array "
+                              "of shape (64, 16) where the checkpoint holds (64, 32) (its digest verifies: config.json "
+                              "was changed after the run wrote it)")
+    assert sorted(p.name for p in ckdir.iterdir()) == ["1", "2", checkpoint.FORMAT]  # nothing set aside
+    assert capfd.readouterr().err == ""  # neither orbax's log nor its coroutines' reports
+
+
+# A disk that fills inside orbax's write (RLIMIT_FSIZE makes every write past 2 kB fail, as a
+# full disk does, in this process alone): one line, and nothing of orbax's log on stderr.
+FULL_DISK = """
+import resource, signal, sys
+import numpy as np
+from msr_jax.runner import loop
+from msr_jax.runner.checkpoint import Checkpointer
+ckpt = Checkpointer(sys.argv[1])
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (2000, resource.RLIM_INFINITY))
+try:
+    loop._io(ckpt.save, 1, {"a": np.arange(100_000.0)}, what="checkpoint 1")
+except loop.RunIOError as err:
+    print(err)
+"""
+
+
+def test_a_disk_that_fills_inside_orbax_is_one_line_and_orbax_says_nothing(tmp_path):
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", FULL_DISK, str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert (p.stdout, p.stderr) == ("checkpoint 1 could not be written: File too large\n", "")
+
+
+# A state laid out over 4 (forced CPU) devices, seeds on the "seed" axis as the run lays them out.
+SAVE_ON_FOUR = """
+import sys
+import jax, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from msr_jax.runner.checkpoint import Checkpointer
+mesh = Mesh(np.array(jax.devices()[:4]), ("seed",))
+seeds = NamedSharding(mesh, PartitionSpec("seed"))
+values = {"w": np.random.default_rng(0).standard_normal((4, 64, 32)).astype(np.float32),
+          "step": np.arange(4, dtype=np.int32)}
+state = {k: jax.device_put(v, seeds) for k, v in values.items()}
+assert len(state["w"].sharding.device_set) == 4
+ckpt = Checkpointer(sys.argv[1])
+ckpt.save(1, state)
+ckpt.close()
+np.savez(sys.argv[1] + "/values.npz", **values)
+"""
+
+
+def test_a_checkpoint_written_on_four_devices_restores_bit_for_bit_onto_one(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"}
+    p = subprocess.run([sys.executable, "-c", SAVE_ON_FOUR, str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    saved = np.load(tmp_path / "values.npz")
+    like = {"w": jnp.zeros((4, 64, 32), jnp.float32), "step": jnp.zeros((4,), jnp.int32)}
+    state, chunk = Checkpointer(tmp_path).restore(like)
+    assert chunk == 1 and len(state["w"].sharding.device_set) == 1
+    for k in like:
+        assert np.asarray(state[k]).tobytes() == saved[k].tobytes()

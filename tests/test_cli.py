@@ -24,7 +24,9 @@ BAD_OPTIONS = [
     (["--bogus-option", "1"], "bogus"),
     (["--algo.batch-size", "0"], "batch_size"),
     (["--algo.nonsense", "3"], "nonsense"),
-    (["--algo.batch-size", "abc"], "batch-size"),
+    (["--algo.batch-size", "abc"], "Error parsing --algo.batch-size: invalid literal for int() with base 10: 'abc'"),
+    (["--kl-direction", "foo"], "invalid choice 'foo' for argument '--kl-direction'. Expected one of"),
+    (["--task"], "argument --task: expected one argument"),
     (["--msr", "--algo.msr.num-perturbations", "0"], "num_perturbations"),
     (["--msr", "--algo.msr.beta", "-1"], "beta"),
     (["--msr", "--algo.msr.strength", "-0.5"], "strength"),
@@ -77,11 +79,9 @@ def _keep_capsys(capsys):
 
 
 def _last_err() -> str:
-    """stderr: tyro's own box for what it cannot parse, else our one line."""
+    """stderr: one line, tyro's own errors (what it cannot parse) included."""
     err = _CAPSYS["it"].readouterr().err.strip()
-    assert "Traceback" not in err
-    if err.startswith("error: "):
-        assert "\n" not in err, err
+    assert err.startswith("error: ") and "\n" not in err, err
     return err
 
 
@@ -94,17 +94,35 @@ def test_a_bad_option_in_a_fresh_process_is_refused_without_a_traceback(tmp_path
 def test_a_run_dir_holding_a_run_is_not_overwritten(tmp_path):
     run = tmp_path / "r"
     run.mkdir()
+    (run / ".msr-jax-run").write_text("")  # a run dir of ours
     (run / "summary.json").write_text("{}")
     p, _ = _cli("--run-dir", str(run))
     assert p.returncode == 2 and "already holds a run" in p.stderr
     assert (run / "summary.json").read_text() == "{}"
 
 
-def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_path, capsys):
+def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_path, capsys, monkeypatch):
     import re
 
     import train
+    from msr_jax.runner import loop
 
+    result = loop.Compiling.result
+
+    def said_when_run(self):  # the chunk's executable, printing a line when it starts to run
+        chunk = result(self)
+
+        def run(*args):
+            print("<the first chunk starts>")
+            return chunk(*args)
+
+        return run
+
+    monkeypatch.setattr(loop.Compiling, "result", said_when_run)
+    from envs.core import GoalEnv
+
+    faults = "host simulators: 2 worker death(s), 1 hang(s), 3 restart(s)"  # what a host env would count
+    monkeypatch.setattr(GoalEnv, "fault_summary", lambda self: faults)
     out = train.main(["--algo", "ppo", "--msr", "--total-steps", "100", "--eval-episodes", "20",
                       "--continuity-goals", "0", "--no-progress", "--run-dir", str(tmp_path / "r")])
     s, log = out["summary"], capsys.readouterr().out
@@ -115,9 +133,11 @@ def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_pa
     assert int(header[1].replace(",", "")) == s["steps"] == s["planned_steps"] > 100
     lines = log.splitlines()
     at = {k: next(i for i, line in enumerate(lines) if line.startswith(k))
-          for k in ("compiling: the training chunk", "compiling: done in", "chunk 1/1:", "evaluating: 20 episodes",
-                    "evaluating: done in", "success ")}
+          for k in ("compiling: the training chunk", "compiling: done in", "training: 1 chunk(s) to go",
+                    "<the first chunk starts>", "chunk 1/1:", "evaluating: 20 episodes", "evaluating: done in",
+                    faults, "success ")}
     assert list(at.values()) == sorted(at.values()), log  # the phases in order, each in its own line
+    assert s["host_faults"] == faults  # said at the end of the run, and kept in summary.json
     assert re.search(r"chunk 1/1: .* ETA 0:00", log)
     # PPO's KL on `point` stays far below beta = 0.1: MSR never acts, and the run says so.
     assert not s["msr_ever_active"] and s["train_msr_active"] == 0.0 and 0 < s["train_msr_kl"] < 0.1
@@ -157,3 +177,69 @@ def _tensorboard_scalars(run_dir) -> dict:
             for v in event.summary.value:
                 out[(v.tag, event.step)] = v.simple_value
     return out
+
+
+def test_a_dir_that_is_not_a_run_of_ours_is_refused_untouched_even_with_overwrite(tmp_path):
+    mine = tmp_path / "d"
+    mine.mkdir()
+    (mine / "config.json").write_text('{"my": "settings"}')
+    for extra in ([], ["--overwrite"]):
+        err = _refused(mine, *extra)
+        assert err.startswith(f"error: run dir {mine}: not a run dir of msr-jax (it holds config.json)"), err
+    assert sorted(p.name for p in mine.iterdir()) == ["config.json"]  # not even a lock file
+    assert (mine / "config.json").read_text() == '{"my": "settings"}'
+
+
+def test_only_an_empty_marked_or_pre_mark_run_dir_is_reused_and_overwrite_clears_it_whole(tmp_path):
+    import shutil
+
+    from msr_jax.runner.rundir import MARK, RunDirError, prepare_run_dir
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert prepare_run_dir(empty) == empty and (empty / MARK).is_file()
+    (empty / "config.json").write_text("{}")  # a run of ours that stopped before its first chunk
+    prepare_run_dir(empty)
+    assert [p.name for p in empty.iterdir()] == [MARK]
+    # A run written before the mark: only a run's files and its own config.json.
+    old = tmp_path / "v1"
+    shutil.copytree(ROOT / "tests" / "data" / "v1-run", old)
+    with pytest.raises(RunDirError, match="already holds a run"):
+        prepare_run_dir(old)
+    (old / "heatmap.png").write_bytes(b"png")
+    (old / "events.out.tfevents.1.host").write_bytes(b"tb")
+    prepare_run_dir(old, overwrite=True)
+    assert [p.name for p in old.iterdir()] == [MARK]
+    # The same files beside one a run never writes: not ours, whatever the flag.
+    shutil.copytree(ROOT / "tests" / "data" / "v1-run", tmp_path / "v1b")
+    (tmp_path / "v1b" / "notes.txt").write_text("mine")
+    with pytest.raises(RunDirError, match="not a run dir of msr-jax"):
+        prepare_run_dir(tmp_path / "v1b", overwrite=True)
+    assert (tmp_path / "v1b" / "notes.txt").read_text() == "mine"
+
+
+def test_an_empty_run_dir_or_resume_path_is_refused_not_taken_for_the_current_dir(tmp_path, monkeypatch):
+    import train
+
+    monkeypatch.chdir(tmp_path)  # where an empty path would write
+    for argv, needle in ((["--run-dir", ""], "--run-dir: must name a directory"),
+                         (["--resume", ""], "--resume: must name a run dir")):
+        with pytest.raises(SystemExit) as e:
+            train.main([*argv, "--no-progress"])
+        assert e.value.code == 2 and _last_err().startswith(f"error: {needle}")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_more_devices_than_the_machine_has_are_refused_and_fewer_used_are_said(tmp_path):
+    import jax
+
+    from msr_jax.runner.devices import fewer_than_asked
+
+    n = len(jax.devices())
+    err = _refused(tmp_path / "r", "--devices", str(n + 2), "--num-seeds", "4")
+    assert err == f"error: --devices {n + 2}: this machine has {n} {jax.default_backend()} device(s)"
+    assert not (tmp_path / "r").exists()
+    # 4 seeds on --devices 3: gcd(3, 4) = 1 device for the seeds, and 8 envs split over at most 2 of 3.
+    assert fewer_than_asked("3", 2, 4, 8) == ("--devices 3: running on 2 of them, the most that divide the 4 "
+                                              "seed(s) evenly (or, for one seed, its 8 envs)")
+    assert fewer_than_asked("3", 3, 3, 8) is None and fewer_than_asked("all", 1, 4, 8) is None

@@ -7,22 +7,24 @@ seed), the same scalars to TensorBoard or W&B (`--log`), and one row of `timing.
 (wall clock), advances a progress bar, and every
 `checkpoint_every` chunks saves the whole train state. Runs that are different things
 trained in one program (a row and its MSR twin, a sweep's values) are `groups`: each gets
-its own metrics.csv, TensorBoard run and curves in `<run_dir>/<group>/`. SIGINT/SIGTERM finish
-the chunk in flight, save a checkpoint and exit; `resume=True` continues from
-the latest checkpoint. At the end the deterministic policy of every seed is
-evaluated, and `summary.json` and the final actor parameters are written.
+its own metrics.csv, TensorBoard run and curves in `<run_dir>/<group>/`. SIGINT/SIGTERM during
+training finish the chunk in flight, save a checkpoint and exit (130 / 143); in
+any other phase they stop it at once, and either way one line says what is left
+(`msr_jax.runner.signals`); `resume=True` continues from the latest checkpoint.
+At the end the deterministic policy of every seed is evaluated, and `summary.json`
+and the final actor parameters are written.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import re
 import shutil
-import signal
 import tempfile
 import threading
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import jax
@@ -33,12 +35,13 @@ from flax import serialization
 from msr_jax.agents.common import seed_map
 from msr_jax.eval.evaluator import Evaluator
 from msr_jax.eval.metrics import nan_mean_std
-from msr_jax.runner import distributed
+from msr_jax.runner import distributed, signals
 from msr_jax.runner.config import RunConfig
 from msr_jax.runner.devices import (
     TraceCounter,
     data_mesh,
     data_shardings,
+    fewer_than_asked,
     machine_info,
     on_mesh,
     on_one_device,
@@ -47,7 +50,7 @@ from msr_jax.runner.devices import (
 from msr_jax.runner.jsonable import to_jsonable
 from msr_jax.runner.logger import Logger
 from msr_jax.runner.progress import Reporter
-from msr_jax.runner.rundir import CsvLog, RunDirError, RunDirLock, open_run_dir, prepare_run_dir
+from msr_jax.runner.rundir import CsvLog, RunDirError, RunDirLock, claim, open_run_dir, prepare_run_dir
 
 __all__ = ["run", "train_loop", "RunDirError", "RunDirLock", "RunIOError", "TrainingDiverged", "open_run_dir",
            "prepare_run_dir", "nan_mean_std"]
@@ -94,6 +97,25 @@ class Compiling:
         if self._err is not None:
             raise self._err
         return self._out
+
+
+def _waited(fn, *args):
+    """`fn(*args)` (a jitted call: its compilation included) in a thread, waited on: a signal
+    interrupts the wait at once, where it would wait for a compilation in the main thread."""
+    box = {}
+
+    def work():
+        try:
+            box["out"] = fn(*args)
+        except BaseException as err:  # noqa: BLE001 - re-raised in the caller's thread
+            box["err"] = err
+
+    thread = threading.Thread(target=work, name="init", daemon=True)
+    thread.start()
+    thread.join()
+    if "err" in box:
+        raise box["err"]
+    return box["out"]
 
 
 def _seed_stats(metrics: dict, runs=None) -> dict:
@@ -216,22 +238,6 @@ def _plots(path: Path, grids, seeds: dict | None = None, spec=None, groups: dict
             pass  # no plottable column yet
 
 
-@contextmanager
-def _stop_on_signals():
-    """SIGINT/SIGTERM set a flag that the loop checks between chunks."""
-    flag = {"signal": None}
-
-    def handler(signum, _frame):
-        flag["signal"] = signal.Signals(signum).name
-
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield flag
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 @dataclasses.dataclass
 class Trained:
     """What the training loop hands to the evaluation and the summary."""
@@ -295,14 +301,63 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     if not env.vmappable and jax.process_count() > 1 and agent.host_mesh is None:
         raise ValueError("several processes: a host-simulated env needs its simulators split over them; build the "
                          "agent with msr_jax.experiment.make_agent")
+    log = log if distributed.is_main() else (lambda *_: None)
+    with signals.handled():
+        try:
+            return _run(agent, env, cfg, config=config, resume=resume, msr_hp=msr_hp, seed_index=seed_index,
+                        heatmap_seeds=heatmap_seeds, groups=groups, lock=lock, log=log)
+        except KeyboardInterrupt as sig:  # ours (signals.Interrupted), or a plain one where another handler is
+            name = getattr(sig, "signame", "SIGINT")
+            log(f"{name}: {getattr(sig, 'note', None) or left_behind(Path(cfg.run_dir), signals.current_phase())}")
+            raise SystemExit(signals.EXIT_CODES.get(name, 130)) from None
+
+
+def left_behind(path: Path, phase: str) -> str:
+    """What an interruption in `phase` leaves in the run dir, and the command that goes on from it."""
+    resume = f"python train.py --resume {path}"
+    if phase == "evaluating":
+        return f"interrupted during the final evaluation; the trained state is saved: {resume} evaluates it"
+    if phase == "writing results":
+        return f"interrupted while writing the results; the trained state is saved: {resume} evaluates it again"
+    if phase == "restoring":
+        return f"stopped while restoring the checkpoint; {path} is as it was: {resume} continues"
+    latest = newest_checkpoint(path)
+    if latest is None:
+        return (f"stopped while {phase}, before the first checkpoint: nothing trained is kept; the same command "
+                f"starts over in {path} (or remove it)")
+    return f"stopped while {phase}; the checkpoint of chunk {latest} is kept: {resume} continues"
+
+
+def refuse_shorter(path: Path, agent, trained: int | None) -> None:
+    """RunDirError if the run in `path` has trained more than `agent`'s chunks (`trained` of
+    them): a resume cannot train backwards. The command line checks the newest checkpoint
+    before compiling; the loop, the one it restored."""
+    if trained is not None and trained > agent.num_chunks:
+        raise RunDirError(f"--total-steps: the run in {path} has trained {trained * agent.steps_per_chunk:,} steps "
+                          f"per seed already, more than the {agent.num_chunks * agent.steps_per_chunk:,} asked")
+
+
+def newest_checkpoint(path: Path) -> int | None:
+    """The newest complete (digest written) checkpoint's chunk in `path`, from its listing."""
+    try:
+        done = [int(p.name) for p in (path / "checkpoints").iterdir()
+                if p.name.isdigit() and (p / "sha256.json").exists()]
+    except OSError:
+        return None
+    return max(done, default=None)
+
+
+def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heatmap_seeds, groups, lock,
+         log) -> dict:
     t_start = time.perf_counter()
     # Several processes: process 0 writes the run dir; the others write their own logs to a
     # scratch dir and only their shards of each checkpoint to the run dir.
     main = distributed.is_main()
     own = lock is None and main
+    if own and not resume:
+        claim(cfg.run_dir)  # before the lock file: a dir that is not ours is left as it was
     lock = RunDirLock(cfg.run_dir) if own else lock
     scratch = None if main else tempfile.mkdtemp(prefix="msr-jax-process-")
-    log = log if main else (lambda *_: None)
     try:
         if main:
             path = Path(cfg.run_dir) if resume else prepare_run_dir(cfg.run_dir, cfg.overwrite)
@@ -322,8 +377,10 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
                 trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume,
                                      rep=rep, t_start=t_start, checkpoints=Path(cfg.run_dir), groups=groups)
             finally:
-                final.wait()
-                plotting.join()
+                if not signals.received():  # after a signal, nothing waits on a compilation
+                    final.wait()
+                    plotting.join()
+            signals.check()
             t_eval = time.perf_counter()
             params = on_one_device(agent.params_of(trained.state))
             results, grids = final_evaluation(agent, env, cfg, final, trained, params, run_keys, rep, path)
@@ -331,6 +388,7 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
                                 wall_time_s=time.perf_counter() - t_start, before=before)
             summary["eval_timings"] = dict(final.timings)
             summary["worst_case_steps"] = final.worst_steps
+            summary["host_faults"] = env.fault_summary()  # each was said when it happened
             if groups:
                 summary["groups"] = {name: list(runs) for name, runs in groups.items()}
             write_results(path, params, summary, grids, heatmap_seeds, env.spec, groups)
@@ -339,6 +397,8 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
             lock.release()
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+    if summary["host_faults"]:
+        log(summary["host_faults"])
     log(_summary_line(summary, cfg, agent, path, trained, msr_hp, groups))
     return {"summary": summary, "state": trained.state}
 
@@ -374,6 +434,8 @@ def _result_line(summary: dict, agent, trained: Trained, msr_hp, runs=None) -> s
 
 def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path, trained: Trained, msr_hp=None,
                   groups: dict | None = None) -> str:
+    """What this process did: each group's results, the steps it trained (a resume's apart from
+    the run's), or that it only evaluated; its own times."""
     if groups:
         lines = [f"{name} ({len(runs)} seed{'s' if len(runs) != 1 else ''}): "
                  + _result_line(summary, agent, trained, msr_hp, list(runs)) for name, runs in groups.items()]
@@ -382,11 +444,18 @@ def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path, trained: Tra
                  ", ".join(f"{len(r)} seed(s) for {name}" for name, r in groups.items()))
     else:
         lines, seeds = [_result_line(summary, agent, trained, msr_hp)], f"{cfg.num_seeds} seed(s)"
-    return ("\n".join(lines) + "\n"
-            f"{summary['steps']:,} steps per seed × {seeds} in {summary['wall_time_s']:.0f} s "
-            f"(compile {summary['compile_time_s']:.0f} s, training {summary['train_time_s']:.0f} s, evaluation "
-            f"{summary['eval_time_s']:.0f} s); {summary['steps_per_second']:,.0f} env steps/s over all seeds\n"
-            f"results in {path}/")
+    here = summary["steps_this_process"]
+    times = (f"(compile {summary['compile_time_s']:.0f} s, training {summary['train_time_s']:.0f} s, evaluation "
+             f"{summary['eval_time_s']:.0f} s)")
+    if here == 0:
+        work = (f"evaluated the policy trained before ({summary['steps']:,} steps per seed × {seeds}) in "
+                f"{summary['wall_time_s']:.0f} s (evaluation {summary['eval_time_s']:.0f} s)")
+    else:
+        start = summary["resumed_at_chunk"] * agent.steps_per_chunk
+        resumed = f" from {start:,} (now {summary['steps']:,})" if start else ""
+        work = (f"{here:,} steps per seed{resumed} × {seeds} in {summary['wall_time_s']:.0f} s {times}; "
+                f"{summary['steps_per_second']:,.0f} env steps/s over all seeds")
+    return "\n".join(lines) + f"\n{work}\nresults in {path}/"
 
 
 def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
@@ -402,6 +471,10 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     # A host-simulated env's calls are split where the agent was built (`msr_jax.experiment.make_agent`).
     data = None if mesh is not None or agent.env_axes is None else (
         data_mesh(agent.num_envs, cfg.devices) if env.vmappable else agent.host_mesh)
+    used = mesh.size if mesh is not None else data.size if data is not None else 1
+    note = fewer_than_asked(cfg.devices, used, cfg.num_seeds, agent.num_envs)
+    if note is not None:
+        rep.line(note)
     chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk, env.vmappable), mesh))
     init_fn = on_mesh(seed_map(agent.init, env.vmappable), mesh)
     keys = run_keys(cfg.seed)
@@ -421,21 +494,32 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     chunk = Compiling(chunk_jit, abstract)
     final.compile_in_background(agent.params_of(abstract))
     try:
-        state, start, ckpt = _initial_state(agent, env, cfg, checkpoints or path, init(*init_args), resume, rep.line)
+        signals.phase("initialising")
+        state = _waited(init, *init_args)
+        signals.check()
+        state, start, ckpt = _initial_state(agent, env, cfg, checkpoints or path, state, resume, rep.line)
     except BaseException:
-        chunk.wait()  # a process must not exit inside a compilation
+        if not signals.received():
+            chunk.wait()  # a process must not exit inside a compilation (a signal's exit is os._exit)
         raise
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
     periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
     timing, streams = CsvLog(path / "timing.csv", start, rep.line), _streams(cfg, path, start, groups, rep.line)
     out = Trained(state, start, start)
     try:
-        with _stop_on_signals() as stop:
-            compiled = chunk.result()
-            out.compile_time_s = chunk.seconds
-            t_train = time.perf_counter()
-            out.setup_time_s = t_train - t_start
+        signals.phase("compiling")
+        compiled = chunk.result()
+        signals.check()
+        out.compile_time_s = chunk.seconds
+        t_train = time.perf_counter()
+        out.setup_time_s = t_train - t_start
+        with signals.deferred():  # a signal lets the chunk in flight finish, then checkpoints
+            signals.phase("training")
             _announce(agent, cfg, rep, start)
+            if start < agent.num_chunks:  # compilation ends here: the first chunk is training, shown as such
+                total = agent.num_chunks * agent.steps_per_chunk
+                rep.phase("training", total=total, info=f"{agent.num_chunks - start} chunk(s) to go")
+                rep.step(start * agent.steps_per_chunk, total)
             for i in range(start, agent.num_chunks):
                 t0 = time.perf_counter()
                 out.state, metrics = compiled(out.state)
@@ -446,11 +530,12 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
                 rep.chunk(i, agent.num_chunks, (i + 1) * agent.steps_per_chunk,
                           agent.num_chunks * agent.steps_per_chunk, row["rate"], row["return_mean"],
                           row["success_rate"], eta)
-                if _stop_after_chunk(agent, cfg, out, row, ckpt, stop, time.perf_counter() - t_train, path, rep):
+                if _stop_after_chunk(agent, cfg, out, row, ckpt, time.perf_counter() - t_train, path, rep):
                     break
         out.train_time_s = float(np.sum(out.chunk_s))
     finally:
-        chunk.wait()
+        if not signals.received():
+            chunk.wait()
         timing.close()
         _close(streams)
         ckpt.close()
@@ -470,15 +555,22 @@ def _initial_state(agent, env, cfg: RunConfig, path: Path, state, resume: bool, 
     """(the state to start from, its chunk, the checkpointer): `state`, or the latest checkpoint."""
     from msr_jax.runner.checkpoint import Checkpointer  # orbax is heavy: load it only to train
 
-    ckpt = Checkpointer(path, cfg.keep_checkpoints)
+    with signals.deferred():  # orbax's calls are never cut in the middle
+        ckpt = Checkpointer(path, cfg.keep_checkpoints)
+    signals.check()
     if not resume:
         return state, 0, ckpt
-    state, start = ckpt.restore(state)
+    if ckpt.latest() is None:  # stopped before its first checkpoint was complete: nothing to continue from
+        log(f"no checkpoint in {ckpt.directory} yet (the run stopped before its first was complete): training "
+            "from the start")
+        return state, 0, ckpt
+    signals.phase("restoring")
+    with signals.deferred():
+        state, start = ckpt.restore(state)
+    signals.check()
     for skipped in ckpt.skipped:
         log(skipped)
-    if start > agent.num_chunks:
-        raise RunDirError(f"--total-steps: the run in {path} has trained {start * agent.steps_per_chunk:,} steps "
-                          f"per seed already, more than the {agent.num_chunks * agent.steps_per_chunk:,} asked")
+    refuse_shorter(path, agent, start)
     log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
         + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
     return state, start, ckpt
@@ -504,24 +596,24 @@ def _log_chunk(agent, cfg: RunConfig, out: Trained, timing: CsvLog, streams: lis
     return {**row, "rate": rate}
 
 
-def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, stop, trained_s: float, path,
+def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, trained_s: float, path,
                       rep: Reporter) -> bool:
-    """Checkpoint when due; True to stop (time budget or target reached); SystemExit on a signal."""
+    """Checkpoint when due; True to stop (time budget or target reached); `signals.Interrupted` on a signal."""
     out.out_of_time = (cfg.time_budget_s is not None and out.done < agent.num_chunks
                        and trained_s >= cfg.time_budget_s)
     out.reached_target = (cfg.target_success is not None and out.done < agent.num_chunks
                           and row.get("eval_success_rate", float("nan")) >= cfg.target_success)
     # Several processes stop together: on a signal to any, at the first one out of time.
-    signalled, out.out_of_time, out.reached_target = distributed.agree(stop["signal"] is not None, out.out_of_time,
-                                                                       out.reached_target)
+    signalled, out.out_of_time, out.reached_target = distributed.agree(signals.received() is not None,
+                                                                       out.out_of_time, out.reached_target)
     if (out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or signalled or out.out_of_time
             or out.reached_target):
         _io(ckpt.save, out.done, out.state, what=f"checkpoint {out.done} in {ckpt.directory}")
     if signalled:
-        name = stop["signal"] or "a signal to another process"
-        rep.line(f"{name}: checkpoint saved at chunk {out.done}/{agent.num_chunks}; "
-                 f"continue with: python train.py --resume {path}")
-        raise SystemExit(130 if stop["signal"] == "SIGINT" else 143)
+        raise signals.Interrupted(signals.received() or "SIGTERM",
+                                  f"checkpoint saved at chunk {out.done}/{agent.num_chunks}"
+                                  + ("" if signals.received() else " (another process was signalled)")
+                                  + f"; continue with: python train.py --resume {path}")
     if out.out_of_time:
         rep.line(f"time budget of {cfg.time_budget:g} min of training reached after chunk "
                  f"{out.done}/{agent.num_chunks} ({trained_s:.0f} s); evaluating now "
@@ -542,14 +634,30 @@ def _io(fn, *args, what: str | None = None):
         cause = err
         while cause is not None and not isinstance(cause, OSError):
             cause = cause.__cause__ or cause.__context__
-        if cause is None and "No space left" not in str(err) and "Read-only" not in str(err):
+        code = re.search(r"os_error_code='(\d+)'", str(err))  # tensorstore's report of the OSError
+        if cause is None and code is None and "No space left" not in str(err) and "Read-only" not in str(err):
             raise
-        reason = cause.strerror if cause is not None and cause.strerror else str(err).splitlines()[0][:200]
+        reason = (cause.strerror if cause is not None and cause.strerror else
+                  os.strerror(int(code[1])) if code else str(err).splitlines()[0][:200])
         raise RunIOError(f"{what or 'a run file'} could not be written: {reason}") from None
 
 
-def _write(path: Path, text: str) -> None:
-    _io(path.write_text, text)
+def _write(path: Path, data: str | bytes) -> None:
+    """Write `path` through a temporary file renamed over it: a full disk leaves the file as it
+    was (or absent), never cut short or empty, and the error names it."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise RunIOError(f"{path} could not be written: {err.strerror or err}") from None
 
 
 def _checked(state, metrics, i: int, ckpt) -> dict:
@@ -584,14 +692,11 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trai
     rep.phase("evaluating", info=f"{cfg.eval_episodes:,} episodes and {cfg.continuity_goals} achievable goals' "
                                  f"grids (up to {episodes:,} episodes of {T} steps per seed{est})")
     final.on_call = rep.step
-    try:
-        results, grids = jax.device_get(final(params,
-                                              run_keys(cfg.seed + 10_000)))
-    except KeyboardInterrupt:
-        rep.line(f"interrupted during the final evaluation; the trained state is saved: python train.py "
-                 f"--resume {path} evaluates it")
-        raise SystemExit(130) from None
+    signals.phase("evaluating")
+    results, grids = jax.device_get(final(params, run_keys(cfg.seed + 10_000)))
+    signals.check()
     rep.phase("writing results")
+    signals.phase("writing results")
     return results, grids
 
 
@@ -625,6 +730,7 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
         "eval_episodes": cfg.eval_episodes,
         "num_seeds": cfg.num_seeds,
         "steps": int(trained.done * agent.steps_per_chunk),  # per seed
+        "steps_this_process": int(len(trained.chunk_s) * agent.steps_per_chunk),  # per seed, trained here
         "planned_steps": int(total),
         "steps_per_chunk": int(agent.steps_per_chunk),
         "stopped_by_time_budget": trained.out_of_time,
@@ -649,6 +755,6 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
 def write_results(path: Path, params, summary: dict, grids, heatmap_seeds: dict | None = None,
                   spec=None, groups: dict | None = None) -> None:
     """summary.json, the final actor parameters, the heatmaps and the training curves (each group's)."""
-    _write(path / "summary.json", json.dumps(to_jsonable(summary), indent=2))
-    _io((path / "params.msgpack").write_bytes, serialization.to_bytes(jax.device_get(params)))
-    _plots(path, grids, heatmap_seeds, spec, groups)
+    _write(path / "params.msgpack", serialization.to_bytes(jax.device_get(params)))
+    _io(_plots, path, grids, heatmap_seeds, spec, groups, what=f"the plots in {path}")
+    _write(path / "summary.json", json.dumps(to_jsonable(summary), indent=2))  # last: the run is complete

@@ -1,19 +1,27 @@
 """A run dir: created (or refused) before anything compiles, locked for the life of the
-run, and its CSV logs appended so that a resumed run keeps the rows it checkpointed."""
+run, and its CSV logs appended so that a resumed run keeps the rows it checkpointed.
+
+Only a dir msr-jax made is ever reused or cleared: one it created or took is marked with
+`MARK`, and an existing dir is taken only when it is empty, marked, or a run written
+before the mark (nothing in it but the files a run writes, its config.json ours).
+"""
 
 from __future__ import annotations
 
 import csv
 import errno
+import fnmatch
+import json
 import os
 import shutil
 from pathlib import Path
 
 RUN_FILES = ("config.json", "metrics.csv", "timing.csv", "summary.json", "params.msgpack")
-# What shows a run has trained there (a config.json alone is a run that never started).
-TRAINED = ("metrics.csv", "summary.json", "params.msgpack", "checkpoints")
 LOCK = ".lock"
-
+MARK = ".msr-jax-run"
+# Every name a run writes into its dir (TensorBoard's and W&B's logs, the plots, checkpoints).
+WRITTEN = (*RUN_FILES, LOCK, MARK, "checkpoints", "curves.png", "heatmap*.png", "events.out.tfevents.*", "wandb",
+           "*.tmp")
 
 class RunDirError(ValueError):
     pass
@@ -62,32 +70,110 @@ class RunDirLock:
         self.release()
 
 
-def prepare_run_dir(run_dir: str | os.PathLike, overwrite: bool = False) -> Path:
-    """Empty the locked `run_dir` of an earlier run's files; refuse one that holds a trained
-    run unless `overwrite` (`RunDirLock` first, which also refuses a file in the way:
-    `overwrite` must never delete a live run's files)."""
+def _names(path: Path) -> list[str]:
+    return sorted(n for n in os.listdir(path) if n != LOCK)
+
+
+def _ours_from_before_the_mark(path: Path, names: list[str]) -> bool:
+    """A run dir written before runs were marked: only names a run writes, and a config.json of ours."""
+    if not all(any(fnmatch.fnmatch(n, w) for w in WRITTEN) for n in names):
+        return False
+    try:
+        config = json.loads((path / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(config, dict) and ({"version", "experiment"} <= config.keys()
+                                         or {"args", "algo_config"} <= config.keys())
+
+
+def claim(run_dir: str | os.PathLike) -> None:
+    """Refuse, touching nothing, a dir that msr-jax may not write a fresh run into: one that
+    holds anything but a run of ours (a user's own files must never be replaced)."""
     path = Path(run_dir)
     try:
-        held = path.is_dir() and any((path / f).exists() for f in TRAINED)
-        if held and not overwrite:
+        if not path.is_dir() or (path / MARK).is_file():
+            return  # nothing there yet (or a file in the way, which the lock names), or ours
+        names = _names(path)
+        if names and not _ours_from_before_the_mark(path, names):
+            shown = ", ".join(names[:3]) + (", ..." if len(names) > 3 else "")
+            raise RunDirError(f"run dir {path}: not a run dir of msr-jax (it holds {shown}); pick an empty or new "
+                              "--run-dir")
+    except OSError as err:
+        raise _fs_error(path, err) from None
+
+
+def trained(run_dir: str | os.PathLike) -> bool:
+    """Whether the run there has anything that a fresh run would lose: results, a checkpoint
+    or a metrics row (a config.json alone is a run that stopped before its first chunk)."""
+    path = Path(run_dir)
+    if (path / "summary.json").exists() or (path / "params.msgpack").exists():
+        return True
+    ckpts = path / "checkpoints"
+    if ckpts.is_dir() and any(n.isdigit() for n in os.listdir(ckpts)):
+        return True
+    try:
+        with open(path / "metrics.csv", "rb") as f:
+            return len(f.read(1 << 16).splitlines()) > 1
+    except OSError:
+        return False
+
+
+def mark(run_dir: str | os.PathLike) -> None:
+    """Mark `run_dir` as a run dir of msr-jax (what lets a later run reuse or clear it)."""
+    (Path(run_dir) / MARK).write_text("a run dir of msr-jax: --overwrite replaces everything in it\n")
+
+
+def _clear(path: Path) -> None:
+    """Everything in a marked run dir but its lock (a link is removed, never followed)."""
+    for name in _names(path):
+        entry = path / name
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
+
+
+def prepare_run_dir(run_dir: str | os.PathLike, overwrite: bool = False) -> Path:
+    """Empty the locked `run_dir` of an earlier run and mark it; refuse a dir that is not a
+    run dir of ours, and one that holds a trained run unless `overwrite` (`RunDirLock`
+    first, which also refuses a file in the way: `overwrite` must never delete a live run's files)."""
+    path = Path(run_dir)
+    claim(path)
+    try:
+        if trained(path) and not overwrite:
             raise RunDirError(f"run dir {path} already holds a run; pass --overwrite, --resume it or pick another "
                               "--run-dir")
-        for f in RUN_FILES:
-            (path / f).unlink(missing_ok=True)
-        shutil.rmtree(path / "checkpoints", ignore_errors=True)
         path.mkdir(parents=True, exist_ok=True)
+        _clear(path)
+        mark(path)
     except OSError as err:
         raise _fs_error(path, err) from None
     return path
 
 
+def _check_files(path: Path) -> None:
+    """Refuse a resume whose run files are not files (before anything compiles)."""
+    for name in RUN_FILES:
+        if (path / name).exists() and not (path / name).is_file():
+            raise RunDirError(f"{path / name}: not a file; move it away to resume")
+
+
 def open_run_dir(run_dir: str | os.PathLike, overwrite: bool = False, resume: bool = False) -> RunDirLock:
     """Lock `run_dir` and, unless resuming, prepare it (before anything compiles); the lock
-    is the caller's to release."""
+    is the caller's to release. A fresh run's dir is claimed before the lock file is made."""
+    if not resume:
+        claim(run_dir)
     lock = RunDirLock(run_dir)
     try:
         if not resume:
             prepare_run_dir(run_dir, overwrite)
+        else:
+            _check_files(Path(run_dir))
+            if not (Path(run_dir) / MARK).exists():
+                mark(run_dir)  # a run from before the mark: --resume has read its config
+    except OSError as err:
+        lock.release()
+        raise _fs_error(Path(run_dir), err) from None
     except BaseException:
         lock.release()
         raise
@@ -95,36 +181,83 @@ def open_run_dir(run_dir: str | os.PathLike, overwrite: bool = False, resume: bo
 
 
 class CsvLog:
-    """Appends rows; on resume keeps only the rows of chunks already checkpointed (and
-    drops rows it cannot read, saying how many)."""
+    """Appends rows; on resume keeps only the rows of chunks already checkpointed (and drops
+    rows it cannot read, saying how many). A row with a column the file lacks (`--eval-every`
+    given on resume) rewrites the file with the column added, earlier rows empty there.
+    Every rewrite goes through a temporary file, so a kill leaves the old file or the new."""
 
     def __init__(self, path: Path, keep_chunks: int, log=print):
         self.path = path
-        rows, bad = [], 0
-        if keep_chunks and path.exists():
-            with open(path, newline="", errors="replace") as f:
-                for r in csv.DictReader(f):
-                    try:
-                        if int(r["chunk"]) < keep_chunks:
-                            rows.append(r)
-                    except (KeyError, TypeError, ValueError):
-                        bad += 1
-        if bad:
-            log(f"{path}: {bad} unreadable row(s) left out")
-        self.fieldnames = list(rows[0]) if rows else None
-        self.file = open(path, "w", newline="")
-        self.writer = None
-        for r in rows:
-            self.write(r)
+        if path.exists() and not path.is_file():
+            raise RunDirError(f"{path}: not a file; move it away to resume")
+        self.fieldnames, self.rows = _readable_rows(path, keep_chunks, log) if keep_chunks else (None, [])
+        self.file = None
+        self._rewrite()
 
     def write(self, row: dict) -> None:
-        if self.writer is None:
-            self.fieldnames = self.fieldnames or list(row)
-            # A resumed run keeps its header: a column added since it started is left out.
-            self.writer = csv.DictWriter(self.file, fieldnames=self.fieldnames, extrasaction="ignore")
-            self.writer.writeheader()
-        self.writer.writerow(row)
-        self.file.flush()
+        self.rows.append(row)
+        new = [k for k in row if k not in (self.fieldnames or ())]
+        if new:
+            self.fieldnames = [*(self.fieldnames or ()), *new]
+            self._rewrite()
+        else:
+            csv.DictWriter(self.file, fieldnames=self.fieldnames, extrasaction="ignore").writerow(row)
+            self.file.flush()
+
+    def _rewrite(self) -> None:
+        if self.file is not None:
+            self.file.close()
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
+            if self.fieldnames:
+                writer = csv.DictWriter(f, fieldnames=self.fieldnames, restval="", extrasaction="ignore")
+                writer.writeheader()
+                writer.writerows(self.rows)
+        os.replace(tmp, self.path)
+        self.file = open(self.path, "a", newline="")
 
     def close(self) -> None:
         self.file.close()
+
+
+def _number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return text == ""  # a column added after the row was written
+    return True
+
+
+def _readable_rows(path: Path, keep_chunks: int, log) -> tuple[list[str] | None, list[dict]]:
+    """(the header, the rows of chunks below `keep_chunks`): each row read alone, so one bad
+    line (cut, garbled, a field too large for csv) costs only itself; a row is kept when it has
+    every column, numbers only, and a chunk not seen before."""
+    try:
+        lines = path.read_bytes().decode("utf-8", errors="replace").splitlines()
+    except FileNotFoundError:
+        return None, []
+    header, rows, seen, bad = _fields(lines[0]) if lines else None, [], set(), 0
+    if header is None or "chunk" not in header:
+        bad, lines = len(lines) - 1 if lines else 0, []
+    for line in lines[1:]:
+        fields = _fields(line)
+        if fields is None or len(fields) != len(header) or not all(map(_number, fields)):
+            bad += 1
+            continue
+        row = dict(zip(header, fields))
+        chunk = float(row["chunk"])
+        if not (chunk.is_integer() and 0 <= chunk) or chunk in seen:
+            bad += 1
+        elif chunk < keep_chunks:
+            seen.add(chunk)
+            rows.append(row)
+    if bad:
+        log(f"{path}: {bad} unreadable row(s) left out")
+    return (header if header is not None and "chunk" in header else None), rows
+
+
+def _fields(line: str) -> list[str] | None:
+    try:
+        return next(csv.reader([line]), None)
+    except csv.Error:  # e.g. a field past csv's size limit
+        return None
