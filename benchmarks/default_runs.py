@@ -38,7 +38,8 @@ def one(task: str, rest: str, run_dir: Path, cache: bool, timeout: float) -> dic
         return {**out, "error": p.stderr.strip().splitlines()[-1:] or ["no summary.json"]}
     s = json.loads((run_dir / "summary.json").read_text())
     exp = json.loads((run_dir / "config.json").read_text())["experiment"]
-    keys = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate", "num_achievable", "steps",
+    keys = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate", "num_achievable", "kl_worst",
+            "return_gap_worst", "worst_adjacent_success_rate", "worst_case_steps", "steps",
             "steps_per_second", "setup_time_s", "compile_time_s", "train_time_s", "eval_time_s", "eval_timings",
             "wall_time_s")
     return {**out, **{k: s.get(k) for k in keys}, "shape": exp["shape"], "algo": exp["algo"],

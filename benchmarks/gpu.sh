@@ -21,6 +21,9 @@
 #   reach-table   the six Reach rows x 5 seeds, fast preset (python -m msr_jax.reproduce), into
 #                 benchmarks/results/reproduce-reach-fast-<device>/; ROWS=ppo,ppo-msr trains those rows
 #                 and merges them into the committed table there. Run dirs (no checkpoints) as one .tgz
+#   msr-sampler   HER and GC-SAC on Reach, 5 seeds: no MSR, uniform MSR and --algo.msr.sampler adversarial,
+#                 with success, grid and worst-case D_KL, worst adjacent success and wall time per run
+#                 (default_runs.py, warm cache), into default_runs-reach-<device>-msr-sampler.json
 #   vs-brax       time to 90 % success on Reach, our PPO beside Brax's PPO on our env (vs_brax.py)
 #   vvc-ab-1   HER on VVC, 5e5 steps, 3 seeds: ours against each of the authors' rules alone and all
 #              together, and at one gradient step per env step (benchmarks/vvc_ab.py; all 21 runs at once on the host's 16 cores, one simulator
@@ -76,6 +79,13 @@ default_runs() {
   [ -n "${RUNS:-}" ] && IFS=';' read -ra runs <<< "$RUNS"
   bench default_runs --task reach --runs "${runs[@]}" --timeout 110 --tag "$tag$suffix"
 }
+msr_sampler() {  # no MSR, uniform MSR and adversarial MSR (K = 1) on Reach, 5 seeds each, warm cache
+  local runs=() algo
+  for algo in her sac; do
+    runs+=("$algo --num-seeds 5" "$algo --msr --num-seeds 5" "$algo --msr --algo.msr.sampler adversarial --num-seeds 5")
+  done
+  bench default_runs --task reach --runs "${runs[@]}" --cache --timeout 150 --tag "$tag-msr-sampler"
+}
 reach_table() {  # the committed table's dir, so that ROWS merges into it; run dirs archived
   local table=benchmarks/results/reproduce-reach-fast-$tag
   python -m msr_jax.reproduce --task reach --seeds 5 --preset fast --force ${ROWS:+--rows "$ROWS" --merge} \
@@ -95,6 +105,7 @@ case $step in
   default-runs) logged default_runs ;;
   time-to-success) logged bench time_to_success --task reach ${ROWS:+--rows "$ROWS"} --tag "$tag$suffix" ;;
   reach-table) logged reach_table ;;
+  msr-sampler) logged msr_sampler ;;
   vs-brax) logged bench vs_brax --task reach --sides ppo,brax-ppo ;;
   vvc-ab-1) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 \
               --seeds 3 --jobs 21 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget ${TB:-6}" ;;
