@@ -10,7 +10,8 @@ run.
 
     python benchmarks/msr_continuity.py --seeds 3 --variants off preset --total-steps 128000
 
-A variant is `off`, `preset` (the CPU shape's own MSR) or `N=<n>[,f=<batch fraction>]`.
+A variant is `off`, `preset` (the CPU shape's own MSR) or `N=<n>[,f=<batch fraction>]` (f = 1,
+the whole batch, unless given).
 Writes benchmarks/results/msr_continuity-<task>-<device>.json.
 """
 

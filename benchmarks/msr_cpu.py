@@ -10,7 +10,8 @@ threads), which load from other work on a shared machine disturbs less.
 
     python benchmarks/msr_cpu.py --chunks 4 --variants off N=16 N=16,f=0.125 N=4,f=0.5
 
-A variant is `off` or `N=<n>[,f=<batch fraction>]`; `preset` is the CPU shape's own MSR.
+A variant is `off`, `preset` (the CPU shape's own MSR) or `N=<n>[,f=<batch fraction>]`
+(f = 1, the whole batch, unless given).
 Writes benchmarks/results/msr_cpu-<task>-<device>.json.
 """
 
@@ -32,11 +33,12 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 
 def parse_variant(text: str) -> dict | None:
-    """None for `off`, {} for `preset`, else the MSRConfig changes of `N=<n>[,f=<fraction>]`."""
+    """None for `off`, {} for `preset`, else the MSRConfig changes of `N=<n>[,f=<fraction>]`
+    (without f: the whole batch)."""
     if text in ("off", "preset"):
         return None if text == "off" else {}
     names = {"N": ("num_perturbations", int), "f": ("batch_fraction", float)}
-    out = {}
+    out = {"batch_fraction": 1.0}
     for part in text.split(","):
         key, _, value = part.partition("=")
         if key not in names or not value:
