@@ -243,7 +243,7 @@ def to_json(exp: Experiment, **extra) -> dict:
 ADDED = {"shape": "cpu", "vvc": None, "vvc.timeout": None, "vvc.relabel": None, "vvc.goal_input": None,
          "algo.use_sde": None, "algo.msr.widen_goal_box": None, "algo.msr.precision": None,
          "run.kl_direction": None, "run.target_success": None, "run.devices": None, "run.log": None,
-         "run.compile_cache": None, "sweep": None, "algo.msr.batch_fraction": None, "algo.msr.sampler": None,
+         "run.compile_cache": None, "sweep": None, "algo.msr.batch_fraction": 1.0, "algo.msr.sampler": None,
          "algo.msr.adversarial_steps": None, "run.worst_case_steps": None, "run.worst_case_restarts": None}
 
 
