@@ -4,8 +4,12 @@ budget added, so the docs cannot drift from the code. A line that is neither
 test: a new kind of command needs a runner here. Blocks marked `sh` (several processes,
 a cluster launcher) and `python` are read, not run."""
 
+import json
+import os
 import re
 import shlex
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -94,6 +98,14 @@ def test_docs_command_runs(line, tmp_path, monkeypatch, capsys):
             with pytest.raises(SystemExit) as e:
                 train.main(argv)
             assert e.value.code == 0 and "--algo.msr.beta" in capsys.readouterr().out
+            return
+        if "--devices" in argv:  # N devices: a child process with N host devices forced (this one has 1)
+            devices = argv[argv.index("--devices") + 1]
+            flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={devices}".strip()
+            p = subprocess.run([sys.executable, str(ROOT / "train.py"), *argv, *TINY_TRAIN, "--run-dir", "r"],
+                               env={**os.environ, "XLA_FLAGS": flags}, capture_output=True, text=True, timeout=600)
+            assert p.returncode == 0, p.stderr[-3000:]
+            assert json.loads((tmp_path / "r" / "summary.json").read_text())["steps"] > 0
             return
         if "--resume" in argv:  # the docs' example dir: a run made here first
             train.main(["--run-dir", "made", *TINY_TRAIN])
