@@ -2,7 +2,8 @@
 
 Each run is `python train.py --algo her --task reach [--msr ...] --shape cpu` as typed (this
 machine's backend), for `--total-steps` env steps and seed s; runs go HER s0, MSR s0, HER s1, ...
-so a cut benchmark still pairs its seeds. From each run's summary.json it keeps the grid
+so a cut benchmark still pairs its seeds (`--jobs`: that many at once; `--merge`: runs of earlier
+JSONs kept, not rerun). From each run's summary.json it keeps the grid
 D_KL (`kl_adjacent`: the KL between the policy at an achievable goal and at its adjacent grid
 goals, the paper's continuity measure), success rate, J and the wall time; per variant the mean
 and std over seeds, and each MSR variant's D_KL over HER's. The JSON is rewritten after every
@@ -24,6 +25,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from itertools import chain
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,7 +55,7 @@ def one(args, variant: str, seed: int, run_dir: Path) -> dict:
     p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
     out = {"variant": variant, "seed": seed, "command": " ".join(["python", *cmd[1:]]), "returncode": p.returncode,
            "process_wall_s": time.perf_counter() - t0}
-    print(p.stdout[-1500:], p.stderr[-1500:], sep="\n", flush=True)
+    print(f"[{variant}, seed {seed}]", p.stdout[-1500:], p.stderr[-1500:], sep="\n", flush=True)
     if p.returncode != 0 or not (run_dir / "summary.json").exists():
         return {**out, "error": (p.stderr.strip().splitlines() or ["no summary.json"])[-1]}
     s = json.loads((run_dir / "summary.json").read_text())
@@ -89,14 +92,14 @@ def main(argv=None):
     p.add_argument("--task", default="reach", choices=["reach", "push"])
     p.add_argument("--variants", nargs="+", default=["off", "preset"])
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--total-steps", type=int, default=160_000)
+    p.add_argument("--total-steps", type=int, default=128_000)
     p.add_argument("--eval-episodes", type=int, default=200)
     p.add_argument("--continuity-goals", type=int, default=30)
+    p.add_argument("--jobs", type=int, default=1, help="train.py processes at once")
+    p.add_argument("--merge", nargs="*", default=[], help="earlier JSONs of this benchmark whose runs are kept")
     p.add_argument("--tag", default=None, help="name in the output file (default: the device)")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     args = p.parse_args(argv)
-    if args.variants[0] != "off":
-        p.error("the first variant must be `off` (HER, the ratios' base)")
     for v in args.variants:
         try:
             parse_variant(v)
@@ -112,15 +115,22 @@ def main(argv=None):
     result = {"benchmark": "msr_continuity", "machine": machine_info(), "versions": versions(),
               "started": time.strftime("%Y-%m-%dT%H:%M:%S"), "task": args.task, "shape": "cpu",
               "command": "python benchmarks/msr_continuity.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "settings": {k: getattr(args, k) for k in ("seeds", "total_steps", "eval_episodes", "continuity_goals")},
+              "settings": {k: getattr(args, k) for k in ("seeds", "total_steps", "eval_episodes", "continuity_goals",
+                                                         "jobs")},
               "runs": []}
-    with tempfile.TemporaryDirectory(prefix="msr_continuity-") as tmp:
-        for seed in range(args.seeds):
-            for i, v in enumerate(args.variants):
-                result["runs"].append(one(args, v, seed, Path(tmp) / f"v{i}-s{seed}"))
-                result["variants"] = aggregate(result["runs"], args.variants)
-                result["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
-                out.write_text(json.dumps(result, indent=2))
+    for old in args.merge:  # earlier runs are kept, not rerun
+        result["runs"].extend(r for r in json.loads(Path(old).read_text())["runs"] if "error" not in r)
+    done = {(r["variant"], r["seed"]) for r in result["runs"]}
+    # HER s0, MSR s0, HER s1, ...: a cut benchmark still pairs its seeds.
+    jobs = [(v, seed) for seed in range(args.seeds) for v in args.variants if (v, seed) not in done]
+    with tempfile.TemporaryDirectory(prefix="msr_continuity-") as tmp, ThreadPoolExecutor(args.jobs) as pool:
+        runs = [pool.submit(one, args, v, seed, Path(tmp) / f"{v.replace(',', '_')}-s{seed}") for v, seed in jobs]
+        for future in chain([None], as_completed(runs)):  # the merged runs are written at once
+            result["runs"].extend([future.result()] if future else [])
+            names = list(dict.fromkeys(["off", *args.variants, *(r["variant"] for r in result["runs"])]))
+            result["variants"] = aggregate(sorted(result["runs"], key=lambda r: r["seed"]), names)
+            result["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S")
+            out.write_text(json.dumps(result, indent=2))
     for v, row in result["variants"].items():
         kl = row["kl_adjacent"]
         print(f"{v:>14}: D_KL {kl['mean']} ± {kl['std']} ({row.get('kl_adjacent_over_off')} × HER), success "
