@@ -8,7 +8,9 @@ bounds the presets' chunk sizes with.
 
     python benchmarks/cpu_chunks.py --runs ppo:reach her:push ppo:vvc
 
-Writes benchmarks/results/cpu_chunks-<device>.json (merged into an existing one by run name).
+Writes benchmarks/results/cpu_chunks-<device>.json: every measurement of a run name, appended
+to those already there, so a run measured first and last (e.g. her:reach) shows how the
+machine's load moved in between.
 """
 
 from __future__ import annotations
@@ -79,7 +81,7 @@ def main(argv=None):
     result = json.loads(out.read_text()) if out.exists() else {"benchmark": "cpu_chunks", "runs": {}}
     for run in args.runs:
         algo, task = run.split(":")
-        result["runs"][run] = measure(algo, task, args.chunks)
+        result["runs"].setdefault(run, []).append(measure(algo, task, args.chunks))  # each time it was measured
         result.update(machine=machine_info(), versions=versions(), time=time.strftime("%Y-%m-%dT%H:%M:%S"))
         out.write_text(json.dumps(result, indent=2))
     print(f"wrote {out}")
