@@ -23,7 +23,8 @@
 #                 and merges them into the committed table there. Run dirs (no checkpoints) as one .tgz
 #   msr-sampler   HER and GC-SAC on Reach, 5 seeds: no MSR, uniform MSR and --algo.msr.sampler adversarial,
 #                 with success, grid and worst-case D_KL, worst adjacent success and wall time per run
-#                 (default_runs.py, warm cache), into default_runs-reach-<device>-msr-sampler.json
+#                 (default_runs.py, warm cache), into default_runs-reach-<device>-msr-sampler.json;
+#                 ALGOS=her (or sac) runs one algorithm's three
 #   vs-brax       time to 90 % success on Reach, our PPO beside Brax's PPO on our env (vs_brax.py)
 #   vvc-ab-1   HER on VVC, 5e5 steps, 3 seeds: ours against each of the authors' rules alone and all
 #              together, and at one gradient step per env step (benchmarks/vvc_ab.py; all 21 runs at once on the host's 16 cores, one simulator
@@ -81,7 +82,7 @@ default_runs() {
 }
 msr_sampler() {  # no MSR, uniform MSR and adversarial MSR (K = 1) on Reach, 5 seeds each, warm cache
   local runs=() algo
-  for algo in her sac; do
+  for algo in ${ALGOS:-her sac}; do
     runs+=("$algo --num-seeds 5" "$algo --msr --num-seeds 5" "$algo --msr --algo.msr.sampler adversarial --num-seeds 5")
   done
   bench default_runs --task reach --runs "${runs[@]}" --cache --timeout 150 --tag "$tag-msr-sampler"
