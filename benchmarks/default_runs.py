@@ -59,19 +59,20 @@ def main(argv=None):
     from msr_jax.runner.devices import device_tag
 
     envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
+    tag = args.tag or device_tag()
+    path = Path(args.out) / f"default_runs-{args.task}-{tag}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, rest in enumerate(args.runs):
             rows.append(one(args.task, rest, Path(tmp) / f"run{i}", args.cache, args.timeout))
             r = rows[-1]
             print(f"{r['command']}: {r['wall_s']:.1f} s, success {r.get('success_rate')}", flush=True)
-    tag = args.tag or device_tag()
-    path = Path(args.out) / f"default_runs-{args.task}-{tag}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"benchmark": "default_runs", "task": args.task, "device": tag,
-                                "compile_cache": args.cache, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                                "command": " ".join(sys.argv), "runs": rows},
-                               indent=2) + "\n")
+            # rewritten after every run: a call cut short keeps the runs it finished
+            path.write_text(json.dumps({"benchmark": "default_runs", "task": args.task, "device": tag,
+                                        "compile_cache": args.cache, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                                        "command": " ".join(sys.argv), "runs": rows,
+                                        "complete": len(rows) == len(args.runs)}, indent=2) + "\n")
     print(f"wrote {path}")
 
 
