@@ -11,6 +11,10 @@ also times bare C MuJoCo physics for the same batch and substeps:
 `mujoco.rollout` from each state, ``substeps`` steps at a held joint target per
 agent step, chained in a Python loop (no JAX, no task logic, no resets), on one
 thread per CPU; the ratio mujoco/raw is what the env adds around the physics.
+`--table-contacts on off` (reach, push) times each backend on the scene with the
+robot–table contacts (on, the default) and without them (off: the scene in which the
+arm passed through the table, runner "<backend>-no-table"), side by side, and gives
+their ratio per batch.
 `--threads 1 2 4 8 16` times the C MuJoCo backend and the raw physics on that many
 host threads each (default: one per CPU) and reports each one's parallel efficiency
 (steps/s on T threads over T × steps/s on the first count given).
@@ -63,11 +67,15 @@ def interleaved(runners: dict, batch: int, steps: int, repeats: int) -> list[dic
     return [_row(batch, steps, first[n], times[n], backend=n, load_average_1min=os.getloadavg()[0]) for n in runners]
 
 
-def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads: int = 0, host_call: str = ""):
+def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads: int = 0, host_call: str = "",
+               table_contacts: bool = True):
     """(backend name, call(i)): `steps` auto-reset env steps of random actions in one jitted scan
     (`threads`: the C MuJoCo backend's host threads, 0 for one per CPU; `host_call`: how XLA
-    calls its step, "" for the backend's own choice, named in the result as "mujoco-<host_call>")."""
+    calls its step, "" for the backend's own choice, named in the result as "mujoco-<host_call>";
+    `table_contacts` False: the Panda scene without robot–table contacts, named "<backend>-no-table")."""
     options = {"mujoco_threads": threads} if threads and task in PANDA else {}
+    if not table_contacts:
+        options["table_contacts"] = False
     env = AutoResetGoalEnv(make_env(task, backend=backend, **options))
     if host_call:
         env.env.task.sim.host.host_call = host_call  # read when the rollout is traced
@@ -90,7 +98,8 @@ def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads
         jax.block_until_ready(r)
 
     name = env.env.task.sim.backend if task in PANDA else "jax"
-    return (f"{name}-{host_call}" if host_call else name), call
+    name = f"{name}-{host_call}" if host_call else name
+    return (name if table_contacts else f"{name}-no-table"), call
 
 
 def measure(task: str, batch: int, steps: int, repeats: int, backend: str = "auto") -> dict:
@@ -145,6 +154,8 @@ def ratios(rows: list[dict]) -> list[dict]:
                          ("mujoco-pure_callback", "raw-rollout"), ("mujoco", "mujoco-pure_callback")):
             if num in speeds and den in speeds:
                 row[f"{num}/{den}"] = speeds[num] / speeds[den]
+        for name in (n for n in speeds if f"{n}-no-table" in speeds):  # the table contacts' cost
+            row[f"{name}/{name}-no-table"] = speeds[name] / speeds[f"{name}-no-table"]
         out.append(row)
     return out
 
@@ -197,6 +208,8 @@ def main(argv=None):
                    help="host threads of the C MuJoCo backend and the raw physics, one run per count")
     p.add_argument("--host-call", nargs="+", default=[""], choices=["", "ffi", "pure_callback"],
                    help="how XLA calls C MuJoCo's step, one runner each ('': the backend's choice)")
+    p.add_argument("--table-contacts", nargs="+", default=["on"], choices=["on", "off"],
+                   help="reach/push: the scene with the robot-table contacts (on) and/or without them (off)")
     p.add_argument("--tag", default=None, help="name in the output file (default: the device)")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
@@ -204,14 +217,15 @@ def main(argv=None):
         p.error("--threads: counts must be >= 1, and apply to the C MuJoCo backend and --raw only")
     if min(args.batches) < 1 or args.steps < 1 or args.repeats < 1:
         p.error("batches, steps and repeats must be >= 1")
-    if args.task not in PANDA and (args.raw or args.backend != ["auto"]):
-        p.error("--backend and --raw apply to the Panda tasks (reach, push) only")
+    if args.task not in PANDA and (args.raw or args.backend != ["auto"] or args.table_contacts != ["on"]):
+        p.error("--backend, --raw and --table-contacts apply to the Panda tasks (reach, push) only")
     tag = args.tag or device_tag()
     rows = []
     for b in args.batches:
         for threads in args.threads or [0]:
-            runners = dict(jax_runner(args.task, b, args.steps, be, threads, hc) for be in args.backend
-                           for hc in (args.host_call if be == "mujoco" else [""]))
+            runners = dict(jax_runner(args.task, b, args.steps, be, threads, hc, tc == "on") for be in args.backend
+                           for hc in (args.host_call if be == "mujoco" else [""])
+                           for tc in dict.fromkeys(args.table_contacts))
             close = None
             if args.raw:
                 runners["raw-rollout"], close = raw_runner(args.task, b, args.steps, threads)
@@ -222,14 +236,16 @@ def main(argv=None):
                     close()
             for row in batch_rows:
                 row.update({"threads": threads} if threads else {})
+                if args.task in PANDA:
+                    row["table_contacts"] = not row["backend"].endswith("-no-table")
                 rows.append(row)
-                print(f"{args.task} {row['backend']:>11} batch {b:6d}{f' threads {threads:3d}' if threads else ''}: "
+                print(f"{args.task} {row['backend']:>16} batch {b:6d}{f' threads {threads:3d}' if threads else ''}: "
                       f"{row['agent_steps_per_s']:12,.0f} agent steps/s  (first call {row['compile_s']:.1f}s)",
                       flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "throughput", "task": args.task, "machine": machine_info(),
-              "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+              "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "argv": sys.argv[1:] if argv is None else list(argv),
               "rows": rows, "ratios": ratios(rows), **({"scaling": efficiency(rows)} if args.threads else {})}
     for r in (r for r in result["ratios"] if len(r) > 1):
         print("  ".join([f"batch {r['batch']:6d}"]

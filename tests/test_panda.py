@@ -197,17 +197,56 @@ def _pairs(m):
     return out
 
 
+ROBOT_TABLE = {frozenset((g, "table")) for g in ("link5", "link6", "link7", "hand", "fingers")}
+CUBE_PAIRS = {frozenset(p) for p in (("fingers", "object"), ("table", "object"), ("floor", "object"))}
+
+
 def test_collision_pairs_and_friction():
     reach_m = mujoco.MjModel.from_xml_path(panda.xml_path("reach"))
-    assert not reach_m.geom_contype.any() and not reach_m.geom_conaffinity.any()
+    assert _pairs(reach_m) == ROBOT_TABLE
     m = mujoco.MjModel.from_xml_path(panda.xml_path("push"))
-    assert _pairs(m) == {frozenset(p) for p in (("fingers", "object"), ("table", "object"), ("floor", "object"))}
+    assert _pairs(m) == CUBE_PAIRS | ROBOT_TABLE
     fr = lambda a, b: max(m.geom(a).friction[0], m.geom(b).friction[0])  # noqa: E731  (MuJoCo: max)
     assert fr("fingers", "object") == pytest.approx(0.5)
     assert fr("table", "object") == pytest.approx(0.25)
+    # PyBullet's products: fingers 1.0 x table 0.5, links 0.5 x table 0.5
+    assert fr("fingers", "table") == pytest.approx(0.5)
+    for g in ("link5", "link6", "link7", "hand"):
+        assert fr(g, "table") == pytest.approx(0.25)
     assert m.body("object").mass[0] == pytest.approx(1.0)
     np.testing.assert_allclose(m.geom("object").size, (0.02, 0.02, 0.02))
     assert m.jnt_type[m.joint("object").id] == mujoco.mjtJoint.mjJNT_FREE
+    # the scene kept for comparison: only the cube touches anything
+    old = {t: mujoco.MjModel.from_xml_string(model.mjcf(t, table_contacts=False)) for t in ("reach", "push")}
+    assert _pairs(old["reach"]) == set() and _pairs(old["push"]) == CUBE_PAIRS
+    assert old["reach"].opt.iterations == 1 and old["push"].opt.iterations == m.opt.iterations == 10
+
+
+def _lowest_points(m, q):
+    """[n, geom] lowest z of every capsule of the arm at joint angles q[n, 7] (C MuJoCo kinematics)."""
+    d = mujoco.MjData(m)
+    capsule = m.geom_type == mujoco.mjtGeom.mjGEOM_CAPSULE
+    radius, half = m.geom_size[:, 0], m.geom_size[:, 1]
+    out = np.full((len(q), m.ngeom), np.inf)
+    for k, qk in enumerate(q):
+        d.qpos[:7] = qk
+        mujoco.mj_kinematics(m, d)
+        axis_z = d.geom_xmat[:, 8]  # z component of each geom's axis
+        out[k] = np.where(capsule, d.geom_xpos[:, 2] - np.abs(axis_z) * half - radius, np.inf)
+    return out
+
+
+def test_links_without_table_contacts_stay_above_the_table_top():
+    """Links 1-4 have no table contact: wherever the geoms that have one are above the
+    table top, so are they (20 000 uniform joint configurations)."""
+    m = mujoco.MjModel.from_xml_path(panda.xml_path("reach"))
+    low = _lowest_points(m, np.random.default_rng(0).uniform(LO, HI, (20_000, 7)))
+    touching = [m.geom(n).id for n in model.TABLE_GEOMS]
+    others = [m.geom(f"link{i}").id for i in range(1, 5)]
+    allowed = (low[:, touching] >= 0).all(1)
+    assert allowed.sum() > 5_000
+    assert low[allowed][:, others].min() > 0.02
+    assert low[:, touching].min() < -0.3  # the sample does reach far below the table top
 
 
 # --- pure functions and declarations -------------------------------------------
@@ -337,21 +376,29 @@ def test_state_fields_shapes_and_dtypes(name, reach, push):
 
 
 def test_held_action_moves_a_joint_4cm_per_step_and_limits_hold(reach):
-    """Env 2j holds +1 on joint j, env 2j+1 holds −1 (50 steps, so most reach a limit)."""
+    """Env 2j holds +1 on joint j, env 2j+1 holds −1 (50 steps, so most reach a limit
+    or, joint 2 lowering the arm, the table)."""
     A = np.zeros((T, B, 7), np.float32)
     for j in range(7):
         A[:, 2 * j, j], A[:, 2 * j + 1, j] = 1.0, -1.0
     _, out = reach.run(reach.start(), A)
     q = np.concatenate([np.broadcast_to(Q0, (1, B, 7)), out["qpos"][:, :, :7]])
+    clear = _table_depth(reach.task.sim.mj_model, out["qpos"][:8]) < -1e-3  # [step, env]: off the table after it
     for j in range(7):
         for env, sign in ((2 * j, 1), (2 * j + 1, -1)):
             travel = sign * np.diff(q[:9, env, j])
             # PyBullet's motor: ≈ 0.044 rad/step. From rest, the force limits cap the
             # first step of the heavy joints (joint 2 lifting the arm: ~0.02 rad).
             assert 0.015 <= travel[0] <= 0.05, (j, sign, travel)
-            assert ((travel[1:] >= 0.03) & (travel[1:] <= 0.05)).all(), (j, sign, travel)
+            free = travel[1:][clear[1:, env]]
+            assert len(free) >= 6 and ((free >= 0.03) & (free <= 0.05)).all(), (j, sign, travel)
             others = np.delete(q[:9, env], j, axis=1) - np.delete(Q0, j)
             assert np.abs(others).max() < 0.03, (j, sign)  # the other joints hold
+    # joint 2 lowering the arm: it comes down onto the table at step 8 and stops there
+    np.testing.assert_array_equal(clear[:, 2], np.arange(8) < 7)
+    lowered = _table_depth(reach.task.sim.mj_model, out["qpos"][:, 2:3])[:, 0]
+    assert lowered.max() < PENETRATION_TOL and lowered[7:].min() > -1e-3
+    assert np.abs(np.diff(q[10:, 2, 1])).max() < 0.01
     # limits hold with a held action into them (tolerance: soft joint-limit constraint)
     assert (q >= LO - 0.01).all() and (q <= HI + 0.01).all()
     hit = (np.abs(q[-1] - LO) < 0.01) | (np.abs(q[-1] - HI) < 0.01)
@@ -458,13 +505,16 @@ def _path(points, step=0.015):
 
 def test_cube_idle_and_pushed(push):
     """Env 0 sweeps the fingers through the cube along +x, env 1 sweeps above it,
-    the others stay idle (zero action)."""
+    env 2 through it with the fingertips aimed 4 mm into the table top (they slide
+    on it), the others stay idle (zero action)."""
     m = push.task.sim.mj_model
     through = _path([EE0, (-0.08, 0, 0.12), (-0.08, 0, 0.022), (0.12, 0, 0.022)])
     above = _path([EE0, (-0.08, 0, 0.12), (0.12, 0, 0.12)])
+    tip = 0.007  # the fingertips are 7 mm below the grasp point, hand upright
+    along = _path([EE0, (-0.08, 0, 0.12), (-0.08, 0, tip - 0.004), (0.12, 0, tip - 0.004)])
     Qref = np.broadcast_to(Q0, (T, B, 7)).astype(np.float32).copy()
     K = np.zeros((T, B, 1), np.float32)
-    for env, pts in ((0, through), (1, above)):
+    for env, pts in ((0, through), (1, above), (2, along)):
         qs = _ik(m, pts, Q0)
         qs = np.concatenate([qs, np.repeat(qs[-1:], T - len(qs), 0)])[:T]
         Qref[:, env], K[:, env] = qs, 1.0
@@ -472,7 +522,7 @@ def test_cube_idle_and_pushed(push):
     cube = out["obs"][..., 6:9]
     start = np.array([0.0, 0.0, 0.02])
     # idle: the cube and the arm do not drift
-    idle = np.arange(2, B)
+    idle = np.arange(3, B)
     assert np.linalg.norm(cube[:, idle] - start, axis=-1).max() < 1e-3
     assert np.abs(out["obs"][:, idle, :3] - EE0).max() < 1e-3
     # swept above: untouched
@@ -484,8 +534,117 @@ def test_cube_idle_and_pushed(push):
     assert (np.abs(cube[:, 0, 2] - 0.02) < 0.005).all()
     assert np.abs(out["obs"][:, 0, 15:18]).max() < 15.0  # angular velocity, rad/s
     assert np.abs(out["obs"][:, 0, 12:15]).max() > 0.2  # it did move (m/s)
+    # swept along the table top: the fingers rest on it and still push the cube
+    depth = _table_depth(m, out["qpos"][:, 2:3])[:, 0]
+    assert depth.max() > -1e-3 and depth.max() < PENETRATION_TOL
+    assert cube[-1, 2, 0] > 0.06 and abs(cube[-1, 2, 1]) < 0.05
+    assert (np.abs(cube[:, 2, 2] - 0.02) < 0.005).all()
     # Push rewards follow the cube, not the hand
     d = np.linalg.norm(out["ag"] - out["dg"], axis=-1)
     np.testing.assert_array_equal(out["reward"], -(d > 0.05).astype(np.float32))
     np.testing.assert_array_equal(out["terminated"], d < 0.05)
     np.testing.assert_array_equal(out["ag"], cube)
+
+
+# --- the table: the arm rests on it, the cube is pushed along it ------------------
+
+# Held actions from the neutral pose that drive the arm into the table top: along the
+# steepest descent of the grasp point, the shoulder alone, shoulder and elbow, turning
+# the base, twisting the forearm or bending the wrist (so that the hand or a link meets
+# the table first); the last turns the base past the table's back edge, where nothing
+# stops the arm below the top. Envs 8-15 mirror them (joints 1, 3, 5, 7 negated).
+_DOWN = np.array([
+    [0, 1, 0, -0.7, 0, -0.14, 0],
+    [0, 1, 0, 0, 0, 0, 0],
+    [0, 1, 0, 1, 0, 0, 0],
+    [0.5, 1, 0, 0, 0, 0, 0],
+    [0, 1, 0, 0, 1, 0, 0],
+    [0, 1, 0, 0, 0, 1, 0],
+    [0, 0.6, 0, 0.3, 0, -1, 0],
+    [-1, 1, 0, 0.5, 0, 0, 0.5],
+], np.float32)
+DOWN = np.concatenate([_DOWN, _DOWN * np.array([-1, 1, -1, 1, -1, 1, -1], np.float32)])
+OFF_EDGE = (7, 15)
+# MuJoCo's soft contacts (default solref 0.02 s, solimp 0.9-0.95) give way under the
+# servos' full force: measured up to 4.4 mm (C MuJoCo) and 5.3 mm (MJX) into the table.
+PENETRATION_TOL = 8e-3
+
+
+def _table_depth(m, qpos):
+    """[T, B] how deep (m) the deepest robot geom is inside the table box (< 0: the
+    closest one's gap), by C MuJoCo's geometry at the given states."""
+    d = mujoco.MjData(m)
+    table, geoms = m.geom("table").id, [m.geom(n).id for n in model.TABLE_GEOMS]
+    out = np.empty(qpos.shape[:2])
+    for idx in np.ndindex(*out.shape):
+        d.qpos[:] = qpos[idx]
+        mujoco.mj_kinematics(m, d)
+        out[idx] = -min(mujoco.mj_geomDistance(m, d, g, table, 1.0, None) for g in geoms)
+    return out
+
+
+def _over_table(xy):
+    lo = np.array(model.TABLE_POS[:2]) - model.TABLE_HALF[:2]
+    hi = np.array(model.TABLE_POS[:2]) + model.TABLE_HALF[:2]
+    return ((xy >= lo) & (xy <= hi)).all(-1)
+
+
+def _held_through_the_scene(m, steps=T):
+    """[T, B, nq] qpos under DOWN held, by C MuJoCo's mj_step alone (no env)."""
+    d = mujoco.MjData(m)
+    out = np.empty((steps, B, m.nq))
+    for b in range(B):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:7] = Q0
+        if m.nq > 7:
+            d.qpos[7:] = (0, 0, 0.02, 1, 0, 0, 0)
+        for t in range(steps):
+            d.ctrl[:] = np.clip(d.qpos[:7] + 0.05 * DOWN[b], LO, HI)
+            for _ in range(round(0.04 / m.opt.timestep)):
+                mujoco.mj_step(m, d)
+            out[t, b] = d.qpos
+    return out
+
+
+def test_held_actions_drive_the_arm_into_a_table_without_contacts():
+    """Without the robot–table contacts (the scene before them) the held actions pass
+    ≥ 4 cm into the table: what the contacts must stop."""
+    m = mujoco.MjModel.from_xml_string(model.mjcf("reach", table_contacts=False))
+    depth = _table_depth(m, _held_through_the_scene(m))
+    assert (depth.max(0) > 0.04).all(), depth.max(0)
+
+
+@pytest.fixture(scope="module")
+def pressed(reach, push):
+    """{(task, backend): rollout of DOWN held for 50 steps}; the C MuJoCo harnesses compile in seconds."""
+    harness = {("reach", "mjx"): reach, ("push", "mjx"): push,
+               ("reach", "mujoco"): Harness(ReachTask(ReachConfig(backend="mujoco"))),
+               ("push", "mujoco"): Harness(PushTask(PushConfig(backend="mujoco")))}
+    A = np.broadcast_to(DOWN, (T, B, 7))
+    return {k: (h, h.run(h.start(), A)[1]) for k, h in harness.items()}
+
+
+@pytest.mark.parametrize("backend", ["mjx", "mujoco"])
+@pytest.mark.parametrize("task", ["reach", "push"])
+def test_the_arm_rests_on_the_table_top(task, backend, pressed):
+    h, out = pressed[task, backend]
+    depth = _table_depth(h.task.sim.mj_model, out["qpos"])
+    print(f"{task} {backend}: deepest into the table {depth.max() * 1e3:.1f} mm")
+    assert (depth.max(0) > -1e-3).all()  # every env came down onto the table ...
+    assert depth.max() < PENETRATION_TOL  # ... and none went through it
+    ee = out["obs"][..., :3]
+    over = _over_table(ee[..., :2])
+    assert over.mean() > 0.8 and ee[..., 2][over].min() > -PENETRATION_TOL
+    # past the table's edge the arm does go below its top (a box, not a plane)
+    assert (ee[:, OFF_EDGE, 2].min(0) < -0.1).all()
+    assert not over[-1, OFF_EDGE].any()
+    assert np.isfinite(out["qvel"]).all() and np.abs(out["obs"][..., 3:6]).max() < 5.0
+
+
+def test_both_backends_rest_the_arm_alike(pressed):
+    """Reach (no cube): the ee paths of the two backends pressed on the table. MJX's
+    capsule–box contacts are not C MuJoCo's; measured apart by up to 4.1 mm."""
+    a, b = (pressed["reach", k][1]["obs"][..., :3] for k in ("mjx", "mujoco"))
+    gap = np.abs(a - b).max()
+    print(f"reach pressed on the table: ee max |mjx - mujoco| {gap * 1e3:.1f} mm")
+    assert gap < 0.01

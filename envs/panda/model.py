@@ -58,17 +58,24 @@ CUBE_MASS = 1.0
 CUBE_START = (0.0, 0.0, 0.02)
 FRICTION_FINGER = 0.5
 FRICTION_CUBE_TABLE = 0.25
+# PyBullet multiplies frictions: its default 0.5 for the links and the table gives
+# link–table 0.25 (fingers 1.0: finger–table 0.5); MuJoCo takes the max.
+FRICTION_LINK = 0.25
 
 # --- simulation choices (documented in envs/panda/__init__.py) ---------------
 TIMESTEP = 0.008  # s
 SUBSTEPS = 5  # × TIMESTEP = 0.04 s = one 25 Hz control step
 INTEGRATOR = "implicitfast"
 SOLREF_LIMIT = (2 * TIMESTEP, 1.0)  # joint-limit constraint: stiff (MuJoCo's minimum, 2 timesteps)
-# Newton solver (iterations, line-search iterations, tolerance) per task. Reach
-# has only the 7 joint-limit constraints: one Newton step solves them. Push: a
+# Newton solver (iterations, line-search iterations, tolerance), both tasks. A
 # stiff servo-driven finger against a 1 kg cube needs ~10 iterations to converge
-# (with 4 the cube could be launched; 10 matched 30 in scripted pushes).
-SOLVER = {"reach": (1, 4, 1e-6), "push": (10, 8, 1e-6)}
+# (with 4 the cube could be launched; 10 matched 30 in scripted pushes); an arm
+# pressed onto the table and sliding on it needs 5 (with 1 its path was tens of
+# cm off the converged one). Free of contacts, one Newton step solves the joint
+# limits and the solver stops there (tolerance); a scene with no contacts at all
+# (Reach without table contacts) is given that one step.
+SOLVER = (10, 8, 1e-6)
+SOLVER_NO_CONTACTS = (1, 4, 1e-6)
 # Armature (reflected rotor inertia) per joint, kg·m²: evens out the joint-space
 # inertia over configurations so one set of servo gains is stable everywhere.
 ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1)
@@ -96,7 +103,7 @@ _HAND_MASS = 1.01
 _HAND_COM = (0.0, 0.0, (0.81 * 0.04 + 0.2 * 0.0784) / 1.01)
 _HAND_BOX = (0.06, 0.21, 0.11)
 
-# Visual capsules (parent-frame segments) of the links; no collisions.
+# Capsules (parent-frame segments) of the links, at the Panda's link radii.
 _LINK_VIS = (
     ((0.0, 0.0, -0.19), (0.0, 0.0, 0.0), 0.06),  # link1
     ((0.0, 0.0, 0.0), (0.0, -0.316, 0.0), 0.06),  # link2
@@ -123,20 +130,42 @@ def _body_frame(a, d, alpha):
     return pos, quat
 
 
-def _mjcf(task: str, kp, kv) -> str:
+# Collision bits. Two geoms collide where one's contype shares a bit with the
+# other's conaffinity: bit CUBE is set in the contype of what touches the cube
+# (fingers, table, floor) and in the cube's conaffinity; bit TABLE in the contype
+# of the robot geoms that can reach the table and in the table's conaffinity.
+# So MuJoCo (and MJX, whose cost grows with every pair) checks exactly
+# fingers–cube, cube–table, cube–floor and TABLE_GEOMS–table; no self-collision
+# (PyBullet's default, which panda-gym keeps). Links 1-4 stay above the table top
+# while these stay on it (docs/panda-model.md), so they need no contact.
+CUBE_BIT, TABLE_BIT = 2, 4
+TABLE_GEOMS = ("link5", "link6", "link7", "hand", "fingers")
+
+
+def _col(contype: int, conaffinity: int = 0) -> str:
+    return f'contype="{contype}" conaffinity="{conaffinity}"'
+
+
+def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
+    """`table_contacts` False: the scene without robot–table contacts (the arm passed
+    through the table), kept to compare against."""
     if task not in TASKS:
         raise ValueError(f"panda: task must be one of {TASKS}, got {task!r}")
     push = task == "push"
-    # collision bits: robot hand/fingers and table/floor have contype 2; the cube
-    # has conaffinity 2 only, so each of them collides with the cube and nothing
-    # else collides with anything.
-    hand_col = 'contype="2" conaffinity="0"' if push else 'contype="0" conaffinity="0"'
-    env_col = hand_col
+    cube = CUBE_BIT if push else 0
+    table_bit = TABLE_BIT if table_contacts else 0
+    env_col = _col(cube)
+    table_col = _col(cube, table_bit)
+
+    def robot_col(name):
+        return _col((cube if name == "fingers" else 0) | (table_bit if name in TABLE_GEOMS else 0))
+
+    link_fr = f'friction="{FRICTION_LINK} 0.005 0.0001"'
     L = []
     a = L.append
     a(f'<mujoco model="panda_{task}">')
     a('  <compiler angle="radian" autolimits="true" fusestatic="true"/>')
-    it, ls_it, tol = SOLVER[task]
+    it, ls_it, tol = SOLVER if push or table_contacts else SOLVER_NO_CONTACTS
     a(
         f'  <option timestep="{TIMESTEP}" integrator="{INTEGRATOR}" gravity="0 0 -9.81" '
         f'iterations="{it}" ls_iterations="{ls_it}" tolerance="{tol}"/>'
@@ -147,7 +176,7 @@ def _mjcf(task: str, kp, kv) -> str:
     a("  <worldbody>")
     a(f'    <geom name="floor" type="plane" pos="0 0 {FLOOR_Z}" size="3 3 0.1" {env_col} '
       f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
-    a(f'    <geom name="table" type="box" pos="{_f(TABLE_POS)}" size="{_f(TABLE_HALF)}" {env_col} '
+    a(f'    <geom name="table" type="box" pos="{_f(TABLE_POS)}" size="{_f(TABLE_HALF)}" {table_col} '
       f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.6 0.5 0.4 1"/>')
     a(f'    <body name="link0" pos="{_f(BASE_POS)}">')
     a('      <geom name="link0_vis" type="cylinder" size="0.06 0.07" pos="0 0 0.07"/>')
@@ -166,7 +195,8 @@ def _mjcf(task: str, kp, kv) -> str:
             f'actuatorfrcrange="{-FORCE_LIMIT[i]} {FORCE_LIMIT[i]}"/>'
         )
         p0, p1, r = vis
-        a(f'{indent}<geom name="{name}_vis" type="capsule" fromto="{_f(p0)} {_f(p1)}" size="{r}"/>')
+        col = f" {robot_col(name)} {link_fr}" if name in TABLE_GEOMS else ""
+        a(f'{indent}<geom name="{name}" type="capsule" fromto="{_f(p0)} {_f(p1)}" size="{r}"{col}/>')
     # hand: flange (+0.107 z) rotated -pi/4 about z
     hq = (math.cos(HAND_YAW / 2), 0.0, 0.0, math.sin(HAND_YAW / 2))
     a(f'{indent}<body name="hand" pos="0 0 {FLANGE_D}" quat="{_f(hq)}" gravcomp="1">')
@@ -174,12 +204,14 @@ def _mjcf(task: str, kp, kv) -> str:
     a(f'{h}<inertial pos="{_f(_HAND_COM)}" mass="{_HAND_MASS}" '
       f'diaginertia="{_f(_box_inertia(_HAND_MASS, _HAND_BOX))}"/>')
     fr = f'friction="{FRICTION_FINGER} 0.005 0.0001"'
-    # hand: visual only (with the fingers closed and above the table top, the hand
-    # cannot reach the 4 cm cube); the two closed fingers (pads meeting at y = 0,
-    # 0.0584-0.112 m along the hand z) are one capsule (±1.5 cm), tip at the grasp
-    # point + 7 mm.
-    a(f'{h}<geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033"/>')
-    a(f'{h}<geom name="fingers" type="capsule" fromto="0 0 0.0734 0 0 0.097" size="0.015" {hand_col} {fr}/>')
+    # hand: touches the table, not the cube (with the fingers closed and above the
+    # table top it reaches the 4 cm cube only tilted); the two closed fingers (pads
+    # meeting at y = 0, 0.0584-0.112 m along the hand z) are one capsule (±1.5 cm),
+    # tip at the grasp point + 7 mm.
+    a(f'{h}<geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033" '
+      f'{robot_col("hand")} {link_fr}/>')
+    a(f'{h}<geom name="fingers" type="capsule" fromto="0 0 0.0734 0 0 0.097" size="0.015" '
+      f'{robot_col("fingers")} {fr}/>')
     a(f'{h}<site name="ee" pos="0 0 {GRASP_D}" size="0.005" rgba="1 0 0 1"/>')
     a(f"{indent}</body>")
     for _ in range(7):
@@ -191,7 +223,7 @@ def _mjcf(task: str, kp, kv) -> str:
         a('      <freejoint name="object"/>')
         a(
             f'      <geom name="object" type="box" size="{CUBE_HALF} {CUBE_HALF} {CUBE_HALF}" mass="{CUBE_MASS}" '
-            f'contype="0" conaffinity="2" friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.1 0.9 0.1 1"/>'
+            f'{_col(0, CUBE_BIT)} friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.1 0.9 0.1 1"/>'
         )
         a("    </body>")
     a("  </worldbody>")
@@ -228,10 +260,11 @@ def servo_gains(omega: float = SERVO_OMEGA, zeta: float = SERVO_ZETA):
     return tuple(float(x) for x in omega**2 * inertia), tuple(float(x) for x in 2 * zeta * omega * inertia)
 
 
-def mjcf(task: str, omega: float = SERVO_OMEGA, zeta: float = SERVO_ZETA) -> str:
-    """The MJCF text of the "reach" or "push" scene."""
+def mjcf(task: str, omega: float = SERVO_OMEGA, zeta: float = SERVO_ZETA, table_contacts: bool = True) -> str:
+    """The MJCF text of the "reach" or "push" scene (`table_contacts` False: without
+    the robot–table contacts)."""
     kp, kv = servo_gains(omega, zeta)
-    return _mjcf(task, kp, kv)
+    return _mjcf(task, kp, kv, table_contacts)
 
 
 def write_assets() -> None:
@@ -276,6 +309,9 @@ class PandaTaskConfig:
     # or "auto" (resolved when the env is built: "mujoco" on CPU, "mjx" otherwise).
     backend: str = "auto"
     mujoco_threads: int = 0  # host threads of the "mujoco" backend (0: one per CPU)
+    # False: the scene in which the robot passed through the table (only the cube
+    # touched it), to compare with what was measured on it.
+    table_contacts: bool = True
     task_name: ClassVar[str] = "panda"
 
     def __post_init__(self):
@@ -307,11 +343,13 @@ class PandaSim:
     """
 
     def __init__(self, task: str, xml: str | None = None, substeps: int | None = None,
-                 backend: str = "mjx", threads: int = 0):
+                 backend: str = "mjx", threads: int = 0, table_contacts: bool = True):
         import mujoco
 
         self.task = task
         self.backend = resolve_backend(backend)
+        if xml is None and not table_contacts:
+            xml = mjcf(task, table_contacts=False)
         self.mj_model = (
             mujoco.MjModel.from_xml_string(xml) if xml is not None else mujoco.MjModel.from_xml_path(xml_path(task))
         )

@@ -62,7 +62,8 @@ def quat_rotate(q, v):
 class PushTask(DistanceGoalTask):
     def __init__(self, config: PushConfig = PushConfig()):
         self.config = config
-        self.sim = PandaSim("push", backend=config.backend, threads=config.mujoco_threads)
+        self.sim = PandaSim("push", backend=config.backend, threads=config.mujoco_threads,
+                            table_contacts=config.table_contacts)
         self.physics = self.sim.backend
         self.obs_dim = 18
         self.goal_dim = 3

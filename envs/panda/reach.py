@@ -34,7 +34,8 @@ class ReachConfig(PandaTaskConfig):
 class ReachTask(DistanceGoalTask):
     def __init__(self, config: ReachConfig = ReachConfig()):
         self.config = config
-        self.sim = PandaSim("reach", backend=config.backend, threads=config.mujoco_threads)
+        self.sim = PandaSim("reach", backend=config.backend, threads=config.mujoco_threads,
+                            table_contacts=config.table_contacts)
         self.physics = self.sim.backend
         self.obs_dim = 6
         self.goal_dim = 3
