@@ -137,7 +137,9 @@ def _body_frame(a, d, alpha):
 # So MuJoCo (and MJX, whose cost grows with every pair) checks exactly
 # fingers–cube, cube–table, cube–floor and TABLE_GEOMS–table; no self-collision
 # (PyBullet's default, which panda-gym keeps). Links 1-4 stay above the table top
-# while these stay on it (docs/panda-model.md), so they need no contact.
+# while these stay on it (tests/test_panda.py samples it), so they need no contact;
+# the robot has none with the floor, 40 cm down beside or behind the table, far
+# from every goal.
 CUBE_BIT, TABLE_BIT = 2, 4
 TABLE_GEOMS = ("link5", "link6", "link7", "hand", "fingers")
 
