@@ -1,8 +1,8 @@
 """Train a goal-conditioned agent (GC-SAC, HER or GC-PPO), with or without MSR, and evaluate it.
 
-    python train.py                                       # HER on `point`, a minute on a CPU
+    python train.py                       # HER on `point`, a minute on a CPU
     python train.py --algo ppo --task point --msr --num-seeds 4
-    python train.py --algo sac --preset paper --algo.batch-size 512 --algo.lr 1e-3
+    python train.py --algo sac --preset paper --algo.batch-size 512
 
 --algo, --task, --preset and --shape choose the defaults of every --algo.* option
 (the preset's hyper-parameters, msr_jax/presets.py; the fast preset is shaped for
@@ -17,11 +17,15 @@ Installed with the package, `msr-train` is this same command line.
 # (a command puts its signal handler in place before they load).
 import argparse
 import contextlib
+import dataclasses
 import functools
+import inspect
 import io
 import os
 import re
+import shutil
 import sys
+import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,7 +95,8 @@ def _defaults(argv):
                      exp=exp.with_run(run_dir=a.resume, overwrite=False, progress=True))
     exp = ex.Experiment.from_preset(a.algo or "her", a.task or "point", a.preset or "fast", msr=a.msr,
                                     backend=a.backend or "auto", shape=a.shape or "auto")
-    return Train(algorithm=exp.algo_name, msr=a.msr, exp=exp)
+    # --help shows --shape's default as auto, not what it resolved to here (`parse` resolves it again)
+    return Train(algorithm=exp.algo_name, msr=a.msr, exp=exp if a.shape else dataclasses.replace(exp, shape="auto"))
 
 
 def _box_line(box: str) -> str:
@@ -124,13 +129,48 @@ def _wide_columns():
             os.environ["COLUMNS"] = old
 
 
+def paragraphs(text: str) -> list[str]:
+    """`text`'s paragraphs (split at blank lines), each one line, its indentation gone; a
+    paragraph whose lines are all indented (example commands) kept line by line."""
+    out = []
+    for block in re.split(r"\n\s*\n", inspect.cleandoc(text)):
+        lines = block.splitlines()
+        indented = all(line.startswith(" ") for line in lines)
+        out.append("\n".join(lines) if indented else " ".join(" ".join(lines).split()))
+    return out
+
+
+def _description(width: int) -> str:
+    """This module's docstring filled to `width` columns (tyro prints a description as given)."""
+    return "\n\n".join(p if p.startswith(" ") else textwrap.fill(p, width) for p in paragraphs(__doc__))
+
+
+@contextlib.contextmanager
+def _reflowed_help(description: str):
+    """tyro keeps a docstring's line breaks wherever the next line starts with a non-letter, and an
+    indented continuation line always does: the boxes then break mid-sentence. For this parse
+    each help text is its paragraphs instead (tyro wraps them to the box), the description
+    as filled."""
+    from tyro import _strings
+
+    keep = _strings.remove_single_line_breaks
+    _strings.remove_single_line_breaks = lambda text: (
+        description if text == description else "\n\n".join(paragraphs(text)))
+    try:
+        yield
+    finally:
+        _strings.remove_single_line_breaks = keep
+
+
 def _tyro_cli(default, argv):
     """tyro's parse, its error box (an unknown option, a bad value) turned into a one-line ValueError."""
     import tyro
 
+    description = _description(min(shutil.get_terminal_size((80, 24)).columns, 100))
     if "-h" in argv or "--help" in argv:  # laid out for the terminal, on stdout
-        return tyro.cli(options(), default=default, args=argv, description=__doc__,
-                        config=(tyro.conf.AvoidSubcommands,))
+        with _reflowed_help(description):
+            return tyro.cli(options(), default=default, args=argv, description=description,
+                            config=(tyro.conf.AvoidSubcommands,))
     captured = io.StringIO()
     try:
         with _wide_columns(), contextlib.redirect_stderr(captured):
@@ -152,11 +192,15 @@ def _tyro_cli(default, argv):
 def parse(argv) -> "tuple[Experiment, bool]":  # noqa: F821 - msr_jax.experiment's, loaded here on use
     """(the experiment, whether it resumes); ValueError in one line on bad input."""
     from msr_jax import experiment as ex
+    from msr_jax import presets
 
     default = _defaults(argv)
     cli = _tyro_cli(default, argv)
     exp = cli.experiment()
     if cli.resume is None:
+        if exp.shape == "auto":  # the shape the defaults were built in, recorded in config.json
+            exp = dataclasses.replace(exp, shape=presets.shape_for("auto"))
+        ex.refuse_unread(default.exp, exp)
         return exp, False
     if cli.algorithm != default.algorithm:
         raise ValueError(f"--resume {cli.resume}: the run is {default.algorithm}, not {cli.algorithm}")

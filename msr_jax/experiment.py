@@ -51,7 +51,9 @@ AlgoConfig = Union[SACConfig, PPOConfig]
 class Experiment:
     """What to train: the task, its physics, the algorithm (MSR nested) and the run."""
 
-    task: Annotated[str, tyro.conf.arg(help=f"The task: {', '.join(TASKS)}.")] = "point"
+    # a registered task's name (any, not only these): the choices shown, the registry checks
+    task: Annotated[str, tyro.conf.arg(metavar="{" + ",".join(TASKS) + "}",
+                                       help="The task (docs/tasks.md).")] = "point"
     backend: Literal["auto", "mjx", "mujoco"] = "auto"
     """Physics of reach/push: MJX, C MuJoCo on host threads, or auto (mujoco on CPU, mjx otherwise)."""
     preset: Literal["fast", "paper"] = "fast"
@@ -205,6 +207,31 @@ def resumed(saved: Experiment, given: Experiment) -> Experiment:
         raise ValueError(f"--resume: {', '.join(_flag(r) for r in refused)} cannot change on resume "
                          f"(the run keeps its own config; only {allowed} may be given)")
     return given
+
+
+def unread(exp: Experiment) -> tuple[str, ...]:
+    """The field paths (prefixes) `exp` trains without reading, each with why: an option given for
+    one of them changes nothing, so the command line refuses it."""
+    out = []
+    if exp.algo_name != "ppo":
+        out.append(("algo.her", "--algo picks GC-SAC (sac) or HER (her)"))
+        if not exp.algo.her:
+            out.append(("algo.her_ratio", "GC-SAC does not relabel (--algo her does)"))
+    if not exp.algo.msr.enabled:
+        out += [(f"algo.msr.{f.name}", "MSR is off (add --msr)") for f in dataclasses.fields(MSRConfig)
+                if f.name != "enabled"]
+    return tuple(out)  # (--vvc.* off vvc is refused by Experiment itself)
+
+
+def refuse_unread(default: Experiment, given: Experiment) -> None:
+    """One-line ValueError where `given` differs from `default` (the preset's) in a field it does not read."""
+    changed = _differences(to_jsonable(default), to_jsonable(given))
+    refused: dict[str, list[str]] = {}  # why -> the flags, in the order `unread` names them
+    for path, why in unread(given):
+        refused.setdefault(why, []).extend(_flag(d) for d in sorted(changed) if d == path or d.startswith(path + "."))
+    for why, flags in refused.items():
+        if flags:
+            raise ValueError(f"{', '.join(flags)}: {why}")
 
 
 def build(exp: Experiment):

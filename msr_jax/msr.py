@@ -24,7 +24,7 @@ import dataclasses
 import math
 import numbers
 from collections.abc import Callable
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -40,11 +40,14 @@ __all__ = [
     "msr_loss",
 ]
 
-MARGINS = ("sample", "batch")
+Margin = Literal["sample", "batch"]
+MARGINS = get_args(Margin)
 # The arithmetic of the perturbed passes: float32 (the loss as defined), or bfloat16 inputs and
 # weights (tensor-core matmuls on GPUs; the clean pass and the KL stay float32).
-PRECISIONS = ("float32", "bfloat16")
-SAMPLERS = ("uniform", "adversarial")
+Precision = Literal["float32", "bfloat16"]
+PRECISIONS = get_args(Precision)
+Sampler = Literal["uniform", "adversarial"]
+SAMPLERS = get_args(Sampler)
 INDEX_MAX = 2**31 - 1  # XLA indexes the policy's rows with int32
 
 
@@ -490,15 +493,15 @@ class MSRConfig:
     beta: float = 0.1
     num_perturbations: int = 16
     strength: float = 1e-3
-    margin: str = "sample"
+    margin: Margin = "sample"
     stop_gradient_clean: bool = False
     clip_to_goal_box: bool = True
     widen_goal_box: bool = True
-    precision: str = "float32"  # of the perturbed passes: "float32" or "bfloat16" (msr_loss)
+    precision: Precision = "float32"  # of the perturbed passes: "float32" or "bfloat16" (msr_loss)
     # Where the N perturbations come from: "uniform" (the paper) or "adversarial", the uniform
     # draws pushed by `adversarial_steps` signed-gradient steps of each sample's KL
     # (msr_jax.worst_case.adversarial_perturbations), each step one more pass over the N*M rows.
-    sampler: str = "uniform"
+    sampler: Sampler = "uniform"
     adversarial_steps: int = 1
     # Share of the batch's rows MSR is computed on (an unbiased subsample; msr_loss); None: the
     # preset's choice (msr_jax/presets.py), the whole batch where none is made.

@@ -4,13 +4,15 @@ concatenates them itself, so MSR can perturb the goal by name."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-ACTIVATIONS = {"relu": nn.relu, "tanh": nn.tanh, "elu": nn.elu, "gelu": nn.gelu}
+Activation = Literal["relu", "tanh", "elu", "gelu"]  # the command line shows these choices
+ACTIVATIONS = dict(zip(get_args(Activation), (nn.relu, nn.tanh, nn.elu, nn.gelu)))
 
 
 def _activation(name: str):

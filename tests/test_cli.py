@@ -1,5 +1,7 @@
 """train.py fails fast, in one line, on bad input, and never overwrites a run."""
 
+import os
+import re
 import subprocess
 import sys
 import time
@@ -39,7 +41,7 @@ BAD_OPTIONS = [
     (["--algo", "ppo", "--algo.minibatch-size", "1000"], "minibatch_size"),
     (["--time-budget", "0"], "time-budget"),
     # Each of these passed the checks above once and failed only after compiling:
-    (["--algo.activation", "foo"], "activation: must be one of"),
+    (["--algo.activation", "foo"], "'--algo.activation'. Expected one of ('relu', 'tanh'"),
     (["--algo.lr", "inf"], "lr: must be a finite number"),
     (["--algo.init-alpha", "inf"], "init_alpha: must be a finite number"),
     (["--algo.target-entropy", "nan"], "target_entropy: must be a finite number"),
@@ -88,7 +90,7 @@ def _last_err() -> str:
 def test_a_bad_option_in_a_fresh_process_is_refused_without_a_traceback(tmp_path):
     p, _ = _cli("--algo.activation", "foo", "--run-dir", str(tmp_path / "r"))
     assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
-    assert "activation: must be one of relu, tanh," in p.stderr and not (tmp_path / "r").exists()
+    assert "Expected one of ('relu', 'tanh'" in p.stderr and not (tmp_path / "r").exists()
 
 
 def test_a_run_dir_holding_a_run_is_not_overwritten(tmp_path):
@@ -102,7 +104,6 @@ def test_a_run_dir_holding_a_run_is_not_overwritten(tmp_path):
 
 
 def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_path, capsys, monkeypatch):
-    import re
 
     import train
     from msr_jax.runner import loop
@@ -243,3 +244,56 @@ def test_more_devices_than_the_machine_has_are_refused_and_fewer_used_are_said(t
     assert fewer_than_asked("3", 2, 4, 8) == ("--devices 3: running on 2 of them, the most that divide the 4 "
                                               "seed(s) evenly (or, for one seed, its 8 envs)")
     assert fewer_than_asked("3", 3, 3, 8) is None and fewer_than_asked("all", 1, 4, 8) is None
+
+
+# --------------------------------------------------------------------------- --help and unread options
+
+
+def test_help_in_a_pipe_shows_every_choice_and_reads_as_paragraphs():
+    env = {**os.environ, "COLUMNS": "80"}
+    p = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"], cwd=ROOT, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    out = p.stdout
+    for flag, choices in (("--task", "{point,point_sparse,reach,push,vvc}"), ("--algo.activation", "{relu,tanh,"),
+                          ("--algo.msr.margin", "{sample,batch}"), ("--algo.msr.precision", "{float32,bfloat16}"),
+                          ("--algo.msr.sampler", "{uniform,adversarial}"), ("--log", "{tensorboard,wandb,none}")):
+        assert f"{flag} {choices}" in out, flag
+    assert " STR " not in out.replace("{None}|STR", "").replace("--devices STR", "")  # every other STR has choices
+    # --shape's default is auto (what it resolves to goes into config.json, not into --help)
+    shape = out[out.index("--shape {"):]
+    assert "(default: auto)" in shape[:shape.index("╰")]
+    lines = out.splitlines()
+    assert max(map(len, lines[:lines.index(next(x for x in lines if x.startswith("╭")))])) <= 80  # the description
+    # An option's help is wrapped, not broken where the docstring's lines broke (mid-sentence):
+    # a row followed by more of the same help ends only where the next word would not fit.
+    rows = [x.strip("│").rstrip() for x in lines if x.startswith("│")]
+    width = max(map(len, rows))
+    for row, nxt in zip(rows, rows[1:]):
+        if row.startswith("       ") and nxt.startswith("       ") and nxt.strip():
+            assert len(row) + 1 + len(nxt.split()[0]) > width - 2, (row, nxt)
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--algo", "sac", "--algo.her-ratio", "0.5"], "--algo.her-ratio: GC-SAC does not relabel"),
+    (["--algo", "sac", "--algo.her"], "--algo.her: --algo picks"),
+    (["--algo", "her", "--algo.no-her"], "--algo.her: --algo picks"),
+    (["--algo.msr.beta", "0.5", "--algo.msr.num-perturbations", "4"],
+     "--algo.msr.beta, --algo.msr.num-perturbations: MSR is off"),
+    (["--algo", "ppo", "--algo.msr.sampler", "adversarial"], "--algo.msr.sampler: MSR is off"),
+])
+def test_options_the_run_would_not_read_are_refused(argv, needle):
+    import train
+
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        train.parse(argv)
+
+
+def test_the_same_options_where_the_run_reads_them_are_taken():
+    import train
+
+    exp, _ = train.parse(["--algo", "her", "--algo.her-ratio", "0.5", "--msr", "--algo.msr.beta", "0.5"])
+    assert (exp.algo.her_ratio, exp.algo.msr.beta) == (0.5, 0.5)
+    exp, _ = train.parse(["--algo", "sac", "--algo.her-ratio", "0.8"])  # the default value: nothing changed
+    assert exp.algo_name == "sac"
+    assert exp.shape == "cpu"  # --shape auto, resolved on this CPU machine, as config.json records it

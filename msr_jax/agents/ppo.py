@@ -32,7 +32,7 @@ from msr_jax.agents.common import (
 )
 from msr_jax.distributions import gaussian_entropy, gaussian_log_prob
 from msr_jax.msr import MSRConfig
-from msr_jax.networks import GaussianActor, ValueNetwork
+from msr_jax.networks import Activation, GaussianActor, ValueNetwork
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +52,7 @@ class PPOConfig:
     lr: float = 3e-4
     anneal_lr: bool = False  # linear decay to 0 (the paper's VVC runs; its presets turn it on)
     hidden: tuple[int, ...] = (256, 256)
-    activation: str = "tanh"
+    activation: Activation = "tanh"
     log_std_init: float = 0.0
     use_sde: bool = False  # gSDE (networks.GaussianActor): state-dependent noise, drawn once per rollout
     normalize_advantage: bool = True

@@ -35,7 +35,7 @@ from msr_jax.agents.common import (
 )
 from msr_jax.distributions import tanh_gaussian_sample
 from msr_jax.msr import MSRConfig
-from msr_jax.networks import SquashedGaussianActor, TwinQNetwork
+from msr_jax.networks import Activation, SquashedGaussianActor, TwinQNetwork
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,7 +51,7 @@ class SACConfig:
     tau: float = 0.005
     lr: float = 3e-4
     hidden: tuple[int, ...] = (256, 256)
-    activation: str = "relu"
+    activation: Activation = "relu"
     init_alpha: float = 1.0
     target_entropy: float | None = None  # None: −action_dim
     her: bool = False

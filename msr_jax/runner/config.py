@@ -67,7 +67,7 @@ class RunConfig:
     that divide --num-seeds evenly (independent: no communication, the same numbers); where
     that is one device, each seed's envs are split over the most that divide --algo.num-envs
     (data parallel: one program, gradients reduced over devices, equal up to float rounding)."""
-    log: str = "tensorboard"
+    log: logger.LogKind = "tensorboard"
     """Scalars per chunk beside metrics.csv: tensorboard (event files in the run dir), wandb
     (offline unless WANDB_MODE says; the wandb extra) or none."""
     compile_cache: bool = True

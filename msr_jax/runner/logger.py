@@ -14,8 +14,10 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import Literal, get_args
 
-LOGGERS = ("tensorboard", "wandb", "none")
+LogKind = Literal["tensorboard", "wandb", "none"]
+LOGGERS = get_args(LogKind)
 
 
 def check(kind: str) -> None:
