@@ -19,8 +19,14 @@
 #   time-to-success  wall time to 90 % success of the six Reach rows (ROWS=her,her-msr: those rows;
 #                 TAG: a suffix of the file name)
 #   reach-table   the six Reach rows x 5 seeds, fast preset (python -m msr_jax.reproduce), into
-#                 benchmarks/results/reproduce-reach-fast-<device>/; ROWS=ppo,ppo-msr trains those rows
-#                 and merges them into the committed table there. Run dirs (no checkpoints) as one .tgz
+#                 benchmarks/results/reproduce-reach-fast-<device>/, every run trained anew (--force);
+#                 ROWS=ppo,ppo-msr trains those rows and merges them into the table there
+#   push-table, vvc-table  the same for Push and VVC, resumable: the same step called again on the
+#                 same machine reuses the runs that finished and resumes the cut ones from their
+#                 checkpoints, so a table longer than one call is made by calling it until it prints
+#                 the table. KILL=seconds (default 540) cuts a call.
+#   table         the same for TASK=<task> (TABLE_DIR: the output dir; TABLE_ARGS: more reproduce options)
+#                 Each table step brings back its dir (no checkpoints) as one .tgz.
 #   msr-sampler   HER and GC-SAC on Reach, 5 seeds: no MSR, uniform MSR and --algo.msr.sampler adversarial,
 #                 with success, grid and worst-case D_KL, worst adjacent success and wall time per run
 #                 (default_runs.py, warm cache), into default_runs-reach-<device>-msr-sampler.json;
@@ -43,7 +49,7 @@ set -u
 step=${1:?step}
 out=${2:?out dir}
 shift 2
-source "$(dirname "$0")/device_env.sh"
+[ -n "${NO_WHEELS:-}" ] || source "$(dirname "$0")/device_env.sh"  # NO_WHEELS: this machine's packages
 tag=$(python -c "from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
 merge=()
 [ $# -gt 0 ] && merge=(--merge "$@")
@@ -87,11 +93,18 @@ msr_sampler() {  # no MSR, uniform MSR and adversarial MSR (K = 1) on Reach, 5 s
   done
   bench default_runs --task reach --runs "${runs[@]}" --cache --timeout 150 --tag "$tag-msr-sampler"
 }
-reach_table() {  # the committed table's dir, so that ROWS merges into it; run dirs archived
-  local table=benchmarks/results/reproduce-reach-fast-$tag
-  python -m msr_jax.reproduce --task reach --seeds 5 --preset fast --force ${ROWS:+--rows "$ROWS" --merge} \
-    --out "$table" --no-progress --no-compile-cache
-  tar czf "$out/reproduce-reach-fast-$tag.tgz" --exclude=checkpoints "$table"
+table() {  # TASK: the paper's six rows x SEEDS seeds (default 5), fast preset, into TABLE_DIR
+  local task=$1 dir=${TABLE_DIR:-benchmarks/results/reproduce-$1-fast-$tag} rc merge=()
+  [ -f "$dir/table.json" ] && merge=(--merge)  # the rows of the table there that this call does not train
+  # Finished runs are reused and cut ones resume (--checkpoint-every 1), unless FORCE retrains.
+  timeout "${KILL:-540}" python -m msr_jax.reproduce --task "$task" --seeds "${SEEDS:-5}" --preset fast \
+    ${ROWS:+--rows "$ROWS"} "${merge[@]}" ${FORCE:+--force} ${COLD:+--no-compile-cache} --checkpoint-every 1 \
+    --out "$dir" --no-progress ${TABLE_ARGS:-}
+  rc=$?
+  [ "$rc" -eq 124 ] && echo "cut after ${KILL:-540} s: call this step again on this machine to go on"
+  [ -d "$dir" ] && tar czf "$out/reproduce-$task-fast-$tag.tgz" --exclude=checkpoints -C "$(dirname "$dir")" \
+    "$(basename "$dir")"
+  return "$rc"
 }
 case $step in
   msr-overhead) logged bench msr_overhead --repeats 5 --sac-steps 500 --no-flops ;;
@@ -105,7 +118,10 @@ case $step in
   compile-time) logged compile_time ;;
   default-runs) logged default_runs ;;
   time-to-success) logged bench time_to_success --task reach ${ROWS:+--rows "$ROWS"} --tag "$tag$suffix" ;;
-  reach-table) logged reach_table ;;
+  reach-table) FORCE=1 COLD=1 logged table reach ;;
+  push-table) logged table push ;;
+  vvc-table) logged table vvc ;;
+  table) logged table "${TASK:?TASK=<task>}" ;;
   msr-sampler) logged msr_sampler ;;
   vs-brax) logged bench vs_brax --task reach --sides ppo,brax-ppo ;;
   vvc-ab-1) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 \
