@@ -25,7 +25,7 @@ import numpy as np
 import tyro
 
 from envs import make_env
-from envs.registry import task_info
+from envs.registry import TASKS, task_info
 from msr_jax.agents.common import stack_msr_hparams
 from msr_jax.eval.table import PAPER, RowResult, paper_note
 from msr_jax.experiment import ALGOS, Experiment, from_json, make_agent, paper_name, rounded_steps, to_json
@@ -67,11 +67,12 @@ def parse_rows(text: Optional[str]) -> list[str]:
 class PlanConfig:
     """What to train: the task, the rows (or an MSR sweep), and how each run goes."""
 
-    task: str = "reach"
-    """point, point_sparse, reach, push or vvc."""
-    preset: str = "fast"
+    task: Annotated[str, tyro.conf.arg(metavar="{" + ",".join(TASKS) + "}")] = "reach"
+    """The task (docs/tasks.md); a registered task's name."""
+    # choices shown as metavars, checked by `check` (one line where tyro would draw a box)
+    preset: Annotated[str, tyro.conf.arg(metavar="{fast,paper}")] = "fast"
     """fast: many parallel envs (minutes a row on a CPU); paper: the paper's hyper-parameters and steps."""
-    backend: str = "auto"
+    backend: Annotated[str, tyro.conf.arg(metavar="{auto,mjx,mujoco}")] = "auto"
     """Physics of reach/push: mjx, mujoco (C MuJoCo on host threads) or auto (mujoco on CPU, else mjx)."""
     rows: Optional[str] = None
     """Comma-separated rows (default: ppo,ppo-msr,sac,sac-msr,her,her-msr)."""
@@ -82,7 +83,7 @@ class PlanConfig:
     """Sweep one MSR hyper-parameter instead: epsilon, strength (lambda), beta or num_perturbations (N)."""
     values: tuple[float, ...] = ()
     """The ablation's values."""
-    algo: str = "her"
+    algo: Annotated[str, tyro.conf.arg(metavar="{sac,her,ppo}")] = "her"
     """The ablation's algorithm (sac, her or ppo), with MSR."""
     per_delta: bool = False
     """Ablation of epsilon: the values are multiples of δ (the paper's 0.1 0.5 1)."""

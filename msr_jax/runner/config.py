@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
+
+import tyro
 
 from msr_jax.runner import logger
 
@@ -67,7 +69,8 @@ class RunConfig:
     that divide --num-seeds evenly (independent: no communication, the same numbers); where
     that is one device, each seed's envs are split over the most that divide --algo.num-envs
     (data parallel: one program, gradients reduced over devices, equal up to float rounding)."""
-    log: logger.LogKind = "tensorboard"
+    # the choices shown, checked in __post_init__ (one line, for reproduce too)
+    log: Annotated[str, tyro.conf.arg(metavar="{" + ",".join(logger.LOGGERS) + "}")] = "tensorboard"
     """Scalars per chunk beside metrics.csv: tensorboard (event files in the run dir), wandb
     (offline unless WANDB_MODE says; the wandb extra) or none."""
     compile_cache: bool = True

@@ -14,10 +14,8 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
-from typing import Literal, get_args
 
-LogKind = Literal["tensorboard", "wandb", "none"]
-LOGGERS = get_args(LogKind)
+LOGGERS = ("tensorboard", "wandb", "none")
 
 
 def check(kind: str) -> None:
