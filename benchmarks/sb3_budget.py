@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -54,6 +53,8 @@ def main(argv=None):
     p.add_argument("--eval-episodes", type=int, default=50)
     p.add_argument("--target", type=float, default=0.9, help="stop once the success rate reaches this")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--torch-threads", type=int, default=1,
+                   help="torch's threads (one: its spinning threads lose far more than they gain on a shared CPU)")
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--tag", default=None)
     args = p.parse_args(argv)
@@ -74,13 +75,14 @@ def main(argv=None):
     from envs.adapters.sb3 import GoalSB3VecEnv
     from msr_jax.runner.devices import device_tag, machine_info
 
-    torch.set_num_threads(os.cpu_count() or 1)
+    torch.set_num_threads(args.torch_threads)
     out = Path(args.out) / f"sb3_budget-{args.task}-{args.tag or device_tag()}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     result = {"benchmark": "sb3_budget", "machine": machine_info(), "task": args.task,
               "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "command": "python benchmarks/sb3_budget.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-              "settings": {k: getattr(args, k) for k in ("steps", "eval_every", "eval_episodes", "target", "seed")},
+              "settings": {k: getattr(args, k) for k in ("steps", "eval_every", "eval_episodes", "target", "seed",
+                                                         "torch_threads")},
               "sb3": dict(learning_starts=100, batch_size=256, gamma=0.95, buffer_size=200_000, train_freq=1,
                           gradient_steps=1, net_arch=[256, 256], n_sampled_goal=4, goal_selection_strategy="future"),
               "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
@@ -100,6 +102,8 @@ def main(argv=None):
 
     class Evaluate(BaseCallback):
         def _on_step(self) -> bool:
+            if self.num_timesteps % 1000 == 0:
+                print(f"{self.num_timesteps:>8,} steps  {time.perf_counter() - t0:7.0f} s", flush=True)
             if self.num_timesteps % args.eval_every:
                 return True
             point = {"steps": self.num_timesteps, "wall_s": time.perf_counter() - t0,
