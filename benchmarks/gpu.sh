@@ -110,7 +110,10 @@ case $step in
   msr-overhead) logged bench msr_overhead --repeats 5 --sac-steps 500 --no-flops ;;
   msr-precision) logged bench msr_overhead --algos sac --n 16 --repeats 3 --precision float32 bfloat16 \
                    --tag "$tag-precision" ;;
-  msr-profile) logged bench msr_profile --repeats 3 --chunks 3 ;;
+  # XLA's command buffers run a step's kernels as one graph whose nodes the profiler does not name
+  # after their HLO ops (every kernel came out "unmatched"): off here, so each kernel maps to its op
+  msr-profile) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" logged bench msr_profile \
+                 --repeats 3 --chunks 3 ;;
   throughput) logged throughput ;;
   mujoco-threads) JAX_PLATFORMS=cpu logged bench throughput --task reach --backend mujoco --raw --batches 1024 \
                     --threads 1 2 4 8 16 --steps 50 --repeats 2 --tag "$tag-mujoco-threads" ;;

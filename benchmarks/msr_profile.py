@@ -19,6 +19,7 @@ import collections
 import glob
 import gzip
 import json
+import os
 import re
 import statistics
 import sys
@@ -196,6 +197,7 @@ def main(argv=None):
         p.error("--n, --steps, --chunks and --repeats must be >= 1")
     result = {"benchmark": "msr_profile", "device": args.tag or device_tag(), "machine": machine_info(),
               "time": time.strftime("%Y-%m-%dT%H:%M:%S"), "command": ["benchmarks/msr_profile.py", *sys.argv[1:]],
+              "xla_flags": os.environ.get("XLA_FLAGS", ""),
               "off": profile(None, args.steps, args.chunks, args.repeats),
               f"N={args.n}": profile(args.n, args.steps, args.chunks, args.repeats)}
     out = Path(args.out) / f"msr_profile-{result['device']}"
