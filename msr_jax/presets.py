@@ -36,8 +36,9 @@ ACCELERATOR = {
 # a SAC update is compute-bound and MSR's cost grows with its (N + 1) x rows policy rows: the whole
 # batch (4,352 rows) made MSR-HER 3.3-4.2x slower than HER on Reach, 544 rows 1.3-1.4x
 # (benchmarks/results/msr_cpu-reach-cpu-2core.json), and the eighth keeps the whole batch's
-# continuity effect: after 128k steps the grid D_KL is 0.75x HER's with it and 0.76x with the whole
-# batch (benchmarks/results/msr_continuity-reach-cpu-2core.json). An accelerator runs the whole batch.
+# continuity effect: after 128k steps the grid D_KL is 0.71x HER's with it (3 seeds) and 0.72x with
+# the whole batch (seed 0; benchmarks/results/msr_continuity-reach-cpu-2core.json). An accelerator
+# runs the whole batch.
 CPU_MSR = {("sac", "panda"): dict(batch_fraction=0.125)}
 # Env steps per seed of the accelerator shape, per (algo, task).
 ACCELERATOR_STEPS = {("ppo", "reach"): 10_000_000, ("ppo", "push"): 20_000_000, ("sac", "reach"): 1_500_000,
