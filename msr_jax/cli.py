@@ -16,16 +16,9 @@ Installed with the package, `msr-train` is this same command line.
 # its annotations evaluated there, so that importing this module loads neither tyro nor JAX
 # (a command puts its signal handler in place before they load).
 import argparse
-import contextlib
 import dataclasses
 import functools
-import inspect
-import io
-import os
-import re
-import shutil
 import sys
-import textwrap
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -99,94 +92,11 @@ def _defaults(argv):
     return Train(algorithm=exp.algo_name, msr=a.msr, exp=exp if a.shape else dataclasses.replace(exp, shape="auto"))
 
 
-def _box_line(box: str) -> str:
-    """The message of a tyro error box as one line: what stands between its first rule (the
-    top border, or the line under the title where tyro draws in ASCII) and the next; the
-    field path tyro puts before our own checks' messages ("Error parsing exp.run: ") left out."""
-    words, inside = [], False
-    for row in box.splitlines():
-        row = row.strip().strip("│|").strip()
-        if row.startswith(("╭", "╰", "+")) or (row and set(row) <= {"─", "-"}):
-            if inside:
-                break
-            inside = True
-        elif inside and row:
-            words.append(row)
-    return re.sub(r"^Error parsing exp(\.\w+)*: ", "", " ".join(" ".join(words).split()))
-
-
-@contextlib.contextmanager
-def _wide_columns():
-    """A terminal width no message wraps at (tyro lays its boxes out to it)."""
-    old = os.environ.get("COLUMNS")
-    os.environ["COLUMNS"] = "10000"
-    try:
-        yield
-    finally:
-        if old is None:
-            del os.environ["COLUMNS"]
-        else:
-            os.environ["COLUMNS"] = old
-
-
-def paragraphs(text: str) -> list[str]:
-    """`text`'s paragraphs (split at blank lines), each one line, its indentation gone; a
-    paragraph whose lines are all indented (example commands) kept line by line."""
-    out = []
-    for block in re.split(r"\n\s*\n", inspect.cleandoc(text)):
-        lines = block.splitlines()
-        indented = all(line.startswith(" ") for line in lines)
-        out.append("\n".join(lines) if indented else " ".join(" ".join(lines).split()))
-    return out
-
-
-def _description(width: int) -> str:
-    """This module's docstring filled to `width` columns (tyro prints a description as given)."""
-    return "\n\n".join(p if p.startswith(" ") else textwrap.fill(p, width) for p in paragraphs(__doc__))
-
-
-@contextlib.contextmanager
-def _reflowed_help(description: str):
-    """tyro keeps a docstring's line breaks wherever the next line starts with a non-letter, and an
-    indented continuation line always does: the boxes then break mid-sentence. For this parse
-    each help text is its paragraphs instead (tyro wraps them to the box), the description
-    as filled."""
-    from tyro import _strings
-
-    keep = _strings.remove_single_line_breaks
-    _strings.remove_single_line_breaks = lambda text: (
-        description if text == description else "\n\n".join(paragraphs(text)))
-    try:
-        yield
-    finally:
-        _strings.remove_single_line_breaks = keep
-
-
 def _tyro_cli(default, argv):
-    """tyro's parse, its error box (an unknown option, a bad value) turned into a one-line ValueError."""
-    import tyro
+    """tyro's parse of `Train` from `default`: one-line errors, --help laid out (`tyro_parse`)."""
+    from msr_jax import tyro_parse
 
-    description = _description(min(shutil.get_terminal_size((80, 24)).columns, 100))
-    if "-h" in argv or "--help" in argv:  # laid out for the terminal, on stdout
-        with _reflowed_help(description):
-            return tyro.cli(options(), default=default, args=argv, description=description,
-                            config=(tyro.conf.AvoidSubcommands,))
-    captured = io.StringIO()
-    try:
-        with _wide_columns(), contextlib.redirect_stderr(captured):
-            return tyro.cli(options(), default=default, args=argv, description=__doc__,
-                            config=(tyro.conf.AvoidSubcommands,))
-    except SystemExit as exit_:
-        if exit_.code in (0, None):
-            raise  # --help
-        line = _box_line(captured.getvalue())
-        if not line:
-            sys.stderr.write(captured.getvalue())
-            raise
-        raise ValueError(line) from None
-    finally:
-        if captured.getvalue() and sys.exc_info()[0] is None:
-            sys.stderr.write(captured.getvalue())  # a warning of a parse that went through
+    return tyro_parse.parse(options(), argv, description=__doc__, default=default)
 
 
 def parse(argv) -> "tuple[Experiment, bool]":  # noqa: F821 - msr_jax.experiment's, loaded here on use

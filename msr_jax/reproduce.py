@@ -31,6 +31,7 @@ import tyro
 from rich.console import Console
 
 import envs
+from msr_jax import tyro_parse
 from msr_jax.eval import table as tables
 from msr_jax.plan import Plan, PlanConfig, copy_figures, make_plan, rounding_note, row_result
 from msr_jax.runner import compile_cache, distributed
@@ -62,8 +63,7 @@ class Args:
 
 def parse(argv: Sequence[str]) -> tuple[Args, PlanConfig, Path]:
     """(the arguments, the plan's config, the output dir); ValueError in one line on bad input."""
-    a = tyro.cli(Args, args=list(argv), prog="python -m msr_jax.reproduce", description=__doc__,
-                 config=(tyro.conf.AvoidSubcommands,))
+    a = tyro_parse.parse(Args, argv, prog="python -m msr_jax.reproduce", description=__doc__)
     cfg = a.config()
     cfg.check()
     if distributed.requested():

@@ -222,6 +222,9 @@ def test_a_twin_run_dir_recorded_before_the_sweep_is_still_reused(tmp_path):
         (["--backend", "mujoco"], "only the Panda tasks"),
         (["--task", "reach", "--backend", "bullet"], "backend must be one of"),
         (["--run-dir", "somewhere"], "reproduce puts every run under --out/runs/"),
+        # the run options' own checks, raised while tyro builds the config (once a box)
+        (["--log", "bogus"], "--log: must be one of tensorboard, wandb, none"),
+        (["--eval-episodes", "0"], "eval_episodes"),
     ],
 )
 def test_bad_input_fails_in_one_line_before_anything_runs(tmp_path, capsys, argv, needle):
