@@ -34,8 +34,8 @@ ACCELERATOR = {
 # unbiased eighth of each batch (32 of 256 rows, drawn afresh every gradient step; the per-sample
 # hinge is a mean over rows, so the expected loss and gradient are the whole batch's). On 2 cores
 # a SAC update is compute-bound and MSR's cost grows with its (N + 1) x rows policy rows: the whole
-# batch (4,352 rows) made MSR-HER 3.3-4.2x slower than HER on Reach, 544 rows 1.3-1.4x
-# (benchmarks/results/msr_cpu-reach-cpu-2core.json), and the eighth keeps the whole batch's
+# batch (4,352 rows) made MSR-HER 3.7x slower than HER on Reach, 544 rows 1.5x (chunks timed side by
+# side, benchmarks/results/msr_cpu-reach-cpu-2core.json), and the eighth keeps the whole batch's
 # continuity effect: after 128k steps the grid D_KL is 0.71x HER's with it (3 seeds) and 0.72x with
 # the whole batch (seed 0; benchmarks/results/msr_continuity-reach-cpu-2core.json). An accelerator
 # runs the whole batch.
