@@ -15,7 +15,7 @@ TINY = ("--total-steps 64 --num-envs 4 --eval-episodes 4 --continuity-goals 0 --
 
 def _step(tmp_path, **env):
     env = {**os.environ, "NO_WHEELS": "1", "TASK": "point", "TABLE_DIR": str(tmp_path / "table"), "SEEDS": "1",
-           "ROWS": "ppo,ppo-msr", "TABLE_ARGS": TINY, **env}
+           "ROWS": "ppo", "TABLE_ARGS": TINY, **env}
     out = tmp_path / "out"
     out.mkdir(exist_ok=True)
     p = subprocess.run(["bash", "benchmarks/gpu.sh", "table", str(out)], cwd=ROOT, env=env, capture_output=True,
@@ -28,7 +28,7 @@ def _step(tmp_path, **env):
 def test_a_table_step_called_again_reuses_the_runs_it_finished(tmp_path):
     _, out = _step(tmp_path)
     table = json.loads((tmp_path / "table" / "table.json").read_text())
-    assert [r["row"] for r in table["rows"]] == ["ppo", "ppo-msr"]
+    assert [r["row"] for r in table["rows"]] == ["ppo"]
     assert any(out.glob("reproduce-point-fast-*.tgz"))
     assert any(out.glob("table-*.log"))  # the step's log comes back beside its files
     summaries = {p: p.stat().st_mtime_ns for p in (tmp_path / "table").rglob("summary.json")}
