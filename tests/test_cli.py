@@ -259,7 +259,8 @@ def test_help_in_a_pipe_shows_every_choice_and_reads_as_paragraphs():
                           ("--algo.msr.margin", "{sample,batch}"), ("--algo.msr.precision", "{float32,bfloat16}"),
                           ("--algo.msr.sampler", "{uniform,adversarial}"), ("--log", "{tensorboard,wandb,none}")):
         assert f"{flag} {choices}" in out, flag
-    assert " STR " not in out.replace("{None}|STR", "").replace("--devices STR", "")  # every other STR has choices
+    assert " STR " not in out.replace("{None}|STR", "")  # every other STR has its choices
+    assert "--devices {all}|INT" in out
     # --shape's default is auto (what it resolves to goes into config.json, not into --help)
     shape = out[out.index("--shape {"):]
     assert "(default: auto)" in shape[:shape.index("╰")]

@@ -64,7 +64,7 @@ class RunConfig:
     """Show a progress bar on a terminal (else, and with --no-progress, one plain line per chunk)."""
     target_success: Optional[float] = None
     """Stop once the periodic evaluation's success rate (mean over seeds) reaches this (needs --eval-every)."""
-    devices: str = "all"
+    devices: Annotated[str, tyro.conf.arg(metavar="{all}|INT")] = "all"
     """Local devices the run uses ("all" or a count). Seeds are split over the most of them
     that divide --num-seeds evenly (independent: no communication, the same numbers); where
     that is one device, each seed's envs are split over the most that divide --algo.num-envs
