@@ -209,9 +209,9 @@ def resumed(saved: Experiment, given: Experiment) -> Experiment:
     return given
 
 
-def unread(exp: Experiment) -> tuple[str, ...]:
-    """The field paths (prefixes) `exp` trains without reading, each with why: an option given for
-    one of them changes nothing, so the command line refuses it."""
+def unread(exp: Experiment) -> tuple[tuple[str, str], ...]:
+    """(field path or prefix, why) of what the command line may not set for `exp`: the fields it
+    trains without reading (an option for one would change nothing), and `algo.her`, which --algo sets."""
     out = []
     if exp.algo_name != "ppo":
         out.append(("algo.her", "--algo picks GC-SAC (sac) or HER (her)"))
