@@ -458,15 +458,9 @@ def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path, trained: Tra
     return "\n".join(lines) + f"\n{work}\nresults in {path}/"
 
 
-def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
-               resume=False, rep: Reporter | None = None, t_start: float | None = None,
-               checkpoints: Path | None = None, groups: dict | None = None) -> Trained:
-    """The chunks, each followed by the finiteness check, the CSV rows, the progress, a
-    checkpoint when due, and the signal, time-budget and target checks. The chunk and
-    `final` compile in background threads from the start, beside the init (XLA compiles
-    on the host's cores while the main thread initialises)."""
-    rep = rep or Reporter(False)
-    t_start = time.perf_counter() if t_start is None else t_start
+def _programs(agent, env, cfg: RunConfig, rep: Reporter, init_args):
+    """(init, the chunk's TraceCounter, its jit, the train state's shapes): the seeds laid out
+    over a mesh of devices, or one seed's envs split over them (data parallel), or one device."""
     mesh = seed_mesh(cfg.num_seeds, cfg.devices if env.vmappable else "1")
     # A host-simulated env's calls are split where the agent was built (`msr_jax.experiment.make_agent`).
     data = None if mesh is not None or agent.env_axes is None else (
@@ -477,8 +471,6 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
         rep.line(note)
     chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk, env.vmappable), mesh))
     init_fn = on_mesh(seed_map(agent.init, env.vmappable), mesh)
-    keys = run_keys(cfg.seed)
-    init_args = (keys,) if msr_hp is None else (keys, msr_hp)
     rep.phase("compiling", info="the training chunk and the evaluation, beside the init")
     abstract = jax.eval_shape(init_fn, *init_args)
     if data is None:
@@ -491,6 +483,21 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
         init = jax.jit(init_fn, out_shardings=shard)
         chunk_jit = jax.jit(chunk_fn, donate_argnums=0, in_shardings=(shard,),
                             out_shardings=(shard, NamedSharding(data, PartitionSpec())))
+    return init, chunk_fn, chunk_jit, abstract
+
+
+def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
+               resume=False, rep: Reporter | None = None, t_start: float | None = None,
+               checkpoints: Path | None = None, groups: dict | None = None) -> Trained:
+    """The chunks, each followed by the finiteness check, the CSV rows, the progress, a
+    checkpoint when due, and the signal, time-budget and target checks. The chunk and
+    `final` compile in background threads from the start, beside the init (XLA compiles
+    on the host's cores while the main thread initialises)."""
+    rep = rep or Reporter(False)
+    t_start = time.perf_counter() if t_start is None else t_start
+    keys = run_keys(cfg.seed)
+    init_args = (keys,) if msr_hp is None else (keys, msr_hp)
+    init, chunk_fn, chunk_jit, abstract = _programs(agent, env, cfg, rep, init_args)
     chunk = Compiling(chunk_jit, abstract)
     final.compile_in_background(agent.params_of(abstract))
     try:
