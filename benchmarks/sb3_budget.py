@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -63,7 +64,6 @@ def main(argv=None):
     try:
         import stable_baselines3
         import torch
-        from stable_baselines3 import SAC, HerReplayBuffer
         from stable_baselines3.common.callbacks import BaseCallback
     except ImportError:
         p.error("needs the baselines extra: pip install -e '.[baselines]'")
@@ -74,6 +74,7 @@ def main(argv=None):
 
     from envs.adapters.sb3 import GoalSB3VecEnv
     from msr_jax.runner.devices import device_tag, machine_info
+    from vs_sb3 import PAPER_HER, paper_her
 
     torch.set_num_threads(args.torch_threads)
     out = Path(args.out) / f"sb3_budget-{args.task}-{args.tag or device_tag()}.json"
@@ -83,21 +84,14 @@ def main(argv=None):
               "command": "python benchmarks/sb3_budget.py " + " ".join(argv if argv is not None else sys.argv[1:]),
               "settings": {k: getattr(args, k) for k in ("steps", "eval_every", "eval_episodes", "target", "seed",
                                                          "torch_threads")},
-              "sb3": dict(learning_starts=100, batch_size=256, gamma=0.95, buffer_size=200_000, train_freq=1,
-                          gradient_steps=1, net_arch=[256, 256], n_sampled_goal=4, goal_selection_strategy="future"),
+              "sb3": PAPER_HER,
               "versions": {"stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
                            "jax": jax.__version__, "torch_threads": torch.get_num_threads()},
               "curve": [], "steps_to_target": None}
     train_env = GoalSB3VecEnv(args.task, num_envs=1)
     eval_env = GoalSB3VecEnv(args.task, num_envs=1)
     eval_env.seed(args.seed + 10_000)  # SB3's seeding: the next reset draws from it
-    s = result["sb3"]
-    model = SAC("MultiInputPolicy", train_env, replay_buffer_class=HerReplayBuffer,
-                replay_buffer_kwargs=dict(n_sampled_goal=s["n_sampled_goal"],
-                                          goal_selection_strategy=s["goal_selection_strategy"]),
-                learning_starts=s["learning_starts"], batch_size=s["batch_size"], gamma=s["gamma"],
-                buffer_size=s["buffer_size"], train_freq=s["train_freq"], gradient_steps=s["gradient_steps"],
-                policy_kwargs=dict(net_arch=s["net_arch"]), device="cpu", seed=args.seed, verbose=0)
+    model = paper_her(train_env, seed=args.seed)
     t0 = time.perf_counter()
 
     class Evaluate(BaseCallback):

@@ -79,9 +79,26 @@ def sb3_env_steps_per_s(steps: int, kind: str = "panda-gym") -> float:
     return rate
 
 
+# The paper's HER settings (Table 4) in SB3's terms.
+PAPER_HER = dict(learning_starts=100, batch_size=256, gamma=0.95, buffer_size=200_000, train_freq=1, gradient_steps=1,
+                 net_arch=[256, 256], n_sampled_goal=4, goal_selection_strategy="future")
+
+
+def paper_her(env, seed: int):
+    """SB3 SAC + HerReplayBuffer on `env` with `PAPER_HER`, on the CPU."""
+    from stable_baselines3 import SAC, HerReplayBuffer
+
+    h = PAPER_HER
+    return SAC("MultiInputPolicy", env, replay_buffer_class=HerReplayBuffer,
+               replay_buffer_kwargs=dict(n_sampled_goal=h["n_sampled_goal"],
+                                         goal_selection_strategy=h["goal_selection_strategy"]),
+               learning_starts=h["learning_starts"], batch_size=h["batch_size"], gamma=h["gamma"],
+               buffer_size=h["buffer_size"], train_freq=h["train_freq"], gradient_steps=h["gradient_steps"],
+               policy_kwargs=dict(net_arch=h["net_arch"]), device="cpu", seed=seed, verbose=0)
+
+
 def sb3_training_steps_per_s(steps: int, window_start: int, kind: str = "panda-gym") -> dict:
     import torch
-    from stable_baselines3 import SAC, HerReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback
 
     torch.set_num_threads(os.cpu_count() or 1)
@@ -96,12 +113,7 @@ def sb3_training_steps_per_s(steps: int, window_start: int, kind: str = "panda-g
                 self.t_start = time.perf_counter()
             return True
 
-    model = SAC(
-        "MultiInputPolicy", sb3_env(kind), replay_buffer_class=HerReplayBuffer,
-        replay_buffer_kwargs=dict(n_sampled_goal=4, goal_selection_strategy="future"),
-        learning_starts=100, batch_size=256, gamma=0.95, buffer_size=200_000, train_freq=1, gradient_steps=1,
-        policy_kwargs=dict(net_arch=[256, 256]), device="cpu", seed=0, verbose=0,
-    )
+    model = paper_her(sb3_env(kind), seed=0)
     clock = Clock()
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps, callback=clock)
