@@ -32,13 +32,12 @@
 #                 (default_runs.py, warm cache), into default_runs-reach-<device>-msr-sampler.json;
 #                 ALGOS=her (or sac) runs one algorithm's three
 #   vs-brax       time to 90 % success on Reach, our PPO beside Brax's PPO on our env (vs_brax.py)
-#   vvc-ab-1   HER on VVC, 5e5 steps, 3 seeds: ours against each of the authors' rules alone and all
-#              together, and at one gradient step per env step (benchmarks/vvc_ab.py; all 21 runs at once on the host's 16 cores, one simulator
-#              process each; a run still short of its steps after 6 min of training stops and says so)
-#   vvc-ab-2   the same for MSR-HER and GC-SAC
-#   vvc-ab-short  what fits about 6 minutes: HER 3e5 steps, 2 seeds, ours against each rule alone and
-#              at one gradient step per env step (12 runs at once)
-#   vvc-ab-tiny   about 4 minutes: HER 2e5 steps, 2 seeds, ours / the authors' rules / one update per step
+#   vvc-ab-1   HER on VVC, 5e5 steps, SEEDS seeds (default 3): ours against each of the authors' rules
+#              alone and all together, and at one gradient step per env step (benchmarks/vvc_ab.py;
+#              every run at once, one simulator process each, deterministic success every 128k steps);
+#              SEEDS=2 is 14 runs, which fit one call. No continuity evaluation: on one simulator
+#              process it would take minutes per run.
+#   vvc-ab-2   the same for MSR-HER (ours, the authors' rules, their goal-box clamp) and GC-SAC
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
 # KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,
 # after which a run short of its steps stops, evaluates and says so: shorten both for a shorter call.
@@ -53,9 +52,12 @@ shift 2
 tag=$(python -c "from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
 merge=()
 [ $# -gt 0 ] && merge=(--merge "$@")
-ab() {  # name, then vvc_ab.py's options
+ab() {  # name, then the variants; SEEDS seeds of each, all at once
   local name=$1; shift
-  python benchmarks/vvc_ab.py "$@" --workers 1 --deadline 120 --kill-after "${KILL:-560}" --out /tmp/ab \
+  local seeds=${SEEDS:-3}
+  python benchmarks/vvc_ab.py --variants "$@" --seeds "$seeds" --jobs $(($# * seeds)) \
+    --extra "--eval-episodes 200 --continuity-goals 0 --eval-every 16 --time-budget ${TB:-6}" \
+    --workers 1 --deadline 120 --kill-after "${KILL:-560}" --out /tmp/ab \
     --json "$out/vvc_ab-$name-$tag.json" --archive "$out/vvc_ab-$name-runs.tgz" "${merge[@]}" \
     2>&1 | tee "$out/vvc_ab-$name-$tag.log"
 }
@@ -127,13 +129,7 @@ case $step in
   table) logged table "${TASK:?TASK=<task>}" ;;
   msr-sampler) logged msr_sampler ;;
   vs-brax) logged bench vs_brax --task reach --sides ppo,brax-ppo ;;
-  vvc-ab-1) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 \
-              --seeds 3 --jobs 21 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget ${TB:-6}" ;;
-  vvc-ab-2) ab msr --variants msr msr_no_widen msr_flycraft sac --seeds 3 --jobs 12 \
-              --extra "--eval-episodes 200 --continuity-goals 2 --time-budget ${TB:-6}" ;;
-  vvc-ab-short) ab her --variants ours timeout relabel_sb3 relabel_sb3_scaled goal_input utd1 --seeds 2 \
-              --jobs 12 --total-steps 300000 --extra "--eval-episodes 200 --continuity-goals 0 --time-budget ${TB:-4}" ;;
-  vvc-ab-tiny) ab her --variants ours flycraft utd1 --seeds 2 --jobs 6 --total-steps 200000 \
-              --extra "--eval-episodes 100 --continuity-goals 0 --time-budget ${TB:-2.5}" ;;
+  vvc-ab-1) ab her ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 ;;
+  vvc-ab-2) ab msr msr msr_flycraft msr_no_widen sac ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac

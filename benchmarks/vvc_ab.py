@@ -11,11 +11,14 @@ simulator processes (`VVC_WORKERS`); none starts after `--deadline` seconds, and
 not rerun, and `--merge` takes the runs of earlier JSONs of this script (another call, another
 machine of the same kind): each run keeps the machine it ran on, and the JSON says which runs came
 from where. `--archive` packs the run dirs (no checkpoints) and their logs into one .tgz.
+The JSON's `curves` keep each run's learning curve: env steps, training success and, where
+`--eval-every` asks for it, deterministic success.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import shlex
@@ -39,6 +42,7 @@ VARIANTS = {
     "flycraft": "--vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft",
     "flycraft_bug": "--vvc.timeout terminate --vvc.relabel sb3_scaled --vvc.goal-input flycraft",
     "utd1": "--algo.updates-per-step 16",  # one gradient step per env step, as the paper's single env
+    "flycraft_utd1": "--vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft --algo.updates-per-step 16",
     "msr": "--msr",
     "msr_utd1": "--msr --algo.updates-per-step 16",
     "msr_timeout": "--msr --vvc.timeout terminate",
@@ -69,6 +73,23 @@ def read_run(run_dir: Path) -> dict | None:
     return {**{k: s.get(k) for k in SUMMARY_KEYS}, "machine": s.get("machine")}
 
 
+def read_curve(run_dir: Path) -> list[list[float | None]]:
+    """[env steps, training success, periodic deterministic success] per chunk of the run's
+    metrics.csv, None where the chunk ended no episode or had no evaluation."""
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return []
+
+    def num(text):
+        x = float(text or "nan")
+        return None if x != x else x
+
+    rows = {}  # a resumed chunk is logged again: the last row wins
+    for r in csv.DictReader(path.open()):
+        rows[int(r["chunk"])] = [float(r["env_steps"]), num(r["success_rate"]), num(r.get("eval_success_rate"))]
+    return [rows[k] for k in sorted(rows)]
+
+
 def stats(values: list[float]) -> dict:
     """Mean and population std over the seeds that have the value, as reproduce's tables."""
     from msr_jax.eval.table import mean_std
@@ -91,31 +112,33 @@ def summarise(runs: list[dict], variants: list[str]) -> dict:
 
 
 def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after: float, total_steps, extra):
-    """Run `plan` [(variant, seed)] `jobs` at a time; the list of runs with their results."""
-    t0, queue, live, runs = time.monotonic(), list(plan), [], []
+    """Run `plan` [(variant, seed)] `jobs` at a time; the runs with their results, and each run's
+    learning curve by run name."""
+    t0, queue, live, runs, curves = time.monotonic(), list(plan), [], [], {}
     env = {**os.environ, "VVC_WORKERS": str(workers), "PYTHONUNBUFFERED": "1",
            "XLA_PYTHON_CLIENT_PREALLOCATE": "false"}  # several processes share the one accelerator
     while queue or live:
         now = time.monotonic() - t0
         while queue and len(live) < jobs and now < deadline:
             variant, seed = queue.pop(0)
-            run_dir = out / f"{variant}-s{seed}"
+            name = f"{variant}-s{seed}"
+            run_dir = out / name
             cmd = command(variant, seed, total_steps, extra) + ["--run-dir", str(run_dir), "--overwrite"]
+            entry = {"variant": variant, "seed": seed, "command": "python " + shlex.join(cmd[:-3])}
             found = read_run(run_dir)
             if found is not None:
-                runs.append({"variant": variant, "seed": seed, "command": "python " + shlex.join(cmd[:-3]),
-                             "result": found, "source": "run dir found"})
+                runs.append({**entry, "result": found, "source": "run dir found"})
+                curves[name] = read_curve(run_dir)
                 continue
-            log = open(out / f"{variant}-s{seed}.log", "w")
+            log = open(out / f"{name}.log", "w")
             proc = subprocess.Popen([sys.executable, *cmd], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
-            live.append((variant, seed, run_dir, cmd, proc, log, time.monotonic()))
-            print(f"[{now:6.0f} s] started {variant} seed {seed}", flush=True)
+            live.append((entry, name, run_dir, proc, log, time.monotonic()))
+            print(f"[{now:6.0f} s] started {name}", flush=True)
         if queue and now >= deadline:
-            for variant, seed in queue:
-                runs.append({"variant": variant, "seed": seed, "result": None, "status": "not started (deadline)"})
+            runs += [{"variant": v, "seed": s, "result": None, "status": "not started (deadline)"} for v, s in queue]
             queue = []
         for item in list(live):
-            variant, seed, run_dir, cmd, proc, log, started = item
+            entry, name, run_dir, proc, log, started = item
             cut = now >= kill_after and proc.poll() is None
             if cut:
                 proc.kill()
@@ -124,13 +147,14 @@ def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after
             live.remove(item)
             log.close()
             result = read_run(run_dir)
+            curves[name] = read_curve(run_dir)
             status = "cut at --kill-after" if cut else ("ok" if result else f"failed (exit {proc.returncode})")
-            runs.append({"variant": variant, "seed": seed, "command": "python " + shlex.join(cmd[:-3]),
-                         "result": result, "status": status, "process_wall_s": time.monotonic() - started})
-            print(f"[{now:6.0f} s] {variant} seed {seed}: {status}"
-                  + (f", success {result['success_rate']:.3f}" if result else ""), flush=True)
+            runs.append({**entry, "result": result, "status": status, "process_wall_s": time.monotonic() - started})
+            print(f"[{now:6.0f} s] {name}: {status}"
+                  + (f", success {result['success_rate']:.3f} at {result['steps']} steps" if result else ""),
+                  flush=True)
         time.sleep(1.0)
-    return runs
+    return runs, curves
 
 
 def main(argv=None):
@@ -164,14 +188,18 @@ def main(argv=None):
     have = {(r["variant"], r["seed"]) for r in earlier}
     plan = [(v, s) for s in range(args.seeds) for v in args.variants if (v, s) not in have]
     print(f"{len(plan)} run(s) to go, {len(have)} taken from {', '.join(args.merge) or 'no earlier file'}", flush=True)
-    runs = launch(plan, out, args.jobs, args.workers, args.deadline, args.kill_after, args.total_steps, args.extra)
+    runs, curves = launch(plan, out, args.jobs, args.workers, args.deadline, args.kill_after, args.total_steps,
+                          args.extra)
     runs = earlier + [{**r, "source": r.get("source", "this call")} for r in runs]
+    for path in args.merge:
+        curves = {**json.loads(Path(path).read_text()).get("curves", {}), **curves}
     variants = list(dict.fromkeys([*(r["variant"] for r in earlier), *args.variants]))
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     result = {"benchmark": "vvc_ab", "base": f"python train.py {BASE}", "total_steps": args.total_steps,
               "extra": args.extra, "jobs": args.jobs, "workers_per_run": args.workers, "commit": commit,
               "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
-              "merged_from": args.merge, "table": summarise(runs, variants), "runs": runs}
+              "merged_from": args.merge, "table": summarise(runs, variants), "runs": runs,
+              "curves": curves}
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(result, indent=2))
     for name, row in result["table"].items():

@@ -1,0 +1,60 @@
+"""benchmarks/vvc_ab.py: variants run as train.py commands, each run's result and learning curve
+read from its own files, and a second call that finds the runs done retrains nothing."""
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import vvc_ab  # noqa: E402
+
+TINY = ("--num-envs 2 --total-steps 128 --algo.chunk-steps 64 --algo.hidden 8 8 --algo.learning-starts 32 "
+        "--algo.batch-size 16 --eval-episodes 2 --continuity-goals 0 --eval-every 1")
+
+
+def test_command_puts_the_variant_on_train_py():
+    line = " ".join(vvc_ab.command("flycraft_utd1", 3, 1000, "--eval-every 2"))
+    assert line.startswith("train.py --algo her --task vvc ")
+    for part in ("--vvc.timeout terminate", "--vvc.relabel sb3", "--vvc.goal-input flycraft",
+                 "--algo.updates-per-step 16", "--seed 3", "--total-steps 1000", "--eval-every 2"):
+        assert part in line
+    # A variant naming its own algorithm replaces the base's.
+    sac = " ".join(vvc_ab.command("sac", 0, None, ""))
+    assert "--algo sac" in sac and "--algo her" not in sac and "--task vvc" in sac and "--total-steps" not in sac
+
+
+@pytest.mark.slow
+def test_runs_are_read_from_their_dirs_and_a_second_call_reuses_them(tmp_path):
+    out, js = tmp_path / "ab", tmp_path / "ab.json"
+    argv = ["--variants", "ours", "timeout", "--seeds", "1", "--jobs", "2", "--workers", "1",
+            "--extra", TINY, "--out", str(out), "--json", str(js)]
+    vvc_ab.main(argv)
+    data = json.loads(js.read_text())
+    assert sorted((r["variant"], r["seed"]) for r in data["runs"]) == [("ours", 0), ("timeout", 0)]
+    for run in data["runs"]:
+        name = f"{run['variant']}-s0"
+        summary = json.loads((out / name / "summary.json").read_text())
+        assert run["status"] == "ok" and run["result"]["steps"] == 128
+        assert (run["result"]["success_rate"], run["result"]["return_mean"]) == (summary["success_rate"],
+                                                                                 summary["return_mean"])
+        assert data["table"][run["variant"]]["success_rate"] == {"mean": summary["success_rate"], "std": 0.0, "n": 1}
+        # The curve is the run's metrics.csv: one row per chunk of 64 env steps, each evaluated.
+        rows = list(csv.DictReader((out / name / "metrics.csv").open()))
+        as_json = [[float(r["env_steps"]), float(r["success_rate"]), float(r["eval_success_rate"])] for r in rows]
+        assert data["curves"][name] == [[None if x != x else x for x in row] for row in as_json]
+        assert [c[0] for c in data["curves"][name]] == [64.0, 128.0]
+    config = json.loads((out / "timeout-s0" / "config.json").read_text())
+    assert config["experiment"]["vvc"]["timeout"] == "terminate"
+    assert json.loads((out / "ours-s0" / "config.json").read_text())["experiment"]["vvc"]["timeout"] != "terminate"
+    # Called again, the runs are found on disk and nothing is trained.
+    stamp = {p: p.stat().st_mtime for p in out.glob("*/summary.json")}
+    vvc_ab.main(argv)
+    again = json.loads(js.read_text())
+    assert {p: p.stat().st_mtime for p in out.glob("*/summary.json")} == stamp
+    assert all(r["source"] == "run dir found" for r in again["runs"])
+    assert again["table"] == data["table"] and again["curves"] == data["curves"]
