@@ -26,7 +26,9 @@ TINY_REPRODUCE = ["--total-steps", "64", "--num-envs", "4", "--eval-episodes", "
                   "--seeds", "1", "--no-progress"]
 # Dropped from the README's line, given tiny instead.
 OVERRIDDEN = {"--total-steps", "--seeds", "--num-seeds", "--num-envs"}
-INSTALL_AND_TEST = "pip install -e '.[test]' && ruff check . && pytest"  # the lint and this very suite: .ci/run
+# PyTorch's CPU build for the SB3 tests, then the lint and this very suite: .ci/run
+INSTALL_AND_TEST = ("pip install 'torch==2.13.*' --extra-index-url https://download.pytorch.org/whl/cpu"
+                    " && pip install -e '.[test]' && ruff check . && pytest")
 
 
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
