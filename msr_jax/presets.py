@@ -38,7 +38,7 @@ ACCELERATOR = {
 # side, benchmarks/results/msr_cpu-reach-cpu-2core.json), and the eighth keeps the whole batch's
 # continuity effect: after 128k steps the grid D_KL is 0.71x HER's with it (3 seeds) and 0.72x with
 # the whole batch (seed 0; benchmarks/results/msr_continuity-reach-cpu-2core.json); at this shape's
-# own 400k steps, where HER's has grown to 1.76, 0.32x (msr_continuity-reach-cpu-2core-400k.json).
+# own 400k steps, where HER's has grown to 1.62, 0.32x (3 seeds, msr_continuity-reach-cpu-2core-400k.json).
 # An accelerator runs the whole batch.
 CPU_MSR = {("sac", "panda"): dict(batch_fraction=0.125)}
 # Env steps per seed of the accelerator shape, per (algo, task).
