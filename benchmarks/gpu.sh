@@ -35,7 +35,7 @@
 #   vvc-ab-1   HER on VVC, 5e5 steps, SEEDS seeds (default 3): ours against each of the authors' rules
 #              alone and all together, and at one gradient step per env step (benchmarks/vvc_ab.py;
 #              every run at once, one simulator process each, deterministic success every 128k steps);
-#              SEEDS=2 is 14 runs, which fit one call. No continuity evaluation: on one simulator
+#              SEEDS=2 is 14 runs, which fit one call; TOTAL=<steps> trains fewer. No continuity evaluation: on one simulator
 #              process it would take minutes per run.
 #   vvc-ab-2   the same for MSR-HER (ours, the authors' rules, their goal-box clamp) and GC-SAC
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
@@ -55,7 +55,7 @@ merge=()
 ab() {  # name, then the variants; SEEDS seeds of each, all at once
   local name=$1; shift
   local seeds=${SEEDS:-3}
-  python benchmarks/vvc_ab.py --variants "$@" --seeds "$seeds" --jobs $(($# * seeds)) \
+  python benchmarks/vvc_ab.py --variants "$@" --seeds "$seeds" --jobs $(($# * seeds)) ${TOTAL:+--total-steps "$TOTAL"} \
     --extra "--eval-episodes 200 --continuity-goals 0 --eval-every 16 --time-budget ${TB:-6}" \
     --workers 1 --deadline 120 --kill-after "${KILL:-560}" --out /tmp/ab \
     --json "$out/vvc_ab-$name-$tag.json" --archive "$out/vvc_ab-$name-runs.tgz" "${merge[@]}" \
