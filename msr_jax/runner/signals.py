@@ -116,12 +116,16 @@ def phase(name: str) -> None:
         return
     signum = getattr(signal, hook[1])
     if hook[2:] == ["swallowed"]:
-        def callback(_phase, _info):
-            signal.raise_signal(signum)
+        sent = []
+
+        def callback(_phase, _info):  # in our collection only: another thread's runs callbacks too
+            if not sent and threading.current_thread() is threading.main_thread():
+                sent.append(signal.raise_signal(signum))
 
         gc.callbacks.append(callback)
         try:
-            gc.collect()
+            while not sent:  # gc.collect() returns at once while another thread collects
+                gc.collect()
         finally:
             gc.callbacks.remove(callback)
     else:
