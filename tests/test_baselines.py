@@ -1,6 +1,7 @@
 """SB3 (the paper's PyTorch stack) as a client of our envs, through envs.adapters.sb3.
 
-Needs the `baselines` extra; run with `pytest -m baselines` (deselected otherwise)."""
+SB3 comes with the test extra (PyTorch's CPU build installed first, as the README's test command
+does); `pytest -m baselines` runs these alone."""
 
 import numpy as np
 import pytest
