@@ -205,25 +205,11 @@ def sample_goal_perturbations(key, num_perturbations, goal_shape_or_batch_shape,
 
 
 def msr_loss(
-    policy_fn: Callable[..., Any],
-    params: Any,
-    obs: Any,
-    goal: jax.Array,
-    key: jax.Array | None,
-    *,
-    epsilon: Any = None,
-    beta: Any = 0.1,
-    num_perturbations: int = 16,
-    strength: Any = 1.0,
-    goal_low: Any = None,
-    goal_high: Any = None,
-    margin: str = "sample",
-    perturbations: jax.Array | None = None,
-    stop_gradient_clean: bool = False,
-    clean: tuple[jax.Array, jax.Array] | None = None,
-    precision: str = "float32",
-    widen_box: bool = True,
-    batch_fraction: float = 1.0,
+    policy_fn: Callable[..., Any], params: Any, obs: Any, goal: jax.Array, key: jax.Array | None, *,
+    epsilon: Any = None, beta: Any = 0.1, num_perturbations: int = 16, strength: Any = 1.0,
+    goal_low: Any = None, goal_high: Any = None, widen_box: bool = True,
+    margin: str = "sample", perturbations: jax.Array | None = None, stop_gradient_clean: bool = False,
+    clean: tuple[jax.Array, jax.Array] | None = None, precision: str = "float32", batch_fraction: float = 1.0,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """MSR loss: hinge on KL(pi(.|s, g) || pi(.|s, g + eps)) over N goal perturbations.
 
@@ -273,15 +259,11 @@ def msr_loss(
       ``batch_fraction < 1``, ``[k, A]`` of the k rows drawn).
     """
     _check_options(margin, precision, batch_fraction, beta=beta, strength=strength, epsilon=epsilon)
-    goal, m, g_dim = _check_batch(obs, goal)
+    goal, _, _ = _check_batch(obs, goal)
     _check_box(goal_low, goal_high)
-    if batch_fraction < 1 and key is None:
-        raise ValueError("key is required when batch_fraction < 1 (it draws the rows)")
-    k_rows, key = jax.random.split(key) if batch_fraction < 1 else (None, key)
-    eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
-    if batch_fraction < 1:
-        obs, goal, eps, clean = _subsample(k_rows, batch_fraction, obs, goal, eps, clean)
-    perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, goal_low, goal_high, g_dim, widen_box)
+    obs, goal, perturbed_goal, clean = _perturbed_batch(key, obs, goal, clean, perturbations, epsilon,
+                                                        num_perturbations, batch_fraction, (goal_low, goal_high),
+                                                        widen_box)
     (mean_c, log_std_c), (mean_p, log_std_p) = _policy_passes(policy_fn, params, obs, goal, perturbed_goal,
                                                                clean, precision)
     clean = {"clean_mean": mean_c, "clean_log_std": log_std_c}  # with their gradient, for reuse
@@ -289,13 +271,23 @@ def msr_loss(
         mean_c, log_std_c = jax.lax.stop_gradient(mean_c), jax.lax.stop_gradient(log_std_c)
     kl = gaussian_kl(mean_c[None], log_std_c[None], mean_p, log_std_p)  # [N, M]
     loss, active = _hinge(kl, beta, strength, margin)
-    info = {
-        "kl_mean": jax.lax.stop_gradient(jnp.mean(kl)),
-        "kl_max": jax.lax.stop_gradient(jnp.max(kl)),
-        "active_fraction": jax.lax.stop_gradient(active),
-        **clean,
-    }
-    return loss, info
+    stats = {"kl_mean": jnp.mean(kl), "kl_max": jnp.max(kl), "active_fraction": active}
+    return loss, {**jax.lax.stop_gradient(stats), **clean}
+
+
+def _perturbed_batch(key, obs, goal, clean, perturbations, epsilon, num_perturbations: int, batch_fraction: float,
+                     box, widen_box: bool):
+    """(obs, goal, perturbed goals [N, M', G], clean) of the rows the loss is taken over: all M,
+    or the `batch_fraction` drawn with one half of `key` (the other draws the perturbations)."""
+    m, g_dim = goal.shape
+    if batch_fraction < 1 and key is None:
+        raise ValueError("key is required when batch_fraction < 1 (it draws the rows)")
+    k_rows, key = jax.random.split(key) if batch_fraction < 1 else (None, key)
+    eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
+    if batch_fraction < 1:
+        obs, goal, eps, clean = _subsample(k_rows, batch_fraction, obs, goal, eps, clean)
+    perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, *box, g_dim, widen_box)
+    return obs, goal, perturbed_goal, clean
 
 
 def _check_options(margin: str, precision: str, batch_fraction: Any, **nonneg) -> None:
