@@ -120,7 +120,8 @@ def phase(name: str) -> None:
 
         def callback(_phase, _info):  # in our collection only: another thread's runs callbacks too
             if not sent and threading.current_thread() is threading.main_thread():
-                sent.append(signal.raise_signal(signum))
+                sent.append(signum)  # before: the handler raises out of raise_signal
+                signal.raise_signal(signum)
 
         gc.callbacks.append(callback)
         try:
