@@ -35,8 +35,8 @@
 #   vvc-ab-1   HER on VVC, 5e5 steps, SEEDS seeds (default 3): ours against each of the authors' rules
 #              alone and all together, and at one gradient step per env step (benchmarks/vvc_ab.py;
 #              every run at once, one simulator process each, deterministic success every 128k steps);
-#              SEEDS=2 is 14 runs, which fit one call; TOTAL=<steps> trains fewer. No continuity evaluation: on one simulator
-#              process it would take minutes per run.
+#              SEEDS=2 is 14 runs, which fit one call; TOTAL=<steps> trains fewer. No continuity
+#              evaluation: on one simulator process it would take minutes per run.
 #   vvc-ab-2   the same for MSR-HER (ours, the authors' rules, their goal-box clamp) and GC-SAC
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
 # KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,

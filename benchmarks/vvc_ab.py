@@ -18,7 +18,6 @@ The JSON's `curves` keep each run's learning curve: env steps, training success 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import shlex
@@ -28,10 +27,14 @@ import tarfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 BASE = "--algo her --task vvc"
+FLYCRAFT = "--vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft"  # all of the authors' rules
+UTD1 = "--algo.updates-per-step 16"  # one gradient step per env step, as the paper's single env
 # name -> the options over BASE (and over the fast preset's defaults) that make the variant.
 VARIANTS = {
     "ours": "",
@@ -39,16 +42,16 @@ VARIANTS = {
     "relabel_sb3": "--vvc.relabel sb3",
     "relabel_sb3_scaled": "--vvc.relabel sb3_scaled",
     "goal_input": "--vvc.goal-input flycraft",
-    "flycraft": "--vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft",
-    "flycraft_bug": "--vvc.timeout terminate --vvc.relabel sb3_scaled --vvc.goal-input flycraft",
-    "utd1": "--algo.updates-per-step 16",  # one gradient step per env step, as the paper's single env
-    "flycraft_utd1": "--vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft --algo.updates-per-step 16",
+    "flycraft": FLYCRAFT,
+    "flycraft_bug": FLYCRAFT.replace("relabel sb3", "relabel sb3_scaled"),
+    "utd1": UTD1,
+    "flycraft_utd1": f"{FLYCRAFT} {UTD1}",
     "msr": "--msr",
-    "msr_utd1": "--msr --algo.updates-per-step 16",
+    "msr_utd1": f"--msr {UTD1}",
     "msr_timeout": "--msr --vvc.timeout terminate",
     "msr_no_widen": "--msr --algo.msr.no-widen-goal-box",
     "msr_beta0": "--msr --algo.msr.beta 0",
-    "msr_flycraft": "--msr --vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft",
+    "msr_flycraft": f"--msr {FLYCRAFT}",
     "sac": "--algo sac",
     "sac_timeout": "--algo sac --vvc.timeout terminate",
 }
@@ -76,17 +79,17 @@ def read_run(run_dir: Path) -> dict | None:
 def read_curve(run_dir: Path) -> list[list[float | None]]:
     """[env steps, training success, periodic deterministic success] per chunk of the run's
     metrics.csv, None where the chunk ended no episode or had no evaluation."""
-    path = run_dir / "metrics.csv"
-    if not path.exists():
+    from msr_jax.eval.plots import read_csv_columns
+
+    try:
+        m = read_csv_columns(run_dir / "metrics.csv")
+    except (OSError, ValueError):  # no file, or no chunk yet
         return []
-
-    def num(text):
-        x = float(text or "nan")
-        return None if x != x else x
-
+    nan = np.full(len(m["chunk"]), np.nan)
     rows = {}  # a resumed chunk is logged again: the last row wins
-    for r in csv.DictReader(path.open()):
-        rows[int(r["chunk"])] = [float(r["env_steps"]), num(r["success_rate"]), num(r.get("eval_success_rate"))]
+    for i, chunk in enumerate(m["chunk"]):
+        rows[int(chunk)] = [float(x) if x == x else None
+                            for x in (m["env_steps"][i], m["success_rate"][i], m.get("eval_success_rate", nan)[i])]
     return [rows[k] for k in sorted(rows)]
 
 
@@ -111,6 +114,13 @@ def summarise(runs: list[dict], variants: list[str]) -> dict:
     return table
 
 
+def _record(entry: dict, run_dir: Path, curves: dict, **more) -> dict:
+    """The JSON's entry of a run that ended (its result, None if it left no summary); its
+    learning curve into `curves` under the run dir's name."""
+    curves[run_dir.name] = read_curve(run_dir)
+    return {**entry, "result": read_run(run_dir), **more}
+
+
 def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after: float, total_steps, extra):
     """Run `plan` [(variant, seed)] `jobs` at a time; the runs with their results, and each run's
     learning curve by run name."""
@@ -125,20 +135,19 @@ def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after
             run_dir = out / name
             cmd = command(variant, seed, total_steps, extra) + ["--run-dir", str(run_dir), "--overwrite"]
             entry = {"variant": variant, "seed": seed, "command": "python " + shlex.join(cmd[:-3])}
-            found = read_run(run_dir)
-            if found is not None:
-                runs.append({**entry, "result": found, "source": "run dir found"})
-                curves[name] = read_curve(run_dir)
+            found = _record(entry, run_dir, curves, source="run dir found")
+            if found["result"] is not None:
+                runs.append(found)
                 continue
             log = open(out / f"{name}.log", "w")
             proc = subprocess.Popen([sys.executable, *cmd], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
-            live.append((entry, name, run_dir, proc, log, time.monotonic()))
+            live.append((entry, run_dir, proc, log, time.monotonic()))
             print(f"[{now:6.0f} s] started {name}", flush=True)
         if queue and now >= deadline:
             runs += [{"variant": v, "seed": s, "result": None, "status": "not started (deadline)"} for v, s in queue]
             queue = []
         for item in list(live):
-            entry, name, run_dir, proc, log, started = item
+            entry, run_dir, proc, log, started = item
             cut = now >= kill_after and proc.poll() is None
             if cut:
                 proc.kill()
@@ -146,11 +155,11 @@ def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after
                 continue
             live.remove(item)
             log.close()
-            result = read_run(run_dir)
-            curves[name] = read_curve(run_dir)
-            status = "cut at --kill-after" if cut else ("ok" if result else f"failed (exit {proc.returncode})")
-            runs.append({**entry, "result": result, "status": status, "process_wall_s": time.monotonic() - started})
-            print(f"[{now:6.0f} s] {name}: {status}"
+            run = _record(entry, run_dir, curves, process_wall_s=time.monotonic() - started)
+            result = run["result"]
+            run["status"] = "cut at --kill-after" if cut else ("ok" if result else f"failed (exit {proc.returncode})")
+            runs.append(run)
+            print(f"[{now:6.0f} s] {run_dir.name}: {run['status']}"
                   + (f", success {result['success_rate']:.3f} at {result['steps']} steps" if result else ""),
                   flush=True)
         time.sleep(1.0)
@@ -181,18 +190,18 @@ def main(argv=None):
     envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    earlier = []
+    earlier, earlier_curves = [], {}
     for path in args.merge:
         data = json.loads(Path(path).read_text())
         earlier += [{**r, "source": r.get("source") or path} for r in data["runs"] if r.get("result")]
+        earlier_curves.update(data.get("curves", {}))
     have = {(r["variant"], r["seed"]) for r in earlier}
     plan = [(v, s) for s in range(args.seeds) for v in args.variants if (v, s) not in have]
     print(f"{len(plan)} run(s) to go, {len(have)} taken from {', '.join(args.merge) or 'no earlier file'}", flush=True)
     runs, curves = launch(plan, out, args.jobs, args.workers, args.deadline, args.kill_after, args.total_steps,
                           args.extra)
     runs = earlier + [{**r, "source": r.get("source", "this call")} for r in runs]
-    for path in args.merge:
-        curves = {**json.loads(Path(path).read_text()).get("curves", {}), **curves}
+    curves = {**earlier_curves, **curves}
     variants = list(dict.fromkeys([*(r["variant"] for r in earlier), *args.variants]))
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
     result = {"benchmark": "vvc_ab", "base": f"python train.py {BASE}", "total_steps": args.total_steps,

@@ -103,7 +103,8 @@ def _save(fig, path, title=None) -> str:
     return path
 
 
-def _read_csv(path) -> dict[str, np.ndarray]:
+def read_csv_columns(path) -> dict[str, np.ndarray]:
+    """Each column of a metrics.csv as floats (NaN where empty); ValueError if it has no rows."""
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
     if not rows:
@@ -131,7 +132,7 @@ def training_curves(
     column (spread over seeds) is drawn as a band; absent columns are skipped
     (a ValueError if none is present), and so is one that is 0 or NaN throughout.
     """
-    data = _read_csv(metrics_csv_path)
+    data = read_csv_columns(metrics_csv_path)
     if x not in data:
         x = "chunk" if "chunk" in data else next(iter(data))
     # A column that never moved from 0 (msr_kl with MSR off) or holds no number says nothing.
