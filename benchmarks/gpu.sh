@@ -38,6 +38,9 @@
 #              SEEDS=2 is 14 runs, which fit one call; TOTAL=<steps> trains fewer. No continuity
 #              evaluation: on one simulator process it would take minutes per run.
 #   vvc-ab-2   the same for MSR-HER (ours, the authors' rules, their goal-box clamp) and GC-SAC
+#   vvc-her    HER and MSR-HER on VVC at one gradient step per env step (utd1, msr_utd1), SEEDS seeds
+#              (default 3) of TOTAL steps (default 1e6), WORKERS simulator processes each (default 2),
+#              deterministic success every EVAL_EVERY chunks of 8,000 steps (default 32)
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
 # KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,
 # after which a run short of its steps stops, evaluates and says so: shorten both for a shorter call.
@@ -56,8 +59,8 @@ ab() {  # name, then the variants; SEEDS seeds of each, all at once
   local name=$1; shift
   local seeds=${SEEDS:-3}
   python benchmarks/vvc_ab.py --variants "$@" --seeds "$seeds" --jobs $(($# * seeds)) ${TOTAL:+--total-steps "$TOTAL"} \
-    --extra "--eval-episodes 200 --continuity-goals 0 --eval-every 16 --time-budget ${TB:-6}" \
-    --workers 1 --deadline 120 --kill-after "${KILL:-560}" --out /tmp/ab \
+    --extra "--eval-episodes 200 --continuity-goals 0 --eval-every ${EVAL_EVERY:-16} --time-budget ${TB:-6}" \
+    --workers "${WORKERS:-1}" --deadline 120 --kill-after "${KILL:-560}" --out /tmp/ab \
     --json "$out/vvc_ab-$name-$tag.json" --archive "$out/vvc_ab-$name-runs.tgz" "${merge[@]}" \
     2>&1 | tee "$out/vvc_ab-$name-$tag.log"
 }
@@ -131,5 +134,6 @@ case $step in
   vs-brax) logged bench vs_brax --task reach --sides ppo,brax-ppo ;;
   vvc-ab-1) ab her ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 ;;
   vvc-ab-2) ab msr msr msr_flycraft msr_no_widen sac ;;
+  vvc-her) TOTAL=${TOTAL:-1000000} WORKERS=${WORKERS:-2} EVAL_EVERY=${EVAL_EVERY:-32} ab her-utd1 utd1 msr_utd1 ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac

@@ -109,9 +109,24 @@ def summarise(runs: list[dict], variants: list[str]) -> dict:
         table[name] = {
             "options": VARIANTS.get(name, "?"),
             "seeds": sorted(r["seed"] for r in done),
-            **{k: stats([r["result"][k] for r in done]) for k in ("success_rate", "return_mean", "episode_length")},
+            **{k: stats([r["result"][k] for r in done])
+               for k in ("success_rate", "return_mean", "episode_length", "steps")},
         }
     return table
+
+
+def cell(row: dict, total_steps: int | None = None) -> str:
+    """A table row as docs/tasks.md quotes it: deterministic success (mean ± std over the seeds, %),
+    J and the seeds, with the env steps where a run stopped short of `total_steps` or the seeds'
+    differ."""
+    sr, ret, steps = row["success_rate"], row["return_mean"], row.get("steps")
+    if sr["mean"] is None:
+        return "no run finished"
+    spread = f" ± {100 * sr['std']:.1f}" if sr["n"] > 1 else ""
+    text = f"{100 * sr['mean']:.1f}{spread} % (J {ret['mean']:.0f}, {sr['n']} seed{'s' if sr['n'] > 1 else ''})"
+    if steps and (steps["std"] or (total_steps and steps["mean"] < total_steps)):
+        text += f" at {steps['mean']:,.0f}" + (f" ± {steps['std']:,.0f}" if steps["std"] else "") + " steps"
+    return text.replace("-", "−")
 
 
 def _record(entry: dict, run_dir: Path, curves: dict, **more) -> dict:
@@ -193,6 +208,9 @@ def main(argv=None):
     earlier, earlier_curves = [], {}
     for path in args.merge:
         data = json.loads(Path(path).read_text())
+        if data.get("total_steps") != args.total_steps:
+            raise SystemExit(f"error: {path} trained {data.get('total_steps')} steps per run, this call "
+                             f"{args.total_steps}: an A/B compares runs of the same steps")
         earlier += [{**r, "source": r.get("source") or path} for r in data["runs"] if r.get("result")]
         earlier_curves.update(data.get("curves", {}))
     have = {(r["variant"], r["seed"]) for r in earlier}
@@ -212,9 +230,7 @@ def main(argv=None):
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)
     Path(args.json).write_text(json.dumps(result, indent=2))
     for name, row in result["table"].items():
-        sr = row["success_rate"]
-        print(f"{name:20s} success {sr['mean'] if sr['mean'] is not None else float('nan'):.3f} "
-              f"± {sr['std'] or 0:.3f} over {sr['n']} seed(s)   {row['options']}")
+        print(f"{name:20s} {cell(row, args.total_steps):40s} {row['options']}")
     if args.archive:
         with tarfile.open(args.archive, "w:gz") as tar:
             for path in sorted(out.iterdir()):

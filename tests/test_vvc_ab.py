@@ -6,6 +6,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,6 +27,42 @@ def test_command_puts_the_variant_on_train_py():
     # A variant naming its own algorithm replaces the base's.
     sac = " ".join(vvc_ab.command("sac", 0, None, ""))
     assert "--algo sac" in sac and "--algo her" not in sac and "--task vvc" in sac and "--total-steps" not in sac
+
+
+def _row(success, ret, steps):
+    def st(values):
+        return {"mean": float(np.mean(values)), "std": float(np.std(values)), "n": len(values)}
+    return {"success_rate": st(success), "return_mean": st(ret), "steps": st(steps)}
+
+
+def test_a_cell_is_percent_success_and_j_with_the_steps_only_where_a_run_stopped_short():
+    assert vvc_ab.cell(_row([0.245], [-153.7], [200_000]), 200_000) == "24.5 % (J −154, 1 seed)"
+    # Two seeds: 0.4 and 0.6 are 50 ± 10 %; J -100 and -120 are -110.
+    assert vvc_ab.cell(_row([0.4, 0.6], [-100, -120], [504_000, 504_000]), 500_000) == "50.0 ± 10.0 % (J −110, 2 seeds)"
+    assert vvc_ab.cell(_row([0.4, 0.6], [-100, -120], [300_000, 400_000]), 500_000) == \
+        "50.0 ± 10.0 % (J −110, 2 seeds) at 350,000 ± 50,000 steps"
+    assert vvc_ab.cell(_row([0.1], [-200], [96_000]), 200_000) == "10.0 % (J −200, 1 seed) at 96,000 steps"
+
+
+def test_every_committed_ab_row_is_quoted_in_the_vvc_docs():
+    # docs/tasks.md's A/B table has a row per variant ("| `name` | ...") and a column per result file.
+    docs = (ROOT / "docs" / "tasks.md").read_text()
+    rows = {line.split("`")[1]: line for line in docs.splitlines() if line.startswith("| `")}
+    files = sorted((ROOT / "benchmarks" / "results").glob("vvc_ab-*.json"))
+    assert files
+    for path in files:
+        assert f"`{path.name}`" in docs
+        data = json.loads(path.read_text())
+        for name, row in data["table"].items():
+            assert vvc_ab.cell(row, data["total_steps"]) in rows.get(name, ""), (path.name, name)
+
+
+def test_merging_runs_of_other_steps_is_refused(tmp_path):
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps({"total_steps": 200_000, "runs": []}))
+    with pytest.raises(SystemExit, match="trained 200000 steps per run, this call 500000"):
+        vvc_ab.main(["--total-steps", "500000", "--out", str(tmp_path / "ab"), "--json", str(tmp_path / "ab.json"),
+                     "--merge", str(earlier)])
 
 
 @pytest.mark.slow
