@@ -38,6 +38,7 @@
 #              SEEDS=2 is 14 runs, which fit one call; TOTAL=<steps> trains fewer. No continuity
 #              evaluation: on one simulator process it would take minutes per run.
 #   vvc-ab-2   the same for MSR-HER (ours, the authors' rules, their goal-box clamp) and GC-SAC
+#   vvc-utd    HER on VVC, ours against one gradient step per env step alone (ours, utd1): a short call
 #   vvc-her    HER and MSR-HER on VVC at one gradient step per env step (utd1, msr_utd1), SEEDS seeds
 #              (default 3) of TOTAL steps (default 1e6), WORKERS simulator processes each (default 2),
 #              deterministic success every EVAL_EVERY chunks of 8,000 steps (default 32)
@@ -134,6 +135,7 @@ case $step in
   vs-brax) logged bench vs_brax --task reach --sides ppo,brax-ppo ;;
   vvc-ab-1) ab her ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 ;;
   vvc-ab-2) ab msr msr msr_flycraft msr_no_widen sac ;;
+  vvc-utd) ab utd ours utd1 ;;
   vvc-her) TOTAL=${TOTAL:-1000000} WORKERS=${WORKERS:-2} EVAL_EVERY=${EVAL_EVERY:-32} ab her-utd1 utd1 msr_utd1 ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac
