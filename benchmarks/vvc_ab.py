@@ -181,6 +181,14 @@ def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after
     return runs, curves
 
 
+def merged_runs(data: dict, name: str, have: set) -> list[dict]:
+    """The finished runs of an earlier JSON `data` (file `name`) not in `have` [(variant, seed)]; a
+    run trained by the call that wrote it is sourced to that file and its time."""
+    own = ("this call", "run dir found")
+    return [{**r, "source": r["source"] if r.get("source") not in (None, *own) else f"{name} of {data.get('time')}"}
+            for r in data["runs"] if r.get("result") and (r["variant"], r["seed"]) not in have]
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--variants", nargs="+", default=["ours", "flycraft"], choices=sorted(VARIANTS))
@@ -211,8 +219,8 @@ def main(argv=None):
         if data.get("total_steps") != args.total_steps:
             raise SystemExit(f"error: {path} trained {data.get('total_steps')} steps per run, this call "
                              f"{args.total_steps}: an A/B compares runs of the same steps")
-        earlier += [{**r, "source": r.get("source") or path} for r in data["runs"] if r.get("result")]
-        earlier_curves.update(data.get("curves", {}))
+        earlier += merged_runs(data, Path(path).name, {(r["variant"], r["seed"]) for r in earlier})
+        earlier_curves = {**data.get("curves", {}), **earlier_curves}
     have = {(r["variant"], r["seed"]) for r in earlier}
     plan = [(v, s) for s in range(args.seeds) for v in args.variants if (v, s) not in have]
     print(f"{len(plan)} run(s) to go, {len(have)} taken from {', '.join(args.merge) or 'no earlier file'}", flush=True)

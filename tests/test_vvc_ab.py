@@ -65,6 +65,30 @@ def test_merging_runs_of_other_steps_is_refused(tmp_path):
                      "--merge", str(earlier)])
 
 
+def _run(variant, success, source):
+    result = {"success_rate": success, "return_mean": -100.0, "episode_length": 200.0, "steps": 100}
+    return {"variant": variant, "seed": 0, "result": result, "source": source}
+
+
+def test_merged_files_give_each_run_once_sourced_to_the_call_that_trained_it(tmp_path):
+    first, second = tmp_path / "first.json", tmp_path / "second.json"
+    first.write_text(json.dumps({"total_steps": 100, "time": "T1", "runs": [_run("ours", 0.5, "this call")],
+                                 "curves": {"ours-s0": [[100.0, 0.4, 0.5]]}}))
+    # The second file merged the first (its run sourced there) and trained one run itself.
+    second.write_text(json.dumps({"total_steps": 100, "time": "T2",
+                                  "runs": [_run("ours", 0.5, "first.json of T1"), _run("timeout", 0.2, "this call")],
+                                  "curves": {"ours-s0": [[100.0, 0.4, 0.5]], "timeout-s0": [[100.0, 0.1, 0.2]]}}))
+    js = tmp_path / "ab.json"
+    vvc_ab.main(["--variants", "ours", "timeout", "--seeds", "1", "--total-steps", "100", "--out", str(tmp_path / "ab"),
+                 "--json", str(js), "--merge", str(first), str(second)])
+    data = json.loads(js.read_text())
+    assert [(r["variant"], r["source"]) for r in data["runs"]] == [("ours", "first.json of T1"),
+                                                                  ("timeout", "second.json of T2")]
+    assert data["table"]["ours"]["success_rate"] == {"mean": 0.5, "std": 0.0, "n": 1}
+    assert data["table"]["timeout"]["success_rate"] == {"mean": 0.2, "std": 0.0, "n": 1}
+    assert set(data["curves"]) == {"ours-s0", "timeout-s0"}
+
+
 @pytest.mark.slow
 def test_runs_are_read_from_their_dirs_and_a_second_call_reuses_them(tmp_path):
     out, js = tmp_path / "ab", tmp_path / "ab.json"
