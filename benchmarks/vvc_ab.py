@@ -181,12 +181,24 @@ def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after
     return runs, curves
 
 
-def merged_runs(data: dict, name: str, have: set) -> list[dict]:
-    """The finished runs of an earlier JSON `data` (file `name`) not in `have` [(variant, seed)]; a
-    run trained by the call that wrote it is sourced to that file and its time."""
-    own = ("this call", "run dir found")
-    return [{**r, "source": r["source"] if r.get("source") not in (None, *own) else f"{name} of {data.get('time')}"}
-            for r in data["runs"] if r.get("result") and (r["variant"], r["seed"]) not in have]
+def read_merged(paths: list[str], total_steps: int | None) -> tuple[list[dict], dict]:
+    """The finished runs of earlier JSONs of this script, each (variant, seed) once (the first file
+    that has it wins), and their curves. A run trained by the call that wrote its file is sourced to
+    that file and its time; a file of other steps per run is refused."""
+    runs, curves, have = [], {}, set()
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        if data.get("total_steps") != total_steps:
+            raise SystemExit(f"error: {path} trained {data.get('total_steps')} steps per run, this call "
+                             f"{total_steps}: an A/B compares runs of the same steps")
+        for r in data["runs"]:
+            if not r.get("result") or (r["variant"], r["seed"]) in have:
+                continue
+            have.add((r["variant"], r["seed"]))
+            own = r.get("source") in (None, "this call", "run dir found")
+            runs.append({**r, "source": f"{Path(path).name} of {data.get('time')}" if own else r["source"]})
+        curves = {**data.get("curves", {}), **curves}
+    return runs, curves
 
 
 def main(argv=None):
@@ -213,14 +225,7 @@ def main(argv=None):
     envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    earlier, earlier_curves = [], {}
-    for path in args.merge:
-        data = json.loads(Path(path).read_text())
-        if data.get("total_steps") != args.total_steps:
-            raise SystemExit(f"error: {path} trained {data.get('total_steps')} steps per run, this call "
-                             f"{args.total_steps}: an A/B compares runs of the same steps")
-        earlier += merged_runs(data, Path(path).name, {(r["variant"], r["seed"]) for r in earlier})
-        earlier_curves = {**data.get("curves", {}), **earlier_curves}
+    earlier, earlier_curves = read_merged(args.merge, args.total_steps)
     have = {(r["variant"], r["seed"]) for r in earlier}
     plan = [(v, s) for s in range(args.seeds) for v in args.variants if (v, s) not in have]
     print(f"{len(plan)} run(s) to go, {len(have)} taken from {', '.join(args.merge) or 'no earlier file'}", flush=True)
