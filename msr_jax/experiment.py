@@ -167,7 +167,7 @@ def _check_sweep(sweep, msr: MSRConfig, num_seeds: int) -> None:
 # on, is then stretched over the new total).
 RESUMABLE = ("algo.total_steps", "run.progress", "run.time_budget", "run.compile_cache", "run.eval_episodes",
              "run.continuity_goals", "run.eval_every", "run.checkpoint_every", "run.keep_checkpoints",
-             "run.target_success", "run.log", "run.devices", "run.kl_direction")
+             "run.target_success", "run.log", "run.devices", "run.kl_direction", "run.final_policy")
 
 
 def rounded_steps(exp: Experiment, num_chunks: int, steps_per_chunk: int) -> str:
@@ -271,7 +271,8 @@ ADDED = {"shape": "cpu", "vvc": None, "vvc.timeout": None, "vvc.relabel": None, 
          "algo.use_sde": None, "algo.msr.widen_goal_box": None, "algo.msr.precision": None,
          "run.kl_direction": None, "run.target_success": None, "run.devices": None, "run.log": None,
          "run.compile_cache": None, "sweep": None, "algo.msr.batch_fraction": 1.0, "algo.msr.sampler": None,
-         "algo.msr.adversarial_steps": None, "run.worst_case_steps": None, "run.worst_case_restarts": None}
+         "algo.msr.adversarial_steps": None, "run.worst_case_steps": None, "run.worst_case_restarts": None,
+         "run.final_policy": None}
 
 
 def _describe(hint) -> str:

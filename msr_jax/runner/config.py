@@ -53,6 +53,10 @@ class RunConfig:
     """Random starts of that search per goal."""
     eval_every: int = 0
     """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
+    final_policy: Literal["last", "best"] = "last"
+    """The policy the final evaluation scores and params.msgpack holds: the one training ended with,
+    or per seed the one of the periodic evaluation with the highest success rate, ties to the later
+    (the authors' best_model; needs --eval-every). Its own evaluation is on fresh episodes."""
     time_budget: Optional[float] = None
     """Minutes of training after which the run stops (after the chunk in flight), checkpoints and is
     evaluated; compilation before and the evaluation after come on top. --resume trains on."""
@@ -101,6 +105,8 @@ class RunConfig:
                 raise ValueError(f"--target-success: must be in (0, 1], got {self.target_success}")
             if self.eval_every == 0:
                 raise ValueError("--target-success: needs the periodic evaluation (--eval-every N)")
+        if self.final_policy == "best" and self.eval_every == 0:
+            raise ValueError("--final-policy best: needs the periodic evaluation (--eval-every N)")
 
     @property
     def time_budget_s(self) -> float | None:

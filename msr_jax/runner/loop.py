@@ -35,7 +35,7 @@ from flax import serialization
 from msr_jax.agents.common import seed_map
 from msr_jax.eval.evaluator import Evaluator
 from msr_jax.eval.metrics import nan_mean_std
-from msr_jax.runner import distributed, signals
+from msr_jax.runner import best, distributed, signals
 from msr_jax.runner.config import RunConfig
 from msr_jax.runner.devices import (
     TraceCounter,
@@ -254,6 +254,8 @@ class Trained:
     chunk_s: list = dataclasses.field(default_factory=list)  # the chunks trained in this process
     msr_active_max: object = 0.0  # per run, the largest hinge-active fraction of any chunk
     traces: int = 0  # compilations of the chunk
+    best: best.Best | None = None  # --final-policy best: the best periodic evaluation's policy per seed
+    best_dir: Path | None = None  # where it is kept (the run dir)
 
 
 def _import_in_background(module: str) -> threading.Thread:
@@ -383,6 +385,8 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
             signals.check()
             t_eval = time.perf_counter()
             params = on_one_device(agent.params_of(trained.state))
+            if trained.best is not None:
+                params = best.chosen(trained.best, params)
             results, grids = final_evaluation(agent, env, cfg, final, trained, params, run_keys, rep, path)
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - t_start, before=before)
@@ -455,6 +459,9 @@ def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path, trained: Tra
         resumed = f" from {start:,} (now {summary['steps']:,})" if start else ""
         work = (f"{here:,} steps per seed{resumed} × {seeds} in {summary['wall_time_s']:.0f} s {times}; "
                 f"{summary['steps_per_second']:,.0f} env steps/s over all seeds")
+    if summary.get("final_policy") == "best":
+        work += ("\nscored the policy of the best periodic evaluation, per seed after chunk "
+                 + ", ".join("- (the last)" if c is None else str(c) for c in summary["best_chunk_per_seed"]))
     return "\n".join(lines) + f"\n{work}\nresults in {path}/"
 
 
@@ -513,6 +520,9 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
     timing, streams = CsvLog(path / "timing.csv", start, rep.line), _streams(cfg, path, start, groups, rep.line)
     out = Trained(state, start, start)
+    if cfg.final_policy == "best":
+        out.best_dir = checkpoints or path
+        out.best = _kept_best(agent, cfg, out.best_dir, state, start, resume, rep.line)
     try:
         signals.phase("compiling")
         compiled = chunk.result()
@@ -592,7 +602,7 @@ def _log_chunk(agent, cfg: RunConfig, out: Trained, timing: CsvLog, streams: lis
     out.msr_active_max = np.maximum(out.msr_active_max, np.asarray(metrics.get("msr_active", 0.0), np.float64))
     t_eval = time.perf_counter()
     due = periodic is not None and ((i + 1) % cfg.eval_every == 0 or i + 1 == agent.num_chunks)
-    ev = _periodic_eval(periodic, agent, out.state, run_keys(cfg.seed + 20_000 + i)) if due else None
+    ev = _periodic_eval(periodic, agent, out, run_keys(cfg.seed + 20_000 + i), i + 1) if due else None
     eval_s = time.perf_counter() - t_eval
     for stream in streams:
         stream.write(metrics, ev, periodic is not None, i)
@@ -679,9 +689,37 @@ def _checked(state, metrics, i: int, ckpt) -> dict:
     return jax.device_get(distributed.gathered(metrics))
 
 
-def _periodic_eval(periodic: Evaluator, agent, state, keys) -> dict:
-    """The periodic evaluation's results per seed (metrics.csv's eval_* columns)."""
-    return jax.device_get(periodic(on_one_device(agent.params_of(state)), keys)[0])
+def _periodic_eval(periodic: Evaluator, agent, out: Trained, keys, done: int) -> dict:
+    """The periodic evaluation's results per seed (metrics.csv's eval_* columns), after `done`
+    chunks; under --final-policy best, the policies that beat their seed's best are kept."""
+    params = on_one_device(agent.params_of(out.state))
+    ev = jax.device_get(periodic(params, keys)[0])
+    if out.best is not None:
+        kept = best.update(out.best, params, ev["success_rate"], done)
+        if kept is not out.best and distributed.is_main():
+            params_bytes, info = best.to_files(kept)
+            _write(out.best_dir / best.PARAMS_FILE, params_bytes)
+            _write(out.best_dir / best.INFO_FILE, info)  # second: it names the params beside it
+        out.best = kept
+    return ev
+
+
+def _kept_best(agent, cfg: RunConfig, run_dir: Path, state, start: int, resume: bool, log) -> best.Best:
+    """The best policies kept so far: none for a new run; a resumed run's from its run dir."""
+    kept = best.empty(cfg.num_seeds)
+    files = run_dir / best.PARAMS_FILE, run_dir / best.INFO_FILE
+    if not resume or not all(f.exists() for f in files):
+        return kept
+    template = on_one_device(agent.params_of(state))
+    try:
+        kept, dropped = best.from_files(files[0].read_bytes(), files[1].read_text(), template, start)
+    except (OSError, ValueError, KeyError) as err:
+        log(f"{files[0].name} could not be read ({err}): the best policy is chosen from the evaluations to come")
+        return kept
+    if dropped:
+        log(f"seed(s) {dropped}: their best policy came after chunk {start}, which is trained again; "
+            "chosen anew from the evaluations to come")
+    return kept
 
 
 def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trained, params, run_keys,
@@ -752,6 +790,12 @@ def summarize(agent, cfg: RunConfig, trained: Trained, results: dict, *, eval_ti
         "steps_per_second_per_seed": (trained_steps / cfg.num_seeds / trained.train_time_s if trained.chunk_s
                                       else float("nan")),
         "chunk_traces": trained.traces,
+        "final_policy": "last" if trained.best is None else "best",
+        # --final-policy best: per seed, the chunk whose policy was scored (None: the last, never evaluated)
+        **({} if trained.best is None else {
+            "best_chunk_per_seed": [int(c) if c >= 0 else None for c in trained.best.chunk],
+            "best_periodic_success_per_seed": [float(v) if c >= 0 else None
+                                               for v, c in zip(trained.best.success, trained.best.chunk)]}),
         "machine": machine_info(),
     })
     if not trained.chunk_s and before:  # a resume that only evaluated keeps the run's speed
