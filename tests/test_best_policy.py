@@ -2,11 +2,11 @@
 kept across a resume, scored by the final evaluation and written as params.msgpack."""
 
 import csv
-import json
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import serialization
 
 import train
 from msr_jax.runner import best
@@ -34,9 +34,9 @@ def test_a_seed_without_a_kept_policy_is_scored_on_its_last_and_a_resume_drops_w
     kept = best.update(best.empty(2), _params(1), [0.2, 0.0], 1)
     kept = best.update(kept, _params(3), [0.1, 0.4], 3)  # seed 1 improves at chunk 3
     assert kept.chunk.tolist() == [1, 3]
-    params_bytes, info = best.to_files(kept)
+    data = best.to_bytes(kept)
     # Resumed at chunk 2: seed 1's best (chunk 3) lies in what is trained again.
-    restored, dropped = best.from_files(params_bytes, info, _params(0), start=2)
+    restored, dropped = best.from_bytes(data, _params(0), start=2)
     assert dropped == [1] and restored.chunk.tolist() == [1, -1] and restored.success[0] == pytest.approx(0.2)
     last = _params(9)
     assert np.asarray(best.chosen(restored, last)["b"]).tolist() == [10.0, 91.0]
@@ -65,8 +65,9 @@ def test_a_run_scores_its_best_periodic_policy_and_a_resume_keeps_it(tmp_path, c
     assert s["best_periodic_success_per_seed"] == [pytest.approx(top)]
     assert f"per seed after chunk {chunk}\n" in capsys.readouterr().out
     # params.msgpack is the policy scored, the one kept
-    assert (run / "params.msgpack").read_bytes() == (run / best.PARAMS_FILE).read_bytes()
-    assert json.loads((run / best.INFO_FILE).read_text())["chunk"] == [chunk]
+    saved = serialization.msgpack_restore((run / best.FILE).read_bytes())
+    assert (run / "params.msgpack").read_bytes() == serialization.msgpack_serialize(saved["params"])
+    assert saved["chunk"].tolist() == [chunk]
     # A resume of the finished run evaluates the kept policy again, not the last one.
     before = (run / "params.msgpack").read_bytes()
     again = train.main(["--resume", str(run), "--no-progress"])["summary"]

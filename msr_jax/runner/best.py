@@ -3,21 +3,20 @@
 Per seed, the actor of the periodic evaluation with the highest success rate, ties going to
 the later evaluation: the rule of the authors' evaluation callback, whose `best_model` their
 success and continuity numbers were measured on. Kept in the run dir beside the checkpoints
-(`best.msgpack`, `best.json`) so that a resumed run keeps it. The functions here are pure;
-the loop writes and reads the files.
+(`best.msgpack`: the params with their success and chunk, one file written at once) so that a
+resumed run keeps it. The functions here are pure; the loop writes and reads the file.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization
 
-PARAMS_FILE, INFO_FILE = "best.msgpack", "best.json"
+FILE = "best.msgpack"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,19 +53,19 @@ def chosen(best: Best, last_params):
     return _per_seed(best.chunk >= 0, best.params, last_params)
 
 
-def to_files(best: Best) -> tuple[bytes, str]:
-    """(best.msgpack, best.json) of `best`, which holds params."""
-    info = {"success": best.success.tolist(), "chunk": best.chunk.tolist()}
-    return serialization.to_bytes(jax.device_get(best.params)), json.dumps(info)
+def to_bytes(best: Best) -> bytes:
+    """best.msgpack of `best`, which holds params."""
+    return serialization.to_bytes({"params": jax.device_get(best.params), "success": best.success,
+                                   "chunk": best.chunk})
 
 
-def from_files(params_bytes: bytes, info_text: str, template, start: int) -> tuple[Best, list[int]]:
+def from_bytes(data: bytes, template, start: int) -> tuple[Best, list[int]]:
     """The kept `Best` of a run resumed at chunk `start` (`template`: params of the right shapes),
     and the seeds whose best came after `start`: the chunks the resumed run trains again, so
     theirs is dropped (their next evaluation replaces it)."""
-    info = json.loads(info_text)
-    success, chunk = np.asarray(info["success"], np.float64), np.asarray(info["chunk"], np.int64)
-    params = serialization.from_bytes(jax.device_get(template), params_bytes)
+    like = {"params": jax.device_get(template), "success": np.zeros(0), "chunk": np.zeros(0, np.int64)}
+    saved = serialization.from_bytes(like, data)
+    success, chunk = np.asarray(saved["success"], np.float64), np.asarray(saved["chunk"], np.int64)
     later = chunk > start
-    return (Best(params, np.where(later, -np.inf, success), np.where(later, -1, chunk)),
+    return (Best(saved["params"], np.where(later, -np.inf, success), np.where(later, -1, chunk)),
             np.flatnonzero(later).tolist())

@@ -697,24 +697,20 @@ def _periodic_eval(periodic: Evaluator, agent, out: Trained, keys, done: int) ->
     if out.best is not None:
         kept = best.update(out.best, params, ev["success_rate"], done)
         if kept is not out.best and distributed.is_main():
-            params_bytes, info = best.to_files(kept)
-            _write(out.best_dir / best.PARAMS_FILE, params_bytes)
-            _write(out.best_dir / best.INFO_FILE, info)  # second: it names the params beside it
+            _write(out.best_dir / best.FILE, best.to_bytes(kept))
         out.best = kept
     return ev
 
 
 def _kept_best(agent, cfg: RunConfig, run_dir: Path, state, start: int, resume: bool, log) -> best.Best:
     """The best policies kept so far: none for a new run; a resumed run's from its run dir."""
-    kept = best.empty(cfg.num_seeds)
-    files = run_dir / best.PARAMS_FILE, run_dir / best.INFO_FILE
-    if not resume or not all(f.exists() for f in files):
+    kept, file = best.empty(cfg.num_seeds), run_dir / best.FILE
+    if not resume or not file.exists():
         return kept
-    template = on_one_device(agent.params_of(state))
     try:
-        kept, dropped = best.from_files(files[0].read_bytes(), files[1].read_text(), template, start)
+        kept, dropped = best.from_bytes(file.read_bytes(), on_one_device(agent.params_of(state)), start)
     except (OSError, ValueError, KeyError) as err:
-        log(f"{files[0].name} could not be read ({err}): the best policy is chosen from the evaluations to come")
+        log(f"{file.name} could not be read ({err}): the best policy is chosen from the evaluations to come")
         return kept
     if dropped:
         log(f"seed(s) {dropped}: their best policy came after chunk {start}, which is trained again; "
