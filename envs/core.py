@@ -103,8 +103,10 @@ class GoalEnv:
     autoresets: bool = False
     # The "data" mesh a host-simulated env's calls are split over (`split_over`), or None.
     mesh = None
-    # An episode is a JAX function of the goal that jax.grad goes through (pure-JAX or MJX
-    # physics; not a host simulator): the evaluation's return attack needs it.
+    # An episode, as simulated, is a JAX function of the goal that jax.grad goes through (pure
+    # JAX; MJX only where its constraint solver runs one iteration, its tolerance-stopped while
+    # loop having no reverse-mode derivative; never a host simulator). `gradient_env` gives the
+    # env the evaluation's return attack differentiates.
     differentiable: bool = False
 
     def reset(self, keys: jax.Array) -> State:
@@ -147,6 +149,12 @@ class GoalEnv:
         reward = jnp.where(failed, reward, self.compute_reward(achieved_goal, new_goal))
         return reward, (failed | new_success) if self.terminate_on_success else failed, new_success
 
+    def gradient_env(self) -> GoalEnv | None:
+        """The env whose episodes the return attack differentiates: this one where it is
+        `differentiable`, a twin whose physics has a differentiable form that differs from it
+        (MJX's solver at one Newton iteration), or None where there is none (host simulators)."""
+        return self if self.differentiable else None
+
     def split_over(self, mesh) -> GoalEnv:
         """This env with its batch laid out over `mesh`'s "data" axis (data parallel). A JAX
         env is one program that XLA lays out itself: `self`. A host-simulated env returns a
@@ -182,6 +190,9 @@ class Wrapper(GoalEnv):
     autoresets = property(lambda self: self.env.autoresets)
     mesh = property(lambda self: self.env.mesh)
     differentiable = property(lambda self: self.env.differentiable)
+
+    def gradient_env(self) -> GoalEnv | None:
+        return self.env.gradient_env()  # the inner env's: the attack steps episodes without a wrapper
 
     def reset(self, keys):
         return self.env.reset(keys)
@@ -245,6 +256,11 @@ class JaxGoalTask:
         high = jnp.asarray(self.spec.goal_high, jnp.float32)
         return jax.random.uniform(key, low.shape, minval=low, maxval=high)
 
+    def gradient_task(self) -> JaxGoalTask | None:
+        """This task where jax.grad goes through its episodes as simulated, else a twin whose
+        physics has a differentiable form, else None (physics on the host)."""
+        return self if self.physics == "jax" else None
+
     def with_time_limit(self, state: State) -> State:
         truncated = jnp.logical_and(state.step_count >= self.max_episode_steps, ~state.terminated)
         return state.replace(truncated=truncated)
@@ -300,7 +316,7 @@ class VmapGoalEnv(GoalEnv):
     def __init__(self, task: JaxGoalTask):
         self.task = task
         self.terminate_on_success = task.terminate_on_success
-        self.differentiable = task.physics in ("jax", "mjx")
+        self.differentiable = task.gradient_task() is task
         self._reset = jax.vmap(task.reset_one)
         self._step = jax.vmap(lambda s, a: task.with_time_limit(task.step_one(s, a)))
 
@@ -308,6 +324,10 @@ class VmapGoalEnv(GoalEnv):
         if name == "task":
             raise AttributeError(name)
         return getattr(self.task, name)
+
+    def gradient_env(self) -> GoalEnv | None:
+        twin = self.task.gradient_task()
+        return None if twin is None else self if twin is self.task else VmapGoalEnv(twin)
 
     def reset(self, keys: jax.Array) -> State:
         return self._reset(keys)

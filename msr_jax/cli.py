@@ -102,14 +102,14 @@ def _tyro_cli(default, argv):
 def parse(argv) -> "tuple[Experiment, bool]":  # noqa: F821 - msr_jax.experiment's, loaded here on use
     """(the experiment, whether it resumes); ValueError in one line on bad input."""
     from msr_jax import experiment as ex
-    from msr_jax import presets
+    from msr_jax.runner import devices
 
     default = _defaults(argv)
     cli = _tyro_cli(default, argv)
     exp = cli.experiment()
     if cli.resume is None:
         if exp.shape == "auto":  # the shape the defaults were built in, recorded in config.json
-            exp = dataclasses.replace(exp, shape=presets.shape_for("auto"))
+            exp = dataclasses.replace(exp, shape=devices.shape_for("auto"))
         ex.refuse_unread(default.exp, exp)
         return exp, False
     if cli.algorithm != default.algorithm:

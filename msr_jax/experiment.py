@@ -31,6 +31,7 @@ from msr_jax.agents.common import stack_msr_hparams
 from msr_jax.agents.ppo import PPOConfig
 from msr_jax.agents.sac import SACConfig
 from msr_jax.msr import MSRConfig
+from msr_jax.runner import devices
 from msr_jax.runner.config import RunConfig  # the runner's own; also found here, as always
 from msr_jax.runner.jsonable import to_jsonable
 
@@ -81,6 +82,11 @@ class Experiment:
         if not info.vmappable and self.run.num_seeds != 1:
             raise ValueError(f"num_seeds: the {self.task} task runs in a host simulator pool and trains one "
                              "seed per run")
+        if self.run.return_attack == "on" and (not info.vmappable or self.physics == "mujoco"):
+            where = ("a JSBSim worker pool" if not info.vmappable
+                     else "C MuJoCo; --backend mjx has a differentiable form")
+            raise ValueError(f"--return-attack on: {self.task}'s physics runs on the host ({where}), which jax.grad "
+                             "cannot go through")
         if self.task != "vvc" and self.vvc != VVCSemantics():
             raise ValueError(f"--vvc.*: options of the vvc task, not of {self.task}")
         if self.sweep:
@@ -111,15 +117,24 @@ class Experiment:
         if algo not in ALGOS:
             raise ValueError(f"algo: must be one of {', '.join(ALGOS)}, got {algo!r}")
         msr = msr if isinstance(msr, MSRConfig) else MSRConfig(enabled=bool(msr))
-        shape = presets.shape_for(shape, platform)
+        shape = devices.shape_for(shape, platform)
         info = task_info(task)
         cfg = presets.preset(algo, info.family, task, preset, msr, shape=shape)
         if run is None:
             run = RunConfig(eval_episodes=info.eval_size[0], continuity_goals=info.eval_size[1])
+        run = shaped_run(run, shape)
         vvc = VVCSemantics()
         if task == "vvc" and preset == "paper":  # the authors' rules and their grid D_KL (docs/tasks.md)
             vvc, run = FLYCRAFT, dataclasses.replace(run, kl_direction="clean||perturbed")
         return cls(task=task, backend=backend, preset=preset, shape=shape, algo=cfg, run=run, vvc=vvc)
+
+    @property
+    def physics(self) -> str:
+        """The backend the task is built with: --backend, or where that is auto the shape's
+        (`runner.devices.DEVICE_DEFAULTS`) for the Panda tasks."""
+        if self.backend != "auto" or task_info(self.task).family != "panda":
+            return self.backend
+        return devices.device_defaults(self.shape).panda_backend
 
     def with_algo(self, **changes) -> Experiment:
         return dataclasses.replace(self, algo=dataclasses.replace(self.algo, **changes))
@@ -153,6 +168,14 @@ class Experiment:
         return stack_msr_hparams(self.sweep, spec) if self.sweep else None
 
 
+def shaped_run(run: RunConfig, shape: str) -> RunConfig:
+    """`run` with the fields it leaves to the machine (None) set to `shape`'s defaults."""
+    defaults = devices.device_defaults(shape)
+    fill = {name: getattr(defaults, name) for name in ("worst_case_steps", "eval_batch")
+            if getattr(run, name) is None}
+    return dataclasses.replace(run, **fill) if fill else run
+
+
 def _check_sweep(sweep, msr: MSRConfig, num_seeds: int) -> None:
     if len(sweep) != num_seeds:
         raise ValueError(f"sweep: needs one MSR config per run ({num_seeds}), got {len(sweep)}")
@@ -167,7 +190,8 @@ def _check_sweep(sweep, msr: MSRConfig, num_seeds: int) -> None:
 # on, is then stretched over the new total).
 RESUMABLE = ("algo.total_steps", "run.progress", "run.time_budget", "run.compile_cache", "run.eval_episodes",
              "run.continuity_goals", "run.eval_every", "run.checkpoint_every", "run.keep_checkpoints",
-             "run.target_success", "run.log", "run.devices", "run.kl_direction", "run.final_policy")
+             "run.target_success", "run.log", "run.devices", "run.kl_direction", "run.final_policy",
+             "run.worst_case_steps", "run.worst_case_restarts", "run.return_attack", "run.eval_batch")
 
 
 def rounded_steps(exp: Experiment, num_chunks: int, steps_per_chunk: int) -> str:
@@ -238,7 +262,7 @@ def build(exp: Experiment):
     """(agent, env) of an experiment; nothing compiles yet."""
     from envs import make_env
 
-    env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs, **exp.env_options())
+    env = make_env(exp.task, backend=exp.physics, num_envs=exp.algo.num_envs, **exp.env_options())
     return make_agent(exp, env), env
 
 
@@ -272,7 +296,7 @@ ADDED = {"shape": "cpu", "vvc": None, "vvc.timeout": None, "vvc.relabel": None, 
          "run.kl_direction": None, "run.target_success": None, "run.devices": None, "run.log": None,
          "run.compile_cache": None, "sweep": None, "algo.msr.batch_fraction": 1.0, "algo.msr.sampler": None,
          "algo.msr.adversarial_steps": None, "run.worst_case_steps": None, "run.worst_case_restarts": None,
-         "run.final_policy": None}
+         "run.final_policy": None, "run.return_attack": None, "run.eval_batch": None}
 
 
 def _describe(hint) -> str:

@@ -31,7 +31,7 @@ from msr_jax.eval.table import PAPER, RowResult, paper_note
 from msr_jax.experiment import ALGOS, Experiment, from_json, make_agent, paper_name, rounded_steps, to_json
 from msr_jax.msr import MSRConfig
 from msr_jax.runner.config import RunConfig
-from msr_jax.runner.devices import device_tag
+from msr_jax.runner.devices import device_tag, shape_for
 from msr_jax.runner.jsonable import to_jsonable
 from msr_jax.runner.loop import heatmap_name
 from msr_jax.runner.loop import run as run_loop
@@ -73,7 +73,11 @@ class PlanConfig:
     preset: Annotated[str, tyro.conf.arg(metavar="{fast,paper}")] = "fast"
     """fast: many parallel envs (minutes a row on a CPU); paper: the paper's hyper-parameters and steps."""
     backend: Annotated[str, tyro.conf.arg(metavar="{auto,mjx,mujoco}")] = "auto"
-    """Physics of reach/push: mjx, mujoco (C MuJoCo on host threads) or auto (mujoco on CPU, else mjx)."""
+    """Physics of reach/push: mjx, mujoco (C MuJoCo on host threads) or auto (the shape's: mujoco on a
+    CPU, mjx on an accelerator)."""
+    shape: Annotated[str, tyro.conf.arg(metavar="{auto,cpu,accelerator}")] = "auto"
+    """The fast preset's shape and the run's other machine-dependent defaults (docs/devices.md): auto
+    takes this machine's; accelerator on a CPU runs the path a GPU runs."""
     rows: Optional[str] = None
     """Comma-separated rows (default: ppo,ppo-msr,sac,sac-msr,her,her-msr)."""
     twins: bool = True
@@ -101,6 +105,7 @@ class PlanConfig:
         box would frame an error raised while it builds the config)."""
         if self.run.run_dir is not None or self.run.overwrite:
             raise ValueError("--run-dir/--overwrite: reproduce puts every run under --out/runs/ (retrain with --force)")
+        shape_for(self.shape)
         if self.ablate is None:
             parse_rows(self.rows)
             if self.values or self.per_delta:
@@ -250,14 +255,14 @@ def make_plan(cfg: PlanConfig, out: Path) -> Plan:
 
 def _experiment(cfg: PlanConfig, run_dir: Path, algo: str, msr: MSRConfig, seed: int, num_seeds: int) -> Experiment:
     run = dataclasses.replace(cfg.run, seed=seed, num_seeds=num_seeds, run_dir=str(run_dir))
-    exp = Experiment.from_preset(algo, cfg.task, cfg.preset, backend=cfg.backend, run=run, msr=msr)
+    exp = Experiment.from_preset(algo, cfg.task, cfg.preset, backend=cfg.backend, run=run, msr=msr, shape=cfg.shape)
     steps = {k: v for k, v in (("total_steps", cfg.total_steps), ("chunk_steps", cfg.chunk_steps)) if v is not None}
     exp = exp.with_algo(**steps) if steps else exp
     return exp if cfg.num_envs is None else exp.with_num_envs(cfg.num_envs)
 
 
 def _run_plan(cfg: PlanConfig, exp: Experiment, spec: dict, label: str, **extra) -> RunPlan:
-    env = make_env(exp.task, backend=exp.backend, num_envs=exp.algo.num_envs, **exp.env_options())  # no simulator yet
+    env = make_env(exp.task, backend=exp.physics, num_envs=exp.algo.num_envs, **exp.env_options())  # no simulator yet
     spec = {**spec, "task": cfg.task, "backend": cfg.backend, "preset": cfg.preset, "seed": exp.run.seed,
             "num_seeds": exp.run.num_seeds, "eval_episodes": exp.run.eval_episodes,
             "continuity_goals": exp.run.continuity_goals}

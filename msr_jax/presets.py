@@ -6,10 +6,10 @@ learning_starts 10240, τ 0.005, target entropy −3, tanh activations; PPO GAE
 gradient step per env step for SAC/HER, as the paper's SB3 runs.
 `fast`: the same algorithms with many parallel envs, for wall-clock speed, in one
 of two shapes: `cpu` (a few cores: 16 Panda envs and 2 updates per vector step for
-SAC/HER with MSR on an eighth of each batch, `CPU_MSR`; 1024 PPO envs) or
-`accelerator` (thousands of PPO envs, hundreds of SAC/HER envs with a matching
-update-to-data ratio and batch; `ACCELERATOR`). The
-shape follows JAX's backend unless asked for (`shape_for`).
+SAC/HER; 1024 PPO envs) or `accelerator` (thousands of PPO envs, hundreds of SAC/HER envs
+with a matching update-to-data ratio and batch; `ACCELERATOR`), SAC/HER's MSR on Panda on
+an eighth of each batch in both (`FAST_MSR`). The
+shape follows JAX's backend unless asked for (`msr_jax.runner.devices.shape_for`).
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import dataclasses
 from msr_jax.agents.ppo import PPOConfig
 from msr_jax.agents.sac import SACConfig
 from msr_jax.msr import MSRConfig
+from msr_jax.runner.devices import SHAPES
 
 PRESETS = ("fast", "paper")
-SHAPES = ("auto", "cpu", "accelerator")
 
 # The fast preset's accelerator shape per (algo kind, family): what changes from the CPU
 # shape. Point and VVC keep theirs (point is tiny; VVC is bound by its host simulator pool).
@@ -30,34 +30,21 @@ ACCELERATOR = {
     ("sac", "panda"): dict(num_envs=512, updates_per_step=8, batch_size=2048, learning_starts=10_240,
                            chunk_steps=512 * 200),
 }
-# MSR in the fast preset's CPU shape of SAC/HER on Panda: the paper's N = 16 perturbations on an
-# unbiased eighth of each batch (32 of 256 rows, drawn afresh every gradient step; the per-sample
-# hinge is a mean over rows, so the expected loss and gradient are the whole batch's). On 2 cores
-# a SAC update is compute-bound and MSR's cost grows with its (N + 1) x rows policy rows: the whole
-# batch (4,352 rows) made MSR-HER 3.7x slower than HER on Reach, 544 rows 1.5x (chunks timed side by
-# side, benchmarks/results/msr_cpu-reach-cpu-2core.json), and the eighth keeps the whole batch's
-# continuity effect: after 128k steps the grid D_KL is 0.71x HER's with it (3 seeds) and 0.72x with
-# the whole batch (seed 0; benchmarks/results/msr_continuity-reach-cpu-2core.json); at this shape's
-# own 400k steps, where HER's has grown to 1.62, 0.32x (3 seeds, msr_continuity-reach-cpu-2core-400k.json).
-# An accelerator runs the whole batch.
-CPU_MSR = {("sac", "panda"): dict(batch_fraction=0.125)}
+# MSR in the fast preset's SAC/HER on Panda, both shapes: the paper's N = 16 perturbations on an
+# unbiased eighth of each batch (CPU 32 of 256 rows, accelerator 256 of 2048, the paper's batch;
+# drawn afresh every gradient step; the per-sample hinge is a mean over rows, so the expected loss
+# and gradient are the whole batch's). MSR's cost grows with its (N + 1) x rows policy rows: on 2
+# cores the whole batch (4,352 rows) made MSR-HER 3.7x slower than HER on Reach, 544 rows 1.5x
+# (chunks timed side by side, benchmarks/results/msr_cpu-reach-cpu-2core.json); in the accelerator
+# shape the whole batch is 4.15x HER's FLOPs per vector step, the eighth 1.40x (XLA's count,
+# msr_cpu-reach-cpu-2core-accelerator.json). The eighth keeps the whole batch's continuity effect:
+# after 128k steps the grid D_KL is 0.71x HER's with it (3 seeds) and 0.72x with the whole batch
+# (seed 0; msr_continuity-reach-cpu-2core.json); at the CPU shape's own 400k steps, where HER's has
+# grown to 1.62, 0.32x (3 seeds, msr_continuity-reach-cpu-2core-400k.json).
+FAST_MSR = {("sac", "panda"): dict(batch_fraction=0.125)}
 # Env steps per seed of the accelerator shape, per (algo, task).
 ACCELERATOR_STEPS = {("ppo", "reach"): 10_000_000, ("ppo", "push"): 20_000_000, ("sac", "reach"): 1_500_000,
                      ("her", "reach"): 1_500_000, ("sac", "push"): 10_000_000, ("her", "push"): 10_000_000}
-
-
-def shape_for(shape: str = "auto", platform: str | None = None) -> str:
-    """"cpu" or "accelerator": `shape`, or for "auto" the kind of JAX's backend `platform`
-    (default: the running one)."""
-    if shape not in SHAPES:
-        raise ValueError(f"shape: must be one of {', '.join(SHAPES)}, got {shape!r}")
-    if shape != "auto":
-        return shape
-    if platform is None:
-        import jax
-
-        platform = jax.default_backend()
-    return "cpu" if platform == "cpu" else "accelerator"
 
 
 def _ppo(family: str, name: str) -> PPOConfig:
@@ -108,7 +95,7 @@ def preset(algo: str, family: str, task: str, name: str = "fast", msr: MSRConfig
            shape: str = "cpu"):
     """The config of `algo` ("sac", "her", "ppo") on `task` (of preset `family`:
     "point", "panda", "vvc") under preset `name` in `shape` ("cpu" or "accelerator",
-    see `shape_for`; the paper preset has one shape), with `msr` nested."""
+    see `msr_jax.runner.devices.shape_for`; the paper preset has one shape), with `msr` nested."""
     if name not in PRESETS:
         raise ValueError(f"preset: must be one of {', '.join(PRESETS)}, got {name!r}")
     if shape not in SHAPES[1:]:
@@ -119,13 +106,13 @@ def preset(algo: str, family: str, task: str, name: str = "fast", msr: MSRConfig
         cfg = dataclasses.replace(cfg, **ACCELERATOR[kind, family])
         if (algo, task) in ACCELERATOR_STEPS:
             cfg = dataclasses.replace(cfg, total_steps=ACCELERATOR_STEPS[algo, task])
-    return dataclasses.replace(cfg, msr=_msr(msr, kind, family, name, shape))
+    return dataclasses.replace(cfg, msr=_msr(msr, kind, family, name))
 
 
-def _msr(msr: MSRConfig, kind: str, family: str, name: str, shape: str) -> MSRConfig:
-    """`msr` with the batch share the preset's shape takes (`CPU_MSR`; the whole batch
-    elsewhere) where `msr` leaves it to the preset (None)."""
+def _msr(msr: MSRConfig, kind: str, family: str, name: str) -> MSRConfig:
+    """`msr` with the batch share the preset takes (`FAST_MSR`; the whole batch elsewhere)
+    where `msr` leaves it to the preset (None)."""
     if msr.batch_fraction is not None:
         return msr
-    own = CPU_MSR.get((kind, family), {}) if name == "fast" and shape == "cpu" else {}
+    own = FAST_MSR.get((kind, family), {}) if name == "fast" else {}
     return dataclasses.replace(msr, **{"batch_fraction": 1.0, **own})

@@ -12,6 +12,7 @@ from msr_jax import presets
 from msr_jax.experiment import Experiment, to_json
 from msr_jax.msr import MSRConfig, subsample_rows
 from msr_jax.runner import compile_cache
+from msr_jax.runner.devices import shape_for
 
 
 @pytest.mark.parametrize("algo", ["sac", "her", "ppo"])
@@ -27,16 +28,17 @@ def test_the_fast_preset_takes_its_shape_from_the_backend(algo, task):
         assert (cpu.algo.num_envs, cpu.algo.updates_per_step, cpu.algo.batch_size) == (16, 2, 256)
         assert (gpu.algo.num_envs, gpu.algo.updates_per_step, gpu.algo.batch_size) == (512, 8, 2048)
     assert gpu.algo.total_steps == presets.ACCELERATOR_STEPS[algo, task]
-    # Everything but the shape is the same algorithm; MSR runs on a subsample of rows on a CPU.
+    # Everything but the shape is the same algorithm; SAC/HER's MSR runs on an eighth of the rows in both.
     for field in ("gamma", "lr", "hidden"):
         assert getattr(cpu.algo, field) == getattr(gpu.algo, field)
-    assert dataclasses.replace(cpu.algo.msr, batch_fraction=1.0) == gpu.algo.msr
-    assert (cpu.algo.msr.batch_fraction, gpu.algo.msr.batch_fraction) == ((1.0, 1.0) if algo == "ppo" else (0.125, 1.0))
+    assert cpu.algo.msr == gpu.algo.msr
+    assert gpu.algo.msr.batch_fraction == (1.0 if algo == "ppo" else 0.125)
 
 
-def test_the_cpu_shape_runs_msr_on_an_eighth_of_the_batch_unless_told():
-    """SAC/HER's CPU shape: N = 16 on 32 of the 256 rows; an explicit batch fraction (the command
-    line's, or a library caller's) is kept, 1 included."""
+def test_the_fast_preset_runs_msr_on_an_eighth_of_the_batch_unless_told():
+    """SAC/HER's fast preset: N = 16 on 32 of the 256 rows on a CPU, 256 of 2048 on an accelerator
+    (the paper's batch); an explicit batch fraction (the command line's, or a library caller's) is
+    kept, 1 included."""
     exp, _ = train.parse(["--algo", "her", "--task", "reach", "--msr", "--shape", "cpu"])
     msr = exp.algo.msr
     assert (msr.enabled, msr.num_perturbations, msr.batch_fraction) == (True, 16, 0.125)
@@ -46,8 +48,10 @@ def test_the_cpu_shape_runs_msr_on_an_eighth_of_the_batch_unless_told():
     assert exp.algo.msr.batch_fraction == 1.0
     given = Experiment.from_preset("sac", "push", msr=MSRConfig(enabled=True, batch_fraction=1.0), shape="cpu")
     assert given.algo.msr.batch_fraction == 1.0
-    # The paper preset, the accelerator shape and the other tasks take the whole batch.
-    for algo, task, preset, shape in (("her", "reach", "paper", "cpu"), ("her", "reach", "fast", "accelerator"),
+    exp, _ = train.parse(["--algo", "her", "--task", "push", "--msr", "--shape", "accelerator"])
+    assert subsample_rows(exp.algo.batch_size, exp.algo.msr.batch_fraction) == 256
+    # The paper preset and the other tasks take the whole batch.
+    for algo, task, preset, shape in (("her", "reach", "paper", "cpu"), ("her", "reach", "paper", "accelerator"),
                                       ("her", "point", "fast", "cpu"), ("sac", "vvc", "fast", "cpu")):
         assert Experiment.from_preset(algo, task, preset, msr=True, shape=shape).algo.msr.batch_fraction == 1.0
 
@@ -70,7 +74,7 @@ def test_shape_is_chosen_on_the_command_line_and_recorded():
     saved = json.loads(json.dumps(to_json(exp)))
     assert saved["experiment"]["shape"] == exp.shape and saved["experiment"]["algo"]["num_envs"] == exp.algo.num_envs
     with pytest.raises(ValueError, match="shape"):
-        presets.shape_for("big")
+        shape_for("big")
 
 
 def test_the_compile_cache_goes_to_a_user_dir_unless_jax_is_told_otherwise(tmp_path, monkeypatch):

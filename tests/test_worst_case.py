@@ -279,3 +279,72 @@ def test_the_tables_gain_the_worst_case_columns_where_the_runs_have_them():
     assert got["kl_worst"]["mean"] == pytest.approx(0.3) and got["kl_worst"]["std"] == pytest.approx(0.1)
     assert got["worst_adjacent_success_rate"]["mean"] == pytest.approx(50.0)  # in per cent, as the paper's
     assert [c.key for c in table.worst_columns((0.1, 1.0))][:2] == ["kl_worst_x0.1", "return_gap_worst_x0.1"]
+
+
+def _one_step_surrogate(env):
+    """The surrogate's gradient in the goal through one env step from reset, traced (not compiled)."""
+    state = env.reset(jax.random.split(jax.random.PRNGKey(0), 2))
+
+    def value(eps):
+        moved = state.replace(desired_goal=state.desired_goal + eps)
+        nxt = env.step(moved, jnp.tanh(moved.desired_goal[:, :1] * jnp.ones((2, env.action_dim))))
+        return jnp.sum(jnp.linalg.norm(nxt.achieved_goal - nxt.desired_goal, axis=-1))
+
+    return jax.eval_shape(jax.grad(value), jnp.zeros_like(state.desired_goal))
+
+
+def test_each_physics_declares_the_form_the_return_attack_differentiates():
+    """MJX's solver, a while loop stopped on its tolerance, has no reverse-mode derivative: the
+    Panda scenes that need more than one Newton iteration are not differentiable as simulated, and
+    their gradient form is the same scene with the solver at one iteration, which jax.grad goes
+    through; a scene already at one iteration is its own; host physics has none; point is its own."""
+    from envs import make_env
+
+    reach = make_env("reach", backend="mjx")
+    assert reach.task.sim.mx.opt.iterations > 1 and not reach.differentiable
+    with pytest.raises(ValueError, match="Reverse-mode differentiation does not work for lax.while_loop"):
+        _one_step_surrogate(reach)
+    twin = reach.gradient_env()
+    assert twin is not reach and twin.task.sim.mx.opt.iterations == 1
+    assert reach.task.sim.mx.opt.iterations > 1  # the env itself keeps its physics
+    assert _one_step_surrogate(twin).shape == (2, 3)
+    free = make_env("reach", backend="mjx", table_contacts=False)
+    assert free.differentiable and free.gradient_env() is free
+    assert make_env("reach", backend="mujoco").gradient_env() is None
+    point = make_env("point")
+    assert point.differentiable and point.gradient_env() is point
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--task", "vvc", "--worst-case-steps", "2"], "a JSBSim worker pool"),
+    (["--task", "reach", "--backend", "mujoco", "--worst-case-steps", "2"], "C MuJoCo"),
+    (["--task", "point", "--shape", "cpu"], "needs --worst-case-steps"),
+])
+def test_the_return_attack_where_it_cannot_run_is_one_line_before_anything_compiles(argv, match, capsys, tmp_path):
+    import train
+
+    with pytest.raises(SystemExit) as exit_:
+        train.main([*argv, "--return-attack", "on", "--run-dir", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and match in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_evaluations_return_attack_on_mjx_differentiates_its_one_iteration_form():
+    """The evaluator's own attack program on MJX Reach, traced through (jax.grad and all; compiling
+    it takes minutes on a CPU): it steps `gradient_env`, the solver at one Newton iteration."""
+    from envs import make_env
+    from msr_jax.agents import make_train
+    from msr_jax.agents.sac import SACConfig
+    from msr_jax.eval.evaluator import Evaluator
+
+    env = make_env("reach", backend="mjx")
+    agent = make_train(SACConfig(num_envs=2, hidden=(8,), batch_size=4, buffer_size=64, learning_starts=0,
+                               total_steps=4, chunk_steps=2), env)
+    params = jax.eval_shape(jax.vmap(lambda k: agent.params_of(agent.init(k))), jax.random.split(jax.random.key(0), 1))
+    ev = Evaluator(env, agent.act, agent.policy_dist, num_episodes=2, num_goals=2, worst_steps=2, return_attack=True)
+    assert ev.gradient_env.task.sim.mx.opt.iterations == 1
+    keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(1), 2)[None])
+    goals = jax.ShapeDtypeStruct((1, 2, 3), jnp.float32)
+    eps = jax.eval_shape(ev._program("attack", ev._attack_one, 1.0), params, keys, goals, goals)
+    assert eps.shape == (1, 2, 3)

@@ -101,6 +101,13 @@ class _Sims:
         self.stage = mujoco.mjtStage.mjSTAGE_POS.value
 
 
+def host_call_for(platform: str) -> str:
+    """How XLA calls the host step in a program on `platform`: an FFI target in CPU programs
+    (where this jaxlib runs them); pure_callback, which moves the data to the host and back,
+    under an accelerator (docs/devices.md)."""
+    return "ffi" if platform == "cpu" and host_ffi.available() else "pure_callback"
+
+
 class HostPhysics:
     """`advance(sim, ctrl)`: one control step of `substeps` C MuJoCo steps."""
 
@@ -116,9 +123,7 @@ class HostPhysics:
         # A Batch must not be called from two threads at once; XLA may run
         # independent calls concurrently.
         self._lock = threading.Lock()
-        # How XLA calls the step: an FFI target in CPU programs (where this jaxlib runs them);
-        # pure_callback, which moves the data to the host and back, under an accelerator.
-        self.host_call = "ffi" if jax.default_backend() == "cpu" and host_ffi.available() else "pure_callback"
+        self.host_call = host_call_for(jax.default_backend())
         if self.host_call == "ffi":
             self._target = host_ffi.register(lambda packed, out: self.host_step(packed, out))
 

@@ -9,6 +9,7 @@ Regenerate the assets after editing this file:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -323,6 +324,18 @@ class PandaTaskConfig:
             raise ValueError(f"{self.task_name}: goal_range must be > 0, got {self.goal_range}")
 
 
+class PandaGradient:
+    """`gradient_task` of the Panda tasks (a mixin: they hold their `PandaSim` as `sim`)."""
+
+    def gradient_task(self):
+        sim = self.sim.differentiable_form()
+        if sim is None or sim is self.sim:
+            return None if sim is None else self
+        twin = copy.copy(self)
+        twin.sim = sim
+        return twin
+
+
 def resolve_backend(backend: str) -> str:
     """"auto" -> C MuJoCo on a CPU JAX backend (several times faster there),
     MJX on an accelerator (where it runs thousands of envs in parallel)."""
@@ -389,6 +402,20 @@ class PandaSim:
         self._force_hi = jnp.asarray(mm.actuator_forcerange[:, 1] * (1 - 1e-6), jnp.float32)
         self._joint_force_hi = jnp.asarray(mm.jnt_actfrcrange[self.arm_jnt, 1] * (1 - 1e-6), jnp.float32)
         self._physics = self._mjx_physics
+
+    def differentiable_form(self) -> PandaSim | None:
+        """This sim where jax.grad goes through its step (MJX whose solver runs one iteration),
+        else a copy whose MJX solver stops after one Newton iteration: MJX runs more as a while
+        loop that stops on its tolerance, which has no reverse-mode derivative, and one iteration
+        is its only fixed trip count. None for C MuJoCo, which runs on the host."""
+        if self.backend != "mjx":
+            return None
+        if self.mx.opt.iterations == 1:
+            return self
+        twin = copy.copy(self)
+        twin.mx = self.mx.replace(opt=self.mx.opt.replace(iterations=1))
+        twin._physics = twin._mjx_physics
+        return twin
 
     def initial_sim(self, qpos):
         return {

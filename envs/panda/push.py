@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import DistanceGoalTask, GoalSpec, State, make_state
-from envs.panda.model import CUBE_HALF, CUBE_START, PandaSim, PandaTaskConfig
+from envs.panda.model import CUBE_HALF, CUBE_START, PandaGradient, PandaSim, PandaTaskConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,7 +59,7 @@ def quat_rotate(q, v):
     return v + w * t + jnp.cross(u, t)
 
 
-class PushTask(DistanceGoalTask):
+class PushTask(PandaGradient, DistanceGoalTask):
     def __init__(self, config: PushConfig = PushConfig()):
         self.config = config
         self.sim = PandaSim("push", backend=config.backend, threads=config.mujoco_threads,

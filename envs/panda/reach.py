@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import DistanceGoalTask, GoalSpec, State, make_state
-from envs.panda.model import PandaSim, PandaTaskConfig
+from envs.panda.model import PandaGradient, PandaSim, PandaTaskConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,7 +31,7 @@ class ReachConfig(PandaTaskConfig):
         return cls(**{"goal_range": 0.3, "distance_threshold": 0.05, "reward_type": "sparse", **overrides})
 
 
-class ReachTask(DistanceGoalTask):
+class ReachTask(PandaGradient, DistanceGoalTask):
     def __init__(self, config: ReachConfig = ReachConfig()):
         self.config = config
         self.sim = PandaSim("reach", backend=config.backend, threads=config.mujoco_threads,

@@ -35,10 +35,9 @@ from msr_jax.agents.common import seed_map
 from msr_jax.eval import attack, metrics
 from msr_jax.worst_case import offset_box, worst_case_goals
 
-
-def default_batch(platform: str | None = None) -> int:
-    """Episodes per rollout call: enough to fill an accelerator, small enough for a CPU."""
-    return 1024 if (platform or jax.default_backend()) == "cpu" else 4096
+# Episodes per rollout call where the caller gives none (the run loop gives its shape's,
+# msr_jax.runner.devices.DEVICE_DEFAULTS).
+DEFAULT_BATCH = 1024
 
 
 class Evaluator:
@@ -53,16 +52,24 @@ class Evaluator:
     def __init__(self, env, act: Callable, policy_dist: Callable, *, num_episodes: int, num_goals: int,
                  multipliers: Sequence[float] = (1.0,), size: int = 11, goal_batch: int = 10,
                  max_tries: int | None = None, batch: int | None = None, dims=None,
-                 kl_direction: str = "perturbed||clean", worst_steps: int = 0, worst_restarts: int = 4):
+                 kl_direction: str = "perturbed||clean", worst_steps: int = 0, worst_restarts: int = 4,
+                 return_attack: bool | None = None):
         self.env, self.act, self.policy_dist = env, act, policy_dist
         self.num_episodes, self.num_goals = int(num_episodes), int(num_goals)
         self.multipliers, self.size, self.goal_batch = tuple(multipliers), int(size), int(goal_batch)
         self.max_tries = 10 * self.num_goals if max_tries is None else int(max_tries)
-        self.batch = env.num_envs or int(batch or default_batch())
+        self.batch = env.num_envs or int(batch or DEFAULT_BATCH)
         self.dims = tuple(env.spec.grid_dims if dims is None else dims)
         self.kl_direction = kl_direction
-        # The worst-case neighbour of each achievable goal (0 steps: the grid alone).
+        # The worst-case neighbour of each achievable goal (0 steps: the grid alone), and from it
+        # the return attack through `gradient_env` (the env's differentiable form; None: where the
+        # env is differentiable as simulated).
         self.worst_steps, self.worst_restarts = int(worst_steps), int(worst_restarts)
+        return_attack = env.differentiable if return_attack is None else return_attack
+        self.gradient_env = env.gradient_env() if return_attack and self.worst_steps else None
+        if return_attack and self.worst_steps and self.gradient_env is None:
+            raise ValueError(f"return_attack: {type(env).__name__} has no differentiable form (its physics runs "
+                             "on the host, which jax.grad cannot go through)")
         self.timings: dict = {}
         self._compiled: dict = {}
         self._thread: threading.Thread | None = None
@@ -77,7 +84,7 @@ class Evaluator:
         other = copy.copy(self)
         other.num_episodes, other.num_goals, other.max_tries = int(num_episodes), int(num_goals), 10 * int(num_goals)
         other.timings, other.on_call = {}, None
-        other.worst_steps = 0  # the periodic rows track the grid's numbers only
+        other.worst_steps, other.gradient_env = 0, None  # the periodic rows track the grid's numbers only
         return other
 
     # -- the programs (per seed; seed_map adds the seed axis)
@@ -141,12 +148,14 @@ class Evaluator:
         return found.epsilon, found.kl
 
     def _attack_one(self, multiplier, params, keys, goals, eps0):
-        """ε `[n, G]` of the return attack from `eps0`, each goal's episode from its own reset."""
-        spec = self.env.spec
+        """ε `[n, G]` of the return attack from `eps0`, each goal's episode from its own reset,
+        differentiated through `gradient_env`."""
+        env = self.gradient_env
+        spec = env.spec
         lo, hi = offset_box(goals, multiplier * jnp.asarray(spec.distance_threshold, jnp.float32), spec.goal_low,
                             spec.goal_high)
-        state = self.env.reset(keys).replace(desired_goal=goals)
-        return attack.return_attack(self.env, self.act, params, state, eps0, lo, hi, self.worst_steps)
+        state = env.reset(keys).replace(desired_goal=goals)
+        return attack.return_attack(env, self.act, params, state, eps0, lo, hi, self.worst_steps)
 
     def _summary_one(self, multiplier, kl, gap, succ, valid):
         axes = metrics.grid_axes(self.env.spec, multiplier, self.size, self.dims)
@@ -259,16 +268,17 @@ class Evaluator:
 
     def _worst(self, m, params, obs, alive, goals, reset_keys, base, valid, run) -> dict:
         """The worst-case neighbours of every achievable goal and one episode at each from the
-        goal's own reset: g + ε* by gradient on the KL, and where the episode is differentiable
-        g + ε_J by the return attack from ε*. The worse of the two counts for the return gap
-        and success: a goal's worst neighbour succeeds only if both do."""
+        goal's own reset: g + ε* by gradient on the KL, and with the return attack on g + ε_J
+        by gradient of the return from ε*. The worse of the two counts for the return gap and
+        success: a goal's worst neighbour succeeds only if both do. Both are scored by episodes
+        of the env itself."""
         t0 = time.perf_counter()
         eps, kl = self._program("worst", self._worst_one, m)(params, obs, alive, goals)
         n, keys = goals.shape[1], reset_keys[:, :run]
         at = self._episodes(params, keys, (goals + eps)[:, :run])
         gap, succ = at["return"] - base["return"], at["success"]
         out = {}
-        if self.env.differentiable:
+        if self.gradient_env is not None:
             eps_j = self._program("attack", self._attack_one, m)(params, keys, goals[:, :run], eps[:, :run])
             at_j = self._episodes(params, keys, goals[:, :run] + eps_j)
             gap, succ = jnp.minimum(gap, at_j["return"] - base["return"]), succ & at_j["success"]
@@ -332,4 +342,4 @@ def _pad(x, n: int, value, axis: int = 1):
     return jnp.concatenate([x, jnp.full(shape, value, x.dtype)], axis=axis)
 
 
-__all__ = ["Evaluator", "default_batch"]
+__all__ = ["DEFAULT_BATCH", "Evaluator"]

@@ -46,11 +46,21 @@ class RunConfig:
     evaluation code computes."""
     worst_case_steps: Optional[int] = None
     """Gradient steps of the search for each achievable goal's worst-case neighbour g + ε* (ε in
-    ±δ per goal dimension, by the KL over the goal's states; msr_jax.worst_case_goals), then one
-    episode at g + ε*: kl_worst, return_gap_worst, worst_adjacent_success_rate (0: off; default 20
-    on an accelerator, 0 on a CPU, where compiling the search would double a small evaluation)."""
+    ±δ per goal dimension, by the KL over the goal's states, gradients through the policy only;
+    msr_jax.worst_case_goals), then one episode at g + ε*: kl_worst, return_gap_worst,
+    worst_adjacent_success_rate (0: off; default by the shape: 20 on an accelerator, 0 on a CPU,
+    docs/devices.md)."""
     worst_case_restarts: int = 4
     """Random starts of that search per goal."""
+    return_attack: Literal["auto", "on", "off"] = "auto"
+    """After the search, the return attack: ε by gradient of the episode's return through the
+    simulator (msr_jax/eval/attack.py). auto: where jax.grad goes through the episode as simulated
+    (point); on: also MJX's Panda, differentiated with its constraint solver at one Newton
+    iteration (its while loop has no reverse-mode derivative; the ε found is scored with the task's
+    own physics); off: the search alone. Refused where the physics runs on the host."""
+    eval_batch: Optional[int] = None
+    """Episodes per compiled rollout of the evaluation (default by the shape: 1024 on a CPU, 4096
+    on an accelerator); the results do not depend on it."""
     eval_every: int = 0
     """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
     final_policy: Literal["last", "best"] = "last"
@@ -85,6 +95,13 @@ class RunConfig:
         _positive("run", num_seeds=self.num_seeds, eval_episodes=self.eval_episodes,
                   checkpoint_every=self.checkpoint_every, keep_checkpoints=self.keep_checkpoints)
         _positive("run", worst_case_restarts=self.worst_case_restarts)
+        if self.eval_batch is not None:
+            _positive("run", eval_batch=self.eval_batch)
+        if self.return_attack not in ("auto", "on", "off"):
+            raise ValueError(f"--return-attack: must be auto, on or off, got {self.return_attack!r}")
+        if self.return_attack == "on" and self.worst_case_steps == 0:
+            raise ValueError("--return-attack on: starts from the worst-case search's ε* (needs --worst-case-steps "
+                             "N > 0)")
         for name in ("continuity_goals", "eval_every", "seed", "worst_case_steps"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")

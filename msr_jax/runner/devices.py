@@ -6,12 +6,16 @@
 - `TraceCounter`: counts the traces, i.e. the compilations, of a function.
 - `device_tag` / `machine_info`: a file-name-safe name of the accelerator, and what
   summary.json and the benchmarks record about the machine.
+- `shape_for` / `DEVICE_DEFAULTS`: the run's defaults that depend on the machine, by shape
+  ("cpu" or "accelerator"); the fast preset's algorithm sizes per shape are `msr_jax.presets`'.
+  docs/devices.md tabulates both (tests/test_device_defaults.py reads the table).
 
 Light on purpose: the benchmarks and `msr_jax.experiment` import it without the run loop.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import platform
@@ -21,6 +25,41 @@ import jax
 import numpy as np
 
 from msr_jax.runner import distributed
+
+SHAPES = ("auto", "cpu", "accelerator")
+
+
+@dataclasses.dataclass(frozen=True)
+class DeviceDefaults:
+    """The run's choices that follow the machine's shape (beside the fast preset's sizes)."""
+
+    panda_backend: str  # physics of reach/push where --backend is auto
+    worst_case_steps: int  # the final evaluation's worst-case search (0: off)
+    eval_batch: int  # episodes per compiled evaluation rollout
+
+
+# On a CPU, C MuJoCo steps the arm several times faster than MJX and compiles in seconds, the
+# search's compilation would double a small evaluation, and 1024 episodes fill the cores; an
+# accelerator runs thousands of MJX envs at once and the search costs seconds there.
+DEVICE_DEFAULTS = {
+    "cpu": DeviceDefaults(panda_backend="mujoco", worst_case_steps=0, eval_batch=1024),
+    "accelerator": DeviceDefaults(panda_backend="mjx", worst_case_steps=20, eval_batch=4096),
+}
+
+
+def shape_for(shape: str = "auto", platform: str | None = None) -> str:
+    """"cpu" or "accelerator": `shape`, or for "auto" the kind of JAX's backend `platform`
+    (default: the running one)."""
+    if shape not in SHAPES:
+        raise ValueError(f"shape: must be one of {', '.join(SHAPES)}, got {shape!r}")
+    if shape != "auto":
+        return shape
+    return "cpu" if (platform or jax.default_backend()) == "cpu" else "accelerator"
+
+
+def device_defaults(shape: str = "auto") -> DeviceDefaults:
+    """The defaults of `shape` ("auto": this machine's)."""
+    return DEVICE_DEFAULTS[shape_for(shape)]
 
 
 def machine_info() -> dict:

@@ -41,6 +41,7 @@ from msr_jax.runner.devices import (
     TraceCounter,
     data_mesh,
     data_shardings,
+    device_defaults,
     fewer_than_asked,
     machine_info,
     on_mesh,
@@ -372,7 +373,8 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
         final = Evaluator(env, agent.act, agent.policy_dist, num_episodes=cfg.eval_episodes,
                           num_goals=cfg.continuity_goals, multipliers=env.spec.grid_multipliers,
                           kl_direction=cfg.kl_direction, worst_steps=worst_case_steps(cfg),
-                          worst_restarts=cfg.worst_case_restarts)
+                          worst_restarts=cfg.worst_case_restarts, batch=eval_batch(cfg),
+                          return_attack=return_attack(cfg, env))
         plotting = _import_in_background("msr_jax.eval.plots")  # matplotlib's import, beside the compilation
         with Reporter(cfg.progress and main, log) as rep:
             try:
@@ -392,6 +394,7 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
                                 wall_time_s=time.perf_counter() - t_start, before=before)
             summary["eval_timings"] = dict(final.timings)
             summary["worst_case_steps"] = final.worst_steps
+            summary["return_attack"] = final.gradient_env is not None
             summary["host_faults"] = env.fault_summary()  # each was said when it happened
             if groups:
                 summary["groups"] = {name: list(runs) for name, runs in groups.items()}
@@ -408,10 +411,20 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
 
 
 def worst_case_steps(cfg: RunConfig) -> int:
-    """--worst-case-steps, or its default: 20 on an accelerator, 0 on a CPU."""
-    if cfg.worst_case_steps is not None:
-        return cfg.worst_case_steps
-    return 0 if jax.default_backend() == "cpu" else 20
+    """--worst-case-steps, or where a config leaves it to the machine (None: a config.json
+    written before the shape chose it) this machine's (`DEVICE_DEFAULTS`)."""
+    return device_defaults().worst_case_steps if cfg.worst_case_steps is None else cfg.worst_case_steps
+
+
+def eval_batch(cfg: RunConfig) -> int:
+    """--eval-batch, or this machine's where the config leaves it (None)."""
+    return device_defaults().eval_batch if cfg.eval_batch is None else cfg.eval_batch
+
+
+def return_attack(cfg: RunConfig, env) -> bool:
+    """Whether the final evaluation runs the return attack after the worst-case search: --return-attack
+    on, or auto where jax.grad goes through the env's episodes as simulated."""
+    return cfg.return_attack == "on" or (cfg.return_attack == "auto" and env.differentiable)
 
 
 def _result_line(summary: dict, agent, trained: Trained, msr_hp, runs=None) -> str:
@@ -723,7 +736,8 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, trained: Trai
     """(results per seed, the adjacent grids) of the deterministic policies `params`, its size and an
     estimate of its time shown first; Ctrl-C stops it in one line (the state is saved)."""
     T = env.max_episode_steps
-    per_goal = 1 + (121 + (final.worst_steps > 0) * (1 + env.differentiable)) * len(env.spec.grid_multipliers)
+    per_goal = 1 + (121 + (final.worst_steps > 0) * (1 + (final.gradient_env is not None))) * len(
+        env.spec.grid_multipliers)
     episodes = cfg.eval_episodes + cfg.continuity_goals * per_goal
     # Host simulators bound training and evaluation alike, so the training rate predicts the
     # evaluation's time there; a JAX env evaluates far faster than it trains (no gradients).
