@@ -42,7 +42,8 @@ def parse_set(items) -> dict:
     return out
 
 
-def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: dict | None = None) -> dict:
+def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: dict | None = None,
+            shape: str = "auto") -> dict:
     """In this process: (trace+lower and compile seconds, steps/s of the chunks after it)."""
     import jax
 
@@ -53,7 +54,7 @@ def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: d
 
     envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
     compile_cache.enable(False)
-    exp = Experiment.from_preset(algo, task, "fast", backend=backend).with_algo(**(changes or {}))
+    exp = Experiment.from_preset(algo, task, "fast", backend=backend, shape=shape).with_algo(**(changes or {}))
     agent, env = build(exp)
     state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.PRNGKey(0), 1))
     chunk = jax.jit(TraceCounter(jax.vmap(agent.train_chunk)), donate_argnums=0)
@@ -86,20 +87,22 @@ def main(argv=None):
     p.add_argument("--chunks", type=int, default=3)
     p.add_argument("--backend", default="auto", help="the task's physics (Panda: auto, mjx, mujoco)")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="changes to the preset's algo config")
+    p.add_argument("--shape", default="auto", choices=["auto", "cpu", "accelerator"],
+                   help="the fast preset's shape (default: this machine's)")
     p.add_argument("--tag", default=None, help="suffix of the result file's name")
     p.add_argument("--logs", default=None, help="a dir for each child's stderr (XLA's log lines, with TF_CPP_VMODULE)")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        print(json.dumps(measure(args.algo, args.task, args.chunks, args.backend, parse_set(args.set))))
+        print(json.dumps(measure(args.algo, args.task, args.chunks, args.backend, parse_set(args.set), args.shape)))
         return
     parse_set(args.set)  # bad input fails here, not in each child
     rows, machine = [], None
     for flags in args.flags.split("|"):
         env = {**os.environ, "XLA_FLAGS": " ".join(x for x in (os.environ.get("XLA_FLAGS", ""), flags) if x)}
         cmd = [sys.executable, __file__, "--child", "--algo", args.algo, "--task", args.task,
-               "--chunks", str(args.chunks), "--backend", args.backend, "--set", *args.set]
+               "--chunks", str(args.chunks), "--backend", args.backend, "--shape", args.shape, "--set", *args.set]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         row = {"flags": flags, "process_s": time.perf_counter() - t0, "returncode": proc.returncode}

@@ -39,6 +39,8 @@
 #              evaluation: on one simulator process it would take minutes per run.
 #   vvc-ab-2   the same for MSR-HER (ours, the authors' rules, their goal-box clamp) and GC-SAC
 #   vvc-utd    HER on VVC, ours against one gradient step per env step alone (ours, utd1): a short call
+#   vvc-ab-utd HER on VVC at one gradient step per env step: ours, the terminal timeout, SB3's relabelling
+#              and all of the authors' rules (utd1, timeout_utd1, relabel_sb3_utd1, flycraft_utd1)
 #   vvc-her    HER and MSR-HER on VVC at one gradient step per env step (utd1, msr_utd1), SEEDS seeds
 #              (default 3) of TOTAL steps (default 1e6), WORKERS simulator processes each (default 2),
 #              deterministic success every EVAL_EVERY chunks of 8,000 steps (default 32)
@@ -46,6 +48,13 @@
 # KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,
 # after which a run short of its steps stops, evaluates and says so: shorten both for a shorter call.
 # XLA_FLAGS, where set, reaches every step's processes (default_runs.py records it).
+# DRY=1 runs a step at a tiny size on this machine to check the step itself (tests/test_gpu_sh.py
+# runs every step so, on a CPU): its training runs take the accelerator's defaults (--shape
+# accelerator: MJX, the worst-case search, the accelerator's envs, updates and batches) at a few
+# envs and steps, and its timings one repeat of the smallest size. A dry step's options come last
+# on its command lines, so they win over the step's own. What a dry step writes is no result.
+# The steps that time a row whose task only names what they time (compile-time, time-to-success,
+# msr-sampler, vs-brax) run it on point when dry; default-runs and the table steps keep their task.
 # Everything it writes goes to OUT_DIR in at most 8 files (what a device call brings back):
 # the result JSONs (and their PNGs), archives of what has more files, and this step's log.
 set -u
@@ -53,6 +62,17 @@ step=${1:?step}
 out=${2:?out dir}
 shift 2
 [ -n "${NO_WHEELS:-}" ] || source "$(dirname "$0")/device_env.sh"  # NO_WHEELS: this machine's packages
+dry=${DRY:+1}
+if [ -n "$dry" ]; then  # the sizes of a dry step's runs (train.py options)
+  tiny_eval="--shape accelerator --eval-episodes 4 --continuity-goals 2 --eval-batch 8 --log none"
+  tiny_ppo="--num-envs 8 --algo.chunk-steps 256 --total-steps 512 $tiny_eval"
+  tiny_sac="--num-envs 4 --algo.chunk-steps 400 --total-steps 800 --algo.learning-starts 600 --algo.batch-size 256 \
+$tiny_eval"
+  tiny_vvc="--algo.chunk-steps 128 --algo.learning-starts 64 --algo.batch-size 32 --algo.hidden 16 16 --eval-episodes 2"
+  SEEDS=${SEEDS:-1} TOTAL=${TOTAL:-256} KILL=${KILL:-590} ALGOS=${ALGOS:-her}
+  # one row per table, each task's family and an algorithm default-runs leaves out
+  case $step in reach-table) ROWS=${ROWS:-sac} ;; push-table) ROWS=${ROWS:-her-msr} ;; *) ROWS=${ROWS:-ppo} ;; esac
+fi
 tag=$(python -c "from msr_jax.runner.devices import device_tag; print(device_tag())") || exit 1
 merge=()
 [ $# -gt 0 ] && merge=(--merge "$@")
@@ -60,7 +80,7 @@ ab() {  # name, then the variants; SEEDS seeds of each, all at once
   local name=$1; shift
   local seeds=${SEEDS:-3}
   python benchmarks/vvc_ab.py --variants "$@" --seeds "$seeds" --jobs $(($# * seeds)) ${TOTAL:+--total-steps "$TOTAL"} \
-    --extra "--eval-episodes 200 --continuity-goals 0 --eval-every ${EVAL_EVERY:-16} --time-budget ${TB:-6}" \
+    --extra "--eval-episodes 200 --continuity-goals 0 --eval-every ${EVAL_EVERY:-16} --time-budget ${TB:-6} ${dry:+$tiny_vvc}" \
     --workers "${WORKERS:-1}" --deadline 120 --kill-after "${KILL:-560}" --out /tmp/ab \
     --json "$out/vvc_ab-$name-$tag.json" --archive "$out/vvc_ab-$name-runs.tgz" "${merge[@]}" \
     2>&1 | tee "$out/vvc_ab-$name-$tag.log"
@@ -74,30 +94,42 @@ logged() {  # a step's commands, their output also in OUT_DIR/<step>-<device>.lo
   return "${PIPESTATUS[0]}"
 }
 suffix=${TAG:+-$TAG}
+tiny_timing=${dry:+--steps 2 --repeats 1}
 throughput() {
-  bench throughput --task reach --backend mjx --batches 1024 8192 65536 --steps 25 --repeats 2
-  bench throughput --task push --backend mjx --batches 1024 8192 32768 --steps 25 --repeats 2
+  bench throughput --task reach --backend mjx --batches 1024 8192 65536 --steps 25 --repeats 2 ${dry:+--batches 4} \
+    $tiny_timing
+  bench throughput --task push --backend mjx --batches 1024 8192 32768 --steps 25 --repeats 2 ${dry:+--batches 4} \
+    $tiny_timing
   bench throughput --task reach --backend mjx mujoco --batches 256 1024 4096 --steps 25 --repeats 2 \
-    --tag "$tag-vs-mujoco-$(nproc)core"
+    --tag "$tag-vs-mujoco-$(nproc)core" ${dry:+--batches 4} $tiny_timing
 }
 compile_time() {  # XLA's compile timers in the children's logs, archived
+  local task=${dry:+point} small=${dry:+--shape accelerator --chunks 1}
   TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1 \
-    bench compile_time --algo ppo --task reach --chunks 2 --flags "|--xla_gpu_autotune_level=0" \
-    --logs /tmp/compile_time-logs
-  bench compile_time --algo her --task reach --chunks 1 --flags "|--xla_gpu_autotune_level=0"
+    bench compile_time --algo ppo --task "${task:-reach}" --chunks 2 --flags "|--xla_gpu_autotune_level=0" \
+    --logs /tmp/compile_time-logs $small
+  bench compile_time --algo her --task "${task:-reach}" --chunks 1 --flags "|--xla_gpu_autotune_level=0" $small
   tar czf "$out/compile_time-logs-$tag.tgz" -C /tmp compile_time-logs
 }
 default_runs() {
   local runs=("ppo" "her" "her --msr")
+  [ -n "$dry" ] && runs=("ppo $tiny_ppo" "her $tiny_sac" "her --msr $tiny_sac")
   [ -n "${RUNS:-}" ] && IFS=';' read -ra runs <<< "$RUNS"
-  bench default_runs --task reach --runs "${runs[@]}" --timeout 110 --tag "$tag$suffix"
+  bench default_runs --task reach --runs "${runs[@]}" --timeout 240 --tag "$tag$suffix" ${dry:+--timeout 600}
 }
 msr_sampler() {  # no MSR, uniform MSR and adversarial MSR (K = 1) on Reach, 5 seeds each, warm cache
-  local runs=() algo
+  local runs=() algo seeds="--num-seeds 5${dry:+ $tiny_sac --num-seeds 1}" task=${dry:+point}
   for algo in ${ALGOS:-her sac}; do
-    runs+=("$algo --num-seeds 5" "$algo --msr --num-seeds 5" "$algo --msr --algo.msr.sampler adversarial --num-seeds 5")
+    runs+=("$algo $seeds" "$algo --msr $seeds" "$algo --msr --algo.msr.sampler adversarial $seeds")
   done
-  bench default_runs --task reach --runs "${runs[@]}" --cache --timeout 150 --tag "$tag-msr-sampler"
+  bench default_runs --task "${task:-reach}" --runs "${runs[@]}" --cache --timeout 150 --tag "$tag-msr-sampler" \
+    ${dry:+--timeout 600}
+}
+tiny_table() {  # a dry table's run options: a chunk of 8 vector steps (vvc: one PPO rollout), 2 goals' grids
+  local steps=64 goals=2
+  [ "$1" = vvc ] && steps=4096 goals=0
+  echo "--shape accelerator --num-envs 8 --total-steps $steps --chunk-steps $steps --eval-episodes 4 --eval-batch 8" \
+    "--continuity-goals $goals --log none"
 }
 table() {  # TASK: the paper's six rows x SEEDS seeds (default 5), fast preset, into TABLE_DIR
   local task=$1 dir=${TABLE_DIR:-benchmarks/results/reproduce-$1-fast-$tag} rc merge=()
@@ -105,7 +137,8 @@ table() {  # TASK: the paper's six rows x SEEDS seeds (default 5), fast preset, 
   # Finished runs are reused and cut ones resume (--checkpoint-every 1), unless FORCE retrains.
   timeout "${KILL:-540}" python -m msr_jax.reproduce --task "$task" --seeds "${SEEDS:-5}" --preset fast \
     ${ROWS:+--rows "$ROWS"} "${merge[@]}" ${FORCE:+--force} ${COLD:+--no-compile-cache} --checkpoint-every 1 \
-    --out "$dir" --no-progress ${TABLE_ARGS:-}
+    --out "$dir" --no-progress ${TABLE_ARGS:-} \
+    ${dry:+$(tiny_table "$task")}
   rc=$?
   [ "$rc" -eq 124 ] && echo "cut after ${KILL:-540} s: call this step again on this machine to go on"
   [ -d "$dir" ] && tar czf "$out/reproduce-$task-fast-$tag.tgz" --exclude=checkpoints -C "$(dirname "$dir")" \
@@ -113,29 +146,33 @@ table() {  # TASK: the paper's six rows x SEEDS seeds (default 5), fast preset, 
   return "$rc"
 }
 case $step in
-  msr-overhead) logged bench msr_overhead --repeats 5 --sac-steps 500 --no-flops ;;
+  msr-overhead) logged bench msr_overhead --repeats 5 --sac-steps 500 --no-flops ${dry:+--repeats 1 --sac-steps 4 --n 1} ;;
   msr-precision) logged bench msr_overhead --algos sac --n 16 --repeats 3 --precision float32 bfloat16 \
-                   --tag "$tag-precision" ;;
+                   --tag "$tag-precision" ${dry:+--repeats 1 --sac-steps 4} ;;
   # XLA's command buffers run a step's kernels as one graph whose nodes the profiler does not name
   # after their HLO ops (every kernel came out "unmatched"): off here, so each kernel maps to its op
   msr-profile) XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_enable_command_buffer=" logged bench msr_profile \
-                 --repeats 3 --chunks 3 ;;
+                 --repeats 3 --chunks 3 ${dry:+--repeats 1 --chunks 1 --steps 4} ;;
   throughput) logged throughput ;;
   mujoco-threads) JAX_PLATFORMS=cpu logged bench throughput --task reach --backend mujoco --raw --batches 1024 \
-                    --threads 1 2 4 8 16 --steps 50 --repeats 2 --tag "$tag-mujoco-threads" ;;
-  cpu-scaling) logged bench cpu_scaling --workers 1 2 4 8 16 --steps 40 --envs-per-worker 16 ;;
+                    --threads 1 2 4 8 16 --steps 50 --repeats 2 --tag "$tag-mujoco-threads" \
+                    ${dry:+--batches 4 --threads 1 2} $tiny_timing ;;
+  cpu-scaling) logged bench cpu_scaling --workers 1 2 4 8 16 --steps 40 --envs-per-worker 16 \
+                 ${dry:+--workers 1 2 --steps 2 --envs-per-worker 2} ;;
   compile-time) logged compile_time ;;
   default-runs) logged default_runs ;;
-  time-to-success) logged bench time_to_success --task reach ${ROWS:+--rows "$ROWS"} --tag "$tag$suffix" ;;
+  time-to-success) logged bench time_to_success --task reach ${ROWS:+--rows "$ROWS"} --tag "$tag$suffix" \
+                     ${dry:+--task point --total-steps 8192 --shape accelerator} ;;
   reach-table) FORCE=1 COLD=1 logged table reach ;;
   push-table) logged table push ;;
   vvc-table) logged table vvc ;;
   table) logged table "${TASK:?TASK=<task>}" ;;
   msr-sampler) logged msr_sampler ;;
-  vs-brax) logged bench vs_brax --task reach --sides ppo,brax-ppo ;;
+  vs-brax) logged bench vs_brax --task reach --sides ppo,brax-ppo ${dry:+--task point --quick --shape accelerator} ;;
   vvc-ab-1) ab her ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 ;;
   vvc-ab-2) ab msr msr msr_flycraft msr_no_widen sac ;;
   vvc-utd) ab utd ours utd1 ;;
+  vvc-ab-utd) ab utd-base utd1 timeout_utd1 relabel_sb3_utd1 flycraft_utd1 ;;
   vvc-her) TOTAL=${TOTAL:-1000000} WORKERS=${WORKERS:-2} EVAL_EVERY=${EVAL_EVERY:-32} ab her-utd1 utd1 msr_utd1 ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac

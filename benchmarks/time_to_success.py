@@ -3,7 +3,7 @@
     python benchmarks/time_to_success.py --task reach                 # the six rows, fast preset
     python benchmarks/time_to_success.py --task point --rows her,ppo --threshold 0.9
 
-Each row trains as `train.py` would (the preset of this machine), with the periodic
+Each row trains as `train.py` would (the preset of this machine, or of `--shape`), with the periodic
 evaluation after every chunk (`--eval-every 1`, its 100 episodes, no continuity grid)
 and the run stopping at the first evaluation that reaches the threshold
 (`--target-success`). From the run's timing.csv: the wall time to that evaluation,
@@ -35,9 +35,10 @@ from msr_jax.runner.devices import device_tag, machine_info
 from msr_jax.runner.loop import run
 
 
-def one_row(task: str, key: str, threshold: float, preset: str, total_steps: int | None, run_dir: Path) -> dict:
+def one_row(task: str, key: str, threshold: float, preset: str, total_steps: int | None, run_dir: Path,
+            shape: str = "auto") -> dict:
     algo, msr, name = ROWS[key]
-    exp = Experiment.from_preset(algo, task, preset, msr=msr)
+    exp = Experiment.from_preset(algo, task, preset, msr=msr, shape=shape)
     if total_steps is not None:
         exp = exp.with_algo(total_steps=total_steps)
     exp = exp.with_run(run_dir=str(run_dir), eval_every=1, eval_episodes=100, continuity_goals=0,
@@ -82,6 +83,8 @@ def main(argv=None):
     p.add_argument("--threshold", type=float, default=0.9)
     p.add_argument("--preset", default="fast")
     p.add_argument("--total-steps", type=int, default=None, help="cap per row (default: the preset's)")
+    p.add_argument("--shape", default="auto", choices=["auto", "cpu", "accelerator"],
+                   help="the fast preset's shape (default: this machine's)")
     p.add_argument("--out", default="benchmarks/results")
     p.add_argument("--tag", default=None, help="file-name tag (default: the device)")
     args = p.parse_args(argv)
@@ -94,7 +97,7 @@ def main(argv=None):
               "rows": []}
     with tempfile.TemporaryDirectory() as tmp:
         for key in parse_rows(args.rows):
-            r = one_row(args.task, key, args.threshold, args.preset, args.total_steps, Path(tmp) / key)
+            r = one_row(args.task, key, args.threshold, args.preset, args.total_steps, Path(tmp) / key, args.shape)
             result["rows"].append(r)
             out.write_text(json.dumps(result, indent=2) + "\n")  # after every row: a cut-off run keeps them
             print(f"{r['name']}: {'reached' if r['reached'] else 'NOT reached'} {args.threshold:.0%} "

@@ -60,14 +60,14 @@ def _brax_result(name: str, curve: list, threshold: float, wall: float, settings
             "settings": settings}
 
 
-def brax_ppo(task: str, threshold: float, total_steps: int | None, num_evals: int) -> dict:
+def brax_ppo(task: str, threshold: float, total_steps: int | None, num_evals: int, shape: str = "auto") -> dict:
     from brax.training.agents.ppo import networks as ppo_networks
     from brax.training.agents.ppo import train as ppo
 
     from envs.adapters.brax import BraxGoalEnv, wrap_env_fn
 
-    cfg = Experiment.from_preset("ppo", task, "fast").algo
-    env = BraxGoalEnv.make(task, obs="dict")
+    exp = Experiment.from_preset("ppo", task, "fast", shape=shape)
+    cfg, env = exp.algo, BraxGoalEnv.make(task, backend=exp.physics, obs="dict")
     steps = total_steps or cfg.total_steps
     # One Brax training step: batch_size × num_minibatches trajectories of unroll_length from
     # num_envs envs; ours: num_envs × n_steps samples split into minibatches.
@@ -86,14 +86,14 @@ def brax_ppo(task: str, threshold: float, total_steps: int | None, num_evals: in
     return _brax_result("brax PPO", curve, threshold, time.perf_counter() - t0, settings)
 
 
-def brax_sac(task: str, threshold: float, total_steps: int | None, num_evals: int) -> dict:
+def brax_sac(task: str, threshold: float, total_steps: int | None, num_evals: int, shape: str = "auto") -> dict:
     from brax.training.agents.sac import networks as sac_networks
     from brax.training.agents.sac import train as sac
 
     from envs.adapters.brax import BraxGoalEnv, wrap_env_fn
 
-    cfg = Experiment.from_preset("sac", task, "fast").algo
-    env = BraxGoalEnv.make(task, obs="flat")
+    exp = Experiment.from_preset("sac", task, "fast", shape=shape)
+    cfg, env = exp.algo, BraxGoalEnv.make(task, backend=exp.physics, obs="flat")
     settings = dict(num_timesteps=total_steps or cfg.total_steps, num_envs=cfg.num_envs,
                     batch_size=cfg.batch_size, grad_updates_per_step=cfg.updates_per_step,
                     min_replay_size=cfg.learning_starts, max_replay_size=cfg.buffer_size, tau=cfg.tau,
@@ -106,11 +106,11 @@ def brax_sac(task: str, threshold: float, total_steps: int | None, num_evals: in
     return _brax_result("brax SAC", curve, threshold, time.perf_counter() - t0, settings)
 
 
-def ours(task: str, row: str, threshold: float, total_steps: int | None) -> dict:
+def ours(task: str, row: str, threshold: float, total_steps: int | None, shape: str = "auto") -> dict:
     import time_to_success
 
     with tempfile.TemporaryDirectory() as tmp:
-        r = time_to_success.one_row(task, row, threshold, "fast", total_steps, Path(tmp) / row)
+        r = time_to_success.one_row(task, row, threshold, "fast", total_steps, Path(tmp) / row, shape)
     return {"side": "msr-jax", **r}
 
 
@@ -143,6 +143,8 @@ def main(argv=None):
     p.add_argument("--threshold", type=float, default=0.9)
     p.add_argument("--num-evals", type=int, default=20, help="Brax's evaluations over a run")
     p.add_argument("--quick", action="store_true", help="a few thousand steps per side: checks the script")
+    p.add_argument("--shape", default="auto", choices=["auto", "cpu", "accelerator"],
+                   help="the fast preset's shape both sides take (default: this machine's)")
     p.add_argument("--out", default=str(RESULTS))
     p.add_argument("--tag", default=None)
     args = p.parse_args(argv)
@@ -160,11 +162,11 @@ def main(argv=None):
               "rows": []}
     for side in sides:
         if side == "brax-ppo":
-            r = brax_ppo(args.task, args.threshold, steps["ppo"], args.num_evals)
+            r = brax_ppo(args.task, args.threshold, steps["ppo"], args.num_evals, args.shape)
         elif side == "brax-sac":
-            r = brax_sac(args.task, args.threshold, steps["sac"], args.num_evals)
+            r = brax_sac(args.task, args.threshold, steps["sac"], args.num_evals, args.shape)
         else:
-            r = ours(args.task, side, args.threshold, steps["ppo" if side == "ppo" else "sac"])
+            r = ours(args.task, side, args.threshold, steps["ppo" if side == "ppo" else "sac"], args.shape)
         result["rows"].append(r)
         out.write_text(json.dumps(result, indent=2) + "\n")  # after every side: a cut-off run keeps them
         t = r["seconds_to_threshold"]

@@ -45,6 +45,8 @@ VARIANTS = {
     "flycraft": FLYCRAFT,
     "flycraft_bug": FLYCRAFT.replace("relabel sb3", "relabel sb3_scaled"),
     "utd1": UTD1,
+    "timeout_utd1": f"--vvc.timeout terminate {UTD1}",
+    "relabel_sb3_utd1": f"--vvc.relabel sb3 {UTD1}",
     "flycraft_utd1": f"{FLYCRAFT} {UTD1}",
     "msr": "--msr",
     "msr_utd1": f"--msr {UTD1}",
