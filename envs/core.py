@@ -166,9 +166,9 @@ class GoalEnv:
     def close(self) -> None:
         """Release host resources (worker processes); nothing to do for pure-JAX envs."""
 
-    def fault_summary(self) -> str | None:
-        """What went wrong with host resources over the env's life (worker deaths, hangs), in a
-        line; None when nothing did (always, for pure-JAX envs)."""
+    def fault_counts(self) -> dict | None:
+        """What went wrong with host resources over the env's life: {"worker_deaths", "hangs",
+        "restarts"}; None when nothing did (always, for pure-JAX envs)."""
         return None
 
 
@@ -218,8 +218,8 @@ class Wrapper(GoalEnv):
     def close(self) -> None:
         self.env.close()
 
-    def fault_summary(self) -> str | None:
-        return self.env.fault_summary()
+    def fault_counts(self) -> dict | None:
+        return self.env.fault_counts()
 
 
 class JaxGoalTask:

@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["HostPool", "HostSimError", "fault_line", "split_jax_step", "split_slices"]
+__all__ = ["HostPool", "HostSimError", "fault_counts", "fault_line", "split_jax_step", "split_slices"]
 
 _ALIGN = 64
 _INPUTS = ("actions", "seeds", "reset_mask", "step_mask")
@@ -74,12 +74,21 @@ def _say(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def fault_line(pools) -> str | None:
-    """The faults of `pools` (HostPools) added up, in a line; None if there was none."""
+def fault_counts(pools) -> dict | None:
+    """The faults of `pools` (HostPools) added up: {"worker_deaths", "hangs", "restarts"}; None if
+    there was none."""
     died, hung = (sum(p.faults[k] for p in pools) for k in ("died", "hung"))
     if not died + hung:
         return None
-    return f"host simulators: {died} worker death(s), {hung} hang(s), {sum(p.num_restarts for p in pools)} restart(s)"
+    return {"worker_deaths": died, "hangs": hung, "restarts": sum(p.num_restarts for p in pools)}
+
+
+def fault_line(counts: dict | None) -> str | None:
+    """`fault_counts` in a line; None for None."""
+    if counts is None:
+        return None
+    return (f"host simulators: {counts['worker_deaths']} worker death(s), {counts['hangs']} hang(s), "
+            f"{counts['restarts']} restart(s)")
 
 
 def _exit_code(proc: subprocess.Popen | None) -> int | None:
@@ -577,9 +586,13 @@ class HostPool:
         self.on_fault(f"host simulator worker {w.index} (envs {w.lo}..{w.hi - 1}) {what}; restarted, its envs "
                       f"reset ({self.faults['died'] + self.faults['hung']} fault(s) so far)")
 
+    def fault_counts(self) -> dict | None:
+        """What the workers' faults came to (`fault_counts`); None if there was none."""
+        return fault_counts([self])
+
     def fault_summary(self) -> str | None:
-        """What the workers' faults came to, in a line; None if there was none."""
-        return fault_line([self])
+        """The same in a line."""
+        return fault_line(self.fault_counts())
 
     def _call_workers(self, failed: list) -> list[tuple[_Worker, str]]:
         """Signal every worker (but the `failed`), wait for all; return those that died or hung, and which."""

@@ -110,7 +110,7 @@ def parse(argv) -> "tuple[Experiment, bool]":  # noqa: F821 - msr_jax.experiment
     if cli.resume is None:
         if exp.shape == "auto":  # the shape the defaults were built in, recorded in config.json
             exp = dataclasses.replace(exp, shape=devices.shape_for("auto"))
-        ex.refuse_unread(default.exp, exp)
+        ex.refuse_unread(default.exp, exp, ex.typed_fields(argv, exp))
         return exp, False
     if cli.algorithm != default.algorithm:
         raise ValueError(f"--resume {cli.resume}: the run is {default.algorithm}, not {cli.algorithm}")
@@ -169,8 +169,11 @@ def _main(argv: list) -> dict:
         if distributed.is_main():
             print(ex.describe(exp, agent))
         signals.check()
-        return run(agent, env, exp.run, config=ex.to_json(exp), resume=resume, lock=lock,
-                   msr_hp=exp.msr_hparams(env.spec))  # a sweep's runs (a reproduce run dir resumed here)
+        # A reproduce run dir resumed here keeps its record and its rows (a row beside its twin,
+        # an ablation's values): each reported apart, as reproduce does.
+        made_by = _reproduce_record(exp.run.run_dir) if resume else {}
+        return run(agent, env, exp.run, config=ex.to_json(exp, **made_by), resume=resume, lock=lock,
+                   msr_hp=exp.msr_hparams(env.spec), **_layout(made_by))
     except signals.Interrupted as sig:
         sig.note = sig.note or (_untouched(exp.run.run_dir, resume) if lock is not None else None)
         raise
@@ -182,6 +185,21 @@ def _main(argv: list) -> dict:
         if lock is not None:
             lock.release()
         env.close()
+
+
+def _reproduce_record(run_dir: str) -> dict:
+    """{"reproduce": ...} of a reproduce run dir's config.json (what reproduce compares on a rerun);
+    {} for train.py's."""
+    import json
+
+    saved = json.loads((Path(run_dir) / "config.json").read_text())  # `parse` has read it already
+    return {"reproduce": saved["reproduce"]} if isinstance(saved.get("reproduce"), dict) else {}
+
+
+def _layout(made_by: dict) -> dict:
+    from msr_jax import plan
+
+    return plan.layout(made_by["reproduce"]) if made_by else {}
 
 
 def _untouched(run_dir: str, resume: bool) -> str:

@@ -244,12 +244,38 @@ def unread(exp: Experiment) -> tuple[tuple[str, str], ...]:
     if not exp.algo.msr.enabled:
         out += [(f"algo.msr.{f.name}", "MSR is off (add --msr)") for f in dataclasses.fields(MSRConfig)
                 if f.name != "enabled"]
-    return tuple(out)  # (--vvc.* off vvc is refused by Experiment itself)
+    elif exp.algo.msr.sampler != "adversarial":
+        out.append(("algo.msr.adversarial_steps", "the uniform sampler takes no steps (--algo.msr.sampler "
+                                                  "adversarial does)"))
+    if exp.task != "vvc":
+        out.append(("vvc", f"options of the vvc task, not of {exp.task}"))
+    return tuple(out)
 
 
-def refuse_unread(default: Experiment, given: Experiment) -> None:
-    """One-line ValueError where `given` differs from `default` (the preset's) in a field it does not read."""
-    changed = _differences(to_jsonable(default), to_jsonable(given))
+def typed_fields(argv, exp: Experiment) -> set[str]:
+    """The field paths of `exp` that `argv` gives an option for, whatever its value (`--algo.msr.beta
+    0.1`, `--no-progress`; train.py's short forms `--msr`, `--total-steps`, `--num-envs` too)."""
+    flags = {a.split("=", 1)[0].replace("_", "-") for a in argv if a.startswith("--")}
+    short = {"--msr": "algo.msr.enabled", "--total-steps": "algo.total_steps", "--num-envs": "algo.num_envs"}
+    typed = {path for flag, path in short.items() if flag in flags}
+    for path in _leaves(to_jsonable(exp)):
+        flag = _flag(path)
+        head, dot, last = flag[2:].rpartition(".")
+        if flag in flags or f"--{head}{dot}no-{last}" in flags:
+            typed.add(path)
+    return typed
+
+
+def _leaves(tree, prefix: str = "") -> list[str]:
+    if not isinstance(tree, dict):
+        return [prefix[:-1]]
+    return [p for k, v in tree.items() for p in _leaves(v, f"{prefix}{k}.")]
+
+
+def refuse_unread(default: Experiment, given: Experiment, typed: set[str] = frozenset()) -> None:
+    """One-line ValueError where `given` differs from `default` (the preset's), or `typed` names an
+    option, in a field it does not read."""
+    changed = set(_differences(to_jsonable(default), to_jsonable(given))) | set(typed)
     refused: dict[str, list[str]] = {}  # why -> the flags, in the order `unread` names them
     for path, why in unread(given):
         refused.setdefault(why, []).extend(_flag(d) for d in sorted(changed) if d == path or d.startswith(path + "."))
@@ -299,6 +325,9 @@ ADDED = {"shape": "cpu", "vvc": None, "vvc.timeout": None, "vvc.relabel": None, 
          "run.final_policy": None, "run.return_attack": None, "run.eval_batch": None}
 
 
+_PLURAL = {bool: "true or false values", int: "integers", float: "numbers", str: "strings"}
+
+
 def _describe(hint) -> str:
     args = [a for a in typing.get_args(hint) if a is not type(None)]
     if typing.get_origin(hint) is Literal:
@@ -306,7 +335,7 @@ def _describe(hint) -> str:
     if typing.get_origin(hint) in (Union, types.UnionType):
         return " or ".join(map(_describe, args)) + (" or null" if type(None) in typing.get_args(hint) else "")
     if typing.get_origin(hint) is tuple:
-        return f"a list of {_describe(args[0])}s"
+        return "a list of " + _PLURAL.get(args[0], f"{_describe(args[0])} values")
     if dataclasses.is_dataclass(hint):
         return f"a {hint.__name__} mapping"
     return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(hint, str(hint))
@@ -375,7 +404,11 @@ def _dataclass_from(cls, data, where: str, rel: str = "", given: dict | None = N
 def _algo_from(name, data: dict, where: str):
     if name not in ALGOS:
         raise ValueError(f"algo: must be one of {', '.join(ALGOS)}, got {_shown(name)}")
-    return _dataclass_from(PPOConfig if name == "ppo" else SACConfig, data, where, "algo.")
+    cfg = _dataclass_from(PPOConfig if name == "ppo" else SACConfig, data, where, "algo.")
+    if name != "ppo" and cfg.her != (name == "her"):  # both say which of GC-SAC and HER the run is
+        raise ValueError(f"algo: {name!r} contradicts {where}her = {str(cfg.her).lower()} (a run is one of "
+                         "them; config.json was edited)")
+    return cfg
 
 
 def _version(data: dict) -> int:

@@ -239,8 +239,9 @@ def msr_loss(
         caller (with its gradient): its RL loss and MSR then share one clean forward pass, and
         with strength 0 the gradient is exactly that of the RL loss alone.
       precision: ``"float32"`` (default), or ``"bfloat16"``: the N*M perturbed rows go through
-        the policy with its inputs and weights in bfloat16 (their outputs, the clean pass and
-        the KL in float32), an approximation of the loss (tests/test_msr.py bounds its error).
+        the policy with its weights in bfloat16, their goals and observations in float32 (so no
+        perturbation rounds away; their outputs, the clean pass and the KL in float32), an
+        approximation of the loss (tests/test_msr.py bounds its error).
       batch_fraction: a Python float in (0, 1]: the loss over ``ceil(batch_fraction * M)`` rows
         drawn uniformly without replacement (with ``key``), an unbiased estimate of the full
         batch's per-sample hinge (a mean over rows) at that share of the cost; ``margin="batch"``
@@ -358,8 +359,9 @@ def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int)
             raise ValueError("key is required when perturbations is not given")
         return sample_goal_perturbations(key, n, (m, g_dim), epsilon)
     perturbations = jnp.asarray(perturbations)
-    if perturbations.ndim != 3:
-        raise ValueError(f"perturbations must have shape [N, M, G], got shape {tuple(perturbations.shape)}")
+    if perturbations.ndim != 3 or perturbations.shape[0] < 1:
+        raise ValueError(f"perturbations must have shape [N, M, G] with N >= 1 offsets per sample, got shape "
+                         f"{tuple(perturbations.shape)}")
     if epsilon is not None:
         _as_goal_vector("epsilon", epsilon, g_dim)
     n = _check_rows(perturbations.shape[0], (perturbations.shape[0] + 1) * m)
@@ -428,13 +430,16 @@ def _perturbed(policy_fn, params, obs, perturbed_goal):
 
 
 def _in_bfloat16(policy_fn):
-    """`policy_fn` on bfloat16 params and inputs, giving float32 (mean, log_std)."""
+    """`policy_fn` on bfloat16 params, giving float32 (mean, log_std). The observation and the
+    perturbed goal stay float32: in bfloat16 a goal of 200 moves in steps of 1, and an offset below
+    that would round away (our networks compute their first layer from them in float32 and the
+    layers after it in the weights' bfloat16, `networks.MLP`)."""
     def cast(x):
         x = jnp.asarray(x)
         return x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x
 
     def fn(params, obs, goal):
-        mean, log_std = _to_mean_log_std(policy_fn(jax.tree.map(cast, params), jax.tree.map(cast, obs), cast(goal)))
+        mean, log_std = _to_mean_log_std(policy_fn(jax.tree.map(cast, params), obs, goal))
         return mean.astype(jnp.float32), log_std.astype(jnp.float32)
 
     return fn
@@ -490,11 +495,12 @@ class MSRConfig:
     clip_to_goal_box: bool = True
     widen_goal_box: bool = True
     precision: Precision = "float32"  # of the perturbed passes: "float32" or "bfloat16" (msr_loss)
-    # Where the N perturbations come from: "uniform" (the paper) or "adversarial", the uniform
-    # draws pushed by `adversarial_steps` signed-gradient steps of each sample's KL
-    # (msr_jax.worst_case.adversarial_perturbations), each step one more pass over the N*M rows.
     sampler: Sampler = "uniform"
+    """Where the N perturbations come from: "uniform" (the paper) or "adversarial", the uniform
+    draws pushed towards each sample's largest KL (msr_jax.worst_case.adversarial_perturbations)."""
     adversarial_steps: int = 1
+    """K, the adversarial sampler's signed-gradient steps of each sample's KL, each one more
+    forward and backward pass over the N*M rows (read with --algo.msr.sampler adversarial only)."""
     # Share of the batch's rows MSR is computed on (an unbiased subsample; msr_loss); None: the
     # preset's choice (msr_jax/presets.py), the whole batch where none is made.
     batch_fraction: float | None = None

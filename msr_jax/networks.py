@@ -67,7 +67,10 @@ class MLP(nn.Module):
     def __call__(self, x):
         act = _activation(self.activation)
         for width in self.hidden:
-            x = act(nn.Dense(width, kernel_init=orthogonal(jnp.sqrt(2.0)))(x))
+            layer = nn.Dense(width, kernel_init=orthogonal(jnp.sqrt(2.0)))
+            # Weights given in bfloat16 (MSR's perturbed passes): the first layer computes from the
+            # float32 input, the layers after it in the weights' dtype.
+            x = act(layer(x)).astype(layer.variables["params"]["kernel"].dtype)
         return nn.Dense(self.out_dim, kernel_init=orthogonal(self.out_scale))(x)
 
 

@@ -46,6 +46,8 @@ ABLATIONS = {"epsilon": "epsilon", "strength": "strength", "lambda": "strength",
 SYMBOLS = {"epsilon": "ε'", "strength": "λ", "beta": "β", "num_perturbations": "N"}
 WALL_NOTE = ("Wall time: the run's summary.json (compilation and evaluation included; a resumed run counts its "
              "last session only).")
+# How a stopped run of reproduce's goes on: the reproduce command, not train.py on one run dir.
+AGAIN = "the same reproduce command"
 # What reproduce's runs keep by default: the table needs the last checkpoint only.
 RUN = RunConfig(num_seeds=5, keep_checkpoints=1)
 
@@ -202,7 +204,7 @@ class RunPlan:
         try:
             run_loop(make_agent(exp, self.env), self.env, exp.run, config=to_json(exp, reproduce=self.spec),
                      resume=resume, msr_hp=exp.msr_hparams(self.env.spec), seed_index=self.seed_index,
-                     heatmap_seeds=self.heatmap_seeds, groups=self.groups)
+                     heatmap_seeds=self.heatmap_seeds, groups=self.groups, again=AGAIN)
         finally:
             self.env.close()
 
@@ -283,12 +285,26 @@ def _twin_run(cfg: PlanConfig, run_dir: Path, key: str) -> RunPlan:
     exp = _experiment(cfg, run_dir, ROWS[key][0], MSRConfig(enabled=True), cfg.run.seed, n)
     on = exp.algo.msr
     exp = exp.with_sweep((dataclasses.replace(on, enabled=False),) * n + (on,) * n)
-    seed_index = tuple(range(n)) * 2
-    spec = {"rows": [key, twin], "twin": True, "seed_index": list(seed_index)}
-    names = (ROWS[key][2], ROWS[twin][2])
-    return _run_plan(cfg, exp, spec, f"{names[0]} + {names[1]}, in one program", seed_index=seed_index,
-                     heatmap_seeds={0: names[0], n: names[1]},
-                     groups={key: list(range(n)), twin: list(range(n, 2 * n))})
+    spec = {"rows": [key, twin], "twin": True, "seed_index": list(range(n)) * 2}
+    return _run_plan(cfg, exp, spec, f"{ROWS[key][2]} + {ROWS[twin][2]}, in one program", **layout(spec))
+
+
+def layout(spec: dict) -> dict:
+    """The run loop's `seed_index`, `groups` and `heatmap_seeds` of a run whose config.json's
+    "reproduce" is `spec`: a row beside its MSR twin, or a traced ablation's values, in one program
+    (what `train.py --resume` of its dir takes too); {} for a run of one row."""
+    index = spec.get("seed_index")
+    if not index:
+        return {}
+    if spec.get("twin"):
+        key, twin = spec["rows"]
+        n = len(index) // 2
+        return {"seed_index": tuple(index), "groups": {key: list(range(n)), twin: list(range(n, 2 * n))},
+                "heatmap_seeds": {0: ROWS[key][2], n: ROWS[twin][2]}}
+    values = spec["values"]
+    n = len(index) // len(values)
+    return {"seed_index": tuple(index),
+            "groups": {f"{spec['ablate']}={v:g}": list(range(i * n, (i + 1) * n)) for i, v in enumerate(values)}}
 
 
 def plan_rows(cfg: PlanConfig, out: Path) -> Plan:
@@ -353,11 +369,11 @@ def plan_ablation(cfg: PlanConfig, out: Path) -> Plan:
         # ONE run of len(values) × seeds: run r = v·seeds + s has value v and seed s.
         exp = _experiment(cfg, out / "runs" / param, cfg.algo, MSRConfig(enabled=True), cfg.run.seed, n)
         exp = exp.with_sweep(dataclasses.replace(exp.algo.msr, **c) for c in changes for _ in range(n))
-        seed_index = tuple(s for _ in values for s in range(n))
-        run_spec = {"ablate": param, "values": values, "per_delta": cfg.per_delta, "seed_index": list(seed_index)}
-        groups = {k: list(range(i * n, (i + 1) * n)) for i, k in enumerate(keys)}
+        run_spec = {"ablate": param, "values": values, "per_delta": cfg.per_delta,
+                    "seed_index": [s for _ in values for s in range(n)]}
+        groups = layout(run_spec)["groups"]
         plan.runs.append(_run_plan(cfg, exp, run_spec, ", ".join(_value_label(cfg, v) for v in values)
-                                   + ", in one program", seed_index=seed_index, groups=groups))
+                                   + ", in one program", **layout(run_spec)))
         for k, v in zip(keys, values):
             plan.rows.append(RowPlan(k, _value_label(cfg, v), [(0, groups[k])]))
         how = "all values × seeds in one vmapped run (one compilation), seeds shared across values"

@@ -125,8 +125,8 @@ def _train(console: Console, plan: Plan, ri: int, status: str, force: bool, out:
         print(f"error: {run.label}: {err}", file=sys.stderr)
         return str(err)
     except SystemExit:
-        print(f"interrupted; rerun the same command to continue ({out}/table.md has the rows finished so far)",
-              file=sys.stderr)
+        if (out / "table.md").exists():  # the line above said how to go on; this one what is kept
+            print(f"{out}/table.md has the rows finished before", file=sys.stderr)
         raise
     return None
 

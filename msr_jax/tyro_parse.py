@@ -18,7 +18,8 @@ import textwrap
 def _box_line(box: str) -> str:
     """The message of a tyro error box as one line: what stands between its first rule (the
     top border, or the line under the title where tyro draws in ASCII) and the next; the
-    field path tyro puts before our own checks' messages ("Error parsing exp.run: ") left out."""
+    field path tyro puts before our own checks' messages ("Error parsing exp.run: ") left out, and
+    before an option's ("Error parsing --seed: ") its "Error parsing"."""
     words, inside = [], False
     for row in box.splitlines():
         row = row.strip().strip("│|").strip()
@@ -28,7 +29,8 @@ def _box_line(box: str) -> str:
             inside = True
         elif inside and row:
             words.append(row)
-    return re.sub(r"^Error parsing [\w.]+: ", "", " ".join(" ".join(words).split()))
+    line = re.sub(r"^Error parsing [\w.]+: ", "", " ".join(" ".join(words).split()))
+    return re.sub(r"^Error parsing (--[\w.-]+): ", r"\1: ", line)
 
 
 @contextlib.contextmanager
@@ -79,10 +81,57 @@ def _reflowed_help(description: str):
         _strings.remove_single_line_breaks = keep
 
 
+# tyro's words for a value that is not of its option's type: (pattern, what ours say it needs).
+_NOT_OF_TYPE = (
+    (r"(--[\w.-]+): no type matching \{None\}\|INT could be instantiated from \['(.*?)'\].*",
+     "an integer (or None)"),
+    (r"(--[\w.-]+): no type matching \{None\}\|FLOAT could be instantiated from \['(.*?)'\].*",
+     "a number (or None)"),
+    (r"(--[\w.-]+): invalid literal for int\(\) with base 10: '(.*?)'$", "an integer"),
+    (r"(--[\w.-]+): could not convert string to float: '(.*?)'$", "a number"),
+)
+
+
+def _not_of_type(line: str) -> tuple[str, str, str] | None:
+    """(flag, value, what it needs) where tyro's error `line` says a value is not of its type."""
+    for pattern, needs in _NOT_OF_TYPE:
+        m = re.match(pattern, line)
+        if m:
+            return m[1], m[2], needs
+    return None
+
+
+def _whole(value: str) -> str | None:
+    """`value` as an integer's digits where it is a number with no fraction (1e5, 2.0e6, 300.0)."""
+    try:
+        number = float(value)
+    except ValueError:
+        return None
+    return str(int(number)) if number.is_integer() and abs(number) < 2**63 else None
+
+
 def parse(cls, argv, *, description: str, **kwargs):
     """`tyro.cli(cls, args=argv, ...)`: `--help` (on stdout) with `description` and every help
     text as paragraphs; an error box (an unknown option, a bad value, a check that raised while
-    tyro built the config) as a one-line ValueError."""
+    tyro built the config) as a one-line ValueError. An integer option given a whole number in
+    another form (`--total-steps 1e5`) takes it."""
+    argv = list(argv)
+    while True:
+        try:
+            return _parse(cls, argv, description=description, **kwargs)
+        except ValueError as err:
+            bad = _not_of_type(str(err))
+            if bad is None:
+                raise
+            flag, value, needs = bad
+            at = [i for i, a in enumerate(argv[:-1]) if a == flag and argv[i + 1] == value]
+            if needs.startswith("an integer") and _whole(value) is not None and at:
+                argv[at[-1] + 1] = _whole(value)
+                continue
+            raise ValueError(f"{flag}: {needs}, got {value}") from None
+
+
+def _parse(cls, argv, *, description: str, **kwargs):
     import tyro
 
     kwargs = {"args": list(argv), "config": (tyro.conf.AvoidSubcommands,), **kwargs}

@@ -73,3 +73,21 @@ def test_a_run_scores_its_best_periodic_policy_and_a_resume_keeps_it(tmp_path, c
     again = train.main(["--resume", str(run), "--no-progress"])["summary"]
     assert again["best_chunk_per_seed"] == [chunk] and (run / "params.msgpack").read_bytes() == before
     assert again["success_rate"] == s["success_rate"]
+
+
+@pytest.mark.slow
+def test_without_a_usable_best_record_the_run_says_it_scored_the_last_policy(tmp_path, capsys):
+    """A finished `last` run resumed with --final-policy best, or one whose record is unreadable:
+    the final evaluation scores the last policy, and both lines say so (no evaluation is to come)."""
+    run = tmp_path / "run"
+    train.main([*SAC, "--eval-every", "1", "--run-dir", str(run)])
+    capsys.readouterr()
+    s = train.main(["--resume", str(run), "--final-policy", "best", "--no-progress"])["summary"]
+    out = capsys.readouterr().out
+    assert s["best_chunk_per_seed"] == [None]
+    assert "scored the last policy: no best policy is recorded" in out and "after chunk" not in out, out
+    (run / best.FILE).write_bytes(b"cut sho")
+    train.main(["--resume", str(run), "--final-policy", "best", "--no-progress"])
+    out = capsys.readouterr().out
+    assert f"{best.FILE} could not be read" in out and "none is recorded, so the final evaluation scores the last " \
+        "policy" in out and "evaluations to come" not in out, out

@@ -26,7 +26,7 @@ BAD_OPTIONS = [
     (["--bogus-option", "1"], "bogus"),
     (["--algo.batch-size", "0"], "batch_size"),
     (["--algo.nonsense", "3"], "nonsense"),
-    (["--algo.batch-size", "abc"], "Error parsing --algo.batch-size: invalid literal for int() with base 10: 'abc'"),
+    (["--algo.batch-size", "abc"], "--algo.batch-size: an integer, got abc"),
     (["--kl-direction", "foo"], "invalid choice 'foo' for argument '--kl-direction'. Expected one of"),
     (["--task"], "argument --task: expected one argument"),
     (["--msr", "--algo.msr.num-perturbations", "0"], "num_perturbations"),
@@ -122,8 +122,9 @@ def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_pa
     monkeypatch.setattr(loop.Compiling, "result", said_when_run)
     from envs.core import GoalEnv
 
-    faults = "host simulators: 2 worker death(s), 1 hang(s), 3 restart(s)"  # what a host env would count
-    monkeypatch.setattr(GoalEnv, "fault_summary", lambda self: faults)
+    counts = {"worker_deaths": 2, "hangs": 1, "restarts": 3}  # what a host env would count
+    faults = "host simulators: 2 worker death(s), 1 hang(s), 3 restart(s)"
+    monkeypatch.setattr(GoalEnv, "fault_counts", lambda self: counts)
     out = train.main(["--algo", "ppo", "--msr", "--total-steps", "100", "--eval-episodes", "20",
                       "--continuity-goals", "0", "--no-progress", "--run-dir", str(tmp_path / "r")])
     s, log = out["summary"], capsys.readouterr().out
@@ -138,7 +139,7 @@ def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_pa
                     "<the first chunk starts>", "chunk 1/1:", "evaluating: 20 episodes", "evaluating: done in",
                     faults, "success ")}
     assert list(at.values()) == sorted(at.values()), log  # the phases in order, each in its own line
-    assert s["host_faults"] == faults  # said at the end of the run, and kept in summary.json
+    assert s["host_faults"] == counts  # said at the end of the run in a line, and kept in summary.json as counts
     assert re.search(r"chunk 1/1: .* ETA 0:00", log)
     # PPO's KL on `point` stays far below beta = 0.1: MSR never acts, and the run says so.
     assert not s["msr_ever_active"] and s["train_msr_active"] == 0.0 and 0 < s["train_msr_kl"] < 0.1
@@ -295,6 +296,7 @@ def test_the_same_options_where_the_run_reads_them_are_taken():
 
     exp, _ = train.parse(["--algo", "her", "--algo.her-ratio", "0.5", "--msr", "--algo.msr.beta", "0.5"])
     assert (exp.algo.her_ratio, exp.algo.msr.beta) == (0.5, 0.5)
-    exp, _ = train.parse(["--algo", "sac", "--algo.her-ratio", "0.8"])  # the default value: nothing changed
-    assert exp.algo_name == "sac"
+    with pytest.raises(ValueError, match="--algo.her-ratio: GC-SAC does not relabel"):  # typed at its default
+        train.parse(["--algo", "sac", "--algo.her-ratio", "0.8"])
+    exp, _ = train.parse(["--algo", "sac"])
     assert exp.shape == "cpu"  # --shape auto, resolved on this CPU machine, as config.json records it

@@ -187,6 +187,7 @@ def test_killed_worker_is_restarted_and_its_envs_flagged():
         assert _wait_gone([victim]) == []
         assert len(said) == 2 and said[1].startswith("host simulator worker 0 (envs 0..1) died")  # once each
         assert pool.fault_summary() == "host simulators: 2 worker death(s), 0 hang(s), 2 restart(s)"
+        assert pool.fault_counts() == {"worker_deaths": 2, "hangs": 0, "restarts": 2}  # summary.json's host_faults
 
 
 def test_hung_worker_is_detected_within_the_timeout():

@@ -799,3 +799,24 @@ def test_low_precision_goals_are_perturbed_in_float32(dtype):
     sampled = [msr_loss(linear_policy, lin_params(), obs, g, key, epsilon=0.05, beta=0.0)[0] for g in (goal, goal32)]
     assert float(sampled[0]) > 0
     np.testing.assert_array_equal(np.asarray(sampled[0]), np.asarray(sampled[1]))
+
+
+@pytest.mark.parametrize("goal, epsilon", [((100.0, -100.0), 0.1), ((1000.0, 1000.0), 0.1),
+                                           ((201.0, 13.0, -33.0), (1.0, 0.3, 0.3))])
+def test_bfloat16_keeps_the_perturbation_of_goals_far_from_zero(goal, epsilon):
+    """The perturbed goal reaches the policy in float32 under precision="bfloat16": a goal of 100-1000
+    (bfloat16 spaces those 0.5-8 apart) moved by 0.1 still moves. The policy sin(goal) has no
+    weights to round, so its KL is float32's to rounding."""
+    def sin_policy(params, obs, g):
+        return jnp.sin(g), jnp.zeros_like(g)
+
+    goals = jnp.tile(jnp.asarray(goal, jnp.float32), (64, 1)) + jnp.linspace(0, 1, 64)[:, None]
+    obs = jnp.zeros((64, 1))
+
+    def kl(precision):
+        return msr_loss(sin_policy, None, obs, goals, jax.random.PRNGKey(0), epsilon=epsilon, beta=0.0,
+                        strength=1.0, precision=precision)[1]["kl_mean"]
+
+    f32 = float(kl("float32"))
+    assert f32 > 1e-4  # where bfloat16 inputs gave 0: the offsets rounded away
+    np.testing.assert_allclose(float(kl("bfloat16")), f32, rtol=1e-5)

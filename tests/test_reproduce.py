@@ -466,3 +466,34 @@ def test_a_merged_table_keeps_the_earlier_rows_it_does_not_retrain_and_says_wher
     assert merged["total_wall_time_s"] == pytest.approx(0.0 + 3.0)  # the failed row's 0 s, the shared run once
     assert merged["notes"][-1] == ("Merged: her, her-msr from `python -m msr_jax.reproduce --rows her,her-msr` on "
                                    "gpu-b; ppo-msr from `python -m msr_jax.reproduce --task reach` on gpu-a")
+
+
+@pytest.mark.slow
+def test_a_twin_cut_in_its_evaluation_finishes_on_the_same_command_and_train_py_resumes_it_per_row(tmp_path):
+    """Ctrl-C in a twin's final evaluation: one true instruction (the same command; no table.md to
+    point at), and that command then writes the table with the rows' training columns; train.py
+    --resume of the twin's dir reports each row apart and keeps the dir reproduce's."""
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "msr_jax.reproduce", "--task", "point", "--rows", "her,her-msr", "--seeds", "1",
+            "--total-steps", "8000", "--chunk-steps", "4000", "--eval-episodes", "10", "--continuity-goals", "0",
+            "--log", "none", "--no-progress", "--checkpoint-every", "1", "--out", str(out)]
+    env = {**os.environ, "MSR_JAX_SIGNAL_AT": "evaluating:SIGINT"}
+    cut = subprocess.run(argv, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    said = cut.stdout + cut.stderr
+    assert cut.returncode == 130, said[-2000:]
+    assert "the trained state is saved: the same reproduce command evaluates it" in said
+    assert "python train.py --resume" not in said and "table.md" not in said, said[-2000:]
+    again = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "Traceback" not in again.stderr, again.stderr[-3000:]
+    rows = {r["row"]: r for r in json.loads((out / "table.json").read_text())["rows"]}
+    assert rows["her-msr"]["metrics"]["train_msr_kl"]["mean"] > 0  # the cut run's last chunk, kept for it
+    twin = out / "runs" / "her+her-msr"
+    resumed = subprocess.run([sys.executable, "train.py", "--resume", str(twin), "--no-progress"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    lines = resumed.stdout.splitlines()
+    assert any(line.startswith("her (1 seed): success") for line in lines), resumed.stdout[-2000:]
+    assert any(line.startswith("her-msr (1 seed): success") and "MSR KL" in line for line in lines)
+    assert "reproduce" in json.loads((twin / "config.json").read_text())  # still reproduce's run: reused
+    rerun = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert rerun.returncode == 0 and "finished earlier, skipped" in rerun.stdout, rerun.stdout[-2000:]

@@ -58,8 +58,8 @@ import train
 from msr_jax.runner import loop
 run, sac = sys.argv[1], json.loads(sys.argv[2])
 steps = [("importing", "SIGINT", sac), ("parsing the options", "SIGTERM", sac), ("building the env", "SIGINT", sac),
-         ("preparing the run dir", "SIGINT", sac), ("initialising", "SIGTERM", sac), ("compiling", "SIGINT", sac),
-         ("initialising", "SIGINT:swallowed", sac), ("training", "SIGTERM", sac), ("restoring", "SIGINT", ["--resume"]),
+         ("preparing the run dir", "SIGINT", sac), ("compiling", "SIGTERM", sac),
+         ("compiling", "SIGINT:swallowed", sac), ("training", "SIGTERM", sac), ("restoring", "SIGINT", ["--resume"]),
          ("evaluating", "SIGINT", ["--resume"]), ("writing results", "SIGTERM", ["--resume"]), ("", "", ["--resume"])]
 out = []
 for phase, sig, argv in steps:
@@ -92,19 +92,17 @@ def test_every_phase_stops_in_one_line_with_its_exit_code_and_leaves_the_run_dir
     assert p.returncode == 130, p.stderr[-3000:]
     assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, p.stderr[-3000:]
     steps = json.loads(next(line for line in p.stdout.splitlines() if line.startswith("[{")))
-    said = {s["phase"] or "none": (s["code"], s["last"], s["checkpoint"], s["summary"]) for s in steps[:6]}
+    said = {s["phase"] or "none": (s["code"], s["last"], s["checkpoint"], s["summary"]) for s in steps[:5]}
     nothing = "nothing was written"
     assert said == {
         "importing": (130, f"SIGINT: stopped while importing; {nothing}", None, False),
         "parsing the options": (143, f"SIGTERM: stopped while parsing the options; {nothing}", None, False),
         "building the env": (130, f"SIGINT: stopped while building the env; {nothing}", None, False),
         "preparing the run dir": (130, f"SIGINT: stopped while preparing the run dir; {nothing}", None, False),
-        "initialising": (143, f"SIGTERM: stopped while initialising, before the first checkpoint: nothing trained "
-                              f"is kept; the same command starts over in {run} (or remove it)", None, False),
-        "compiling": (130, f"SIGINT: stopped while compiling, before the first checkpoint: nothing trained is kept; "
-                           f"the same command starts over in {run} (or remove it)", None, False),
+        "compiling": (143, f"SIGTERM: stopped while compiling, before the first checkpoint: nothing trained is "
+                           f"kept; the same command starts over in {run} (or remove it)", None, False),
     }
-    swallowed, training, restoring, evaluating, writing, last = steps[6:]
+    swallowed, training, restoring, evaluating, writing, last = steps[5:]
     # A SIGINT swallowed as JAX's gc callback swallows it: the run still stops before training.
     assert swallowed["code"] == 130 and swallowed["checkpoint"] is None and not swallowed["summary"]
     assert training == {"phase": "training", "code": 143, "checkpoint": 1, "summary": False,
@@ -133,3 +131,23 @@ def test_ctrl_c_while_the_command_imports_is_one_line_and_130(tmp_path):
                        env={**__import__("os").environ, signals.HOOK: "importing:SIGINT"})
     assert (p.returncode, p.stdout, p.stderr) == (130, "SIGINT: stopped while importing; nothing was written\n", "")
     assert not (tmp_path / "r").exists()
+
+
+def test_the_phase_a_signal_names_is_the_one_last_shown(tmp_path, monkeypatch):
+    """From the moment a progress line names a phase ("compiling: ..."), an interruption names it
+    too: a Ctrl-C an instant after the line is never said as the phase before it."""
+    import train
+    from msr_jax.runner import progress
+
+    seen = []
+    show = progress.Reporter.phase
+
+    def phase(self, name, *args, **kwargs):
+        show(self, name, *args, **kwargs)
+        seen.append((name, signals.current_phase()))
+
+    monkeypatch.setattr(progress.Reporter, "phase", phase)
+    with signals.handled():
+        train.main([*SAC, "--run-dir", str(tmp_path / "r"), "--log", "none"])
+    assert [name for name, _ in seen] == ["compiling", "training", "evaluating", "writing results"]
+    assert all(name == named for name, named in seen), seen

@@ -34,6 +34,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from envs.adapters import brax_compat
 from envs.core import GoalEnv, JaxGoalTask, VmapGoalEnv
@@ -128,7 +129,15 @@ class BraxGoalEnv(Env):
         return self._state(self.task.reset_one(rng), {}, {})
 
     def step(self, state: State, action: jax.Array) -> State:
-        # The task's step without its time limit: EpisodeWrapper truncates, as for Brax's envs.
+        """One env's step (VmapWrapper batches it), without the task's time limit: EpisodeWrapper
+        truncates, as for Brax's envs. An action of another shape is refused; a NaN one too where it
+        is a concrete array (inside a jitted program a value cannot be refused: its reward is NaN)."""
+        want = (self.action_size,)
+        if jnp.shape(action) != want:
+            raise ValueError(f"BraxGoalEnv.step: action must have shape {want} (one env's; VmapWrapper batches "
+                             f"them), got shape {jnp.shape(action)}")
+        if not isinstance(action, jax.core.Tracer) and np.isnan(np.asarray(action, np.float32)).any():
+            raise ValueError(f"BraxGoalEnv.step: NaN in the action {np.asarray(action).tolist()}")
         return self._state(self.task.step_one(state.pipeline_state, action), state.metrics, state.info)
 
 

@@ -115,13 +115,16 @@ class GoalVectorEnv(gymnasium.vector.VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
     def __init__(self, env: str | GoalEnv = "point", num_envs: int | None = None, *, backend: str = "auto",
-                 **options):
+                 owner: str = "GoalVectorEnv", **options):
+        self.owner = owner  # the class its errors name (an adapter over this one names itself)
+        if num_envs is not None and (isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer))):
+            raise ValueError(f"{owner}: num_envs must be an integer >= 1, got {num_envs!r}")
         self.env = _goal_env(env, num_envs, backend, options)
         n = self.env.num_envs or num_envs
         if n is None or n < 1:
-            raise ValueError(f"GoalVectorEnv: needs num_envs >= 1 (the env fixes none), got {num_envs}")
+            raise ValueError(f"{owner}: needs num_envs >= 1 (the env fixes none), got {num_envs}")
         if self.env.num_envs is not None and num_envs not in (None, self.env.num_envs):
-            raise ValueError(f"GoalVectorEnv: the env is built for {self.env.num_envs} envs, got num_envs={num_envs}")
+            raise ValueError(f"{owner}: the env is built for {self.env.num_envs} envs, got num_envs={num_envs}")
         self.num_envs = n
         self.single_observation_space, self.single_action_space = single_spaces(self.env)
         self.observation_space = batch_space(self.single_observation_space, n)
@@ -139,11 +142,11 @@ class GoalVectorEnv(gymnasium.vector.VectorEnv):
 
     def _check_open(self, call: str) -> None:
         if self.closed:
-            raise RuntimeError(f"{type(self).__name__}: {call}() after close()")
+            raise RuntimeError(f"{self.owner}: {call}() after close()")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         self._check_open("reset")
-        seed = check_seed(seed, type(self).__name__)
+        seed = check_seed(seed, self.owner)
         if seed is not None or self._key is None:  # unseeded later: the stream goes on, as gymnasium's
             self._key, self._np_random, self._np_random_seed = seeded(seed)
         self._state = self._reset(self._keys())
@@ -153,17 +156,17 @@ class GoalVectorEnv(gymnasium.vector.VectorEnv):
         a = np.asarray(actions, np.float32)
         want = (self.num_envs, self.env.action_dim)
         if a.shape != want:
-            raise ValueError(f"{type(self).__name__}: actions must have shape {want} (num_envs, action_dim), "
+            raise ValueError(f"{self.owner}: actions must have shape {want} (num_envs, action_dim), "
                              f"got {a.shape}")
         nan = np.isnan(a).any(axis=1)
         if nan.any():
-            raise ValueError(f"{type(self).__name__}: NaN in the actions of envs {np.flatnonzero(nan).tolist()}")
+            raise ValueError(f"{self.owner}: NaN in the actions of envs {np.flatnonzero(nan).tolist()}")
         return np.clip(a, -1.0, 1.0)
 
     def step(self, actions):
         self._check_open("step")
         if self._state is None:
-            raise RuntimeError("GoalVectorEnv: call reset() before step()")
+            raise RuntimeError(f"{self.owner}: call reset() before step()")
         actions = jnp.asarray(self._actions(actions))
         before = self._state
         self._state = self._step(before, actions, self._keys())
@@ -185,8 +188,13 @@ class GoalVectorEnv(gymnasium.vector.VectorEnv):
         return _obs(s), np.asarray(s.reward, np.float32), terminated, truncated, info
 
     def compute_reward(self, achieved_goal, desired_goal, info=None) -> np.ndarray:
-        """The task's reward of `achieved_goal` for `desired_goal` ([..., G] each)."""
-        return np.asarray(self._reward(jnp.asarray(achieved_goal, jnp.float32), jnp.asarray(desired_goal, jnp.float32)))
+        """The task's reward of `achieved_goal` for `desired_goal` ([..., G] each, the same shape)."""
+        achieved, desired = np.asarray(achieved_goal, np.float32), np.asarray(desired_goal, np.float32)
+        g = self.env.goal_dim
+        if achieved.shape != desired.shape or achieved.shape[-1:] != (g,):
+            raise ValueError(f"{self.owner}.compute_reward: achieved_goal and desired_goal must have one shape "
+                             f"[..., {g}], got {achieved.shape} and {desired.shape}")
+        return np.asarray(self._reward(jnp.asarray(achieved), jnp.asarray(desired)))
 
     def close_extras(self, **kwargs) -> None:
         self.env.close()

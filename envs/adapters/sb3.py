@@ -90,7 +90,8 @@ else:
         def __init__(self, env: str | GoalVectorEnv = "reach", num_envs: int | None = None, *,
                      backend: str = "auto", **options):
             self.venv = env if isinstance(env, GoalVectorEnv) else GoalVectorEnv(env, num_envs, backend=backend,
-                                                                                 **options)
+                                                                                 owner=type(self).__name__, **options)
+            self.venv.owner = type(self).__name__  # the errors of its steps and rewards name this class
             super().__init__(self.venv.num_envs, self.venv.single_observation_space, self.venv.single_action_space)
             self._actions = None
             self.stats = EpisodeStats(self.venv.num_envs)

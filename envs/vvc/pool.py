@@ -211,10 +211,10 @@ class VVCEnv(GoalEnv):
         mine = [p for p in [self._pool, *(self._shards or [])] if p is not None]
         return mine + [p for twin in self._twins for p in twin._pools()]
 
-    def fault_summary(self) -> str | None:
-        from envs.hostpool import fault_line
+    def fault_counts(self) -> dict | None:
+        from envs.hostpool import fault_counts
 
-        return fault_line(self._pools())
+        return fault_counts(self._pools())
 
     def close(self) -> None:
         for pool in [self._pool, *(self._shards or [])]:

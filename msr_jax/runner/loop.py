@@ -60,6 +60,9 @@ __all__ = ["run", "train_loop", "RunDirError", "RunDirLock", "RunIOError", "Trai
 # they are NaN (not an error) in a chunk where no episode finished.
 HEADLINE = ("return_mean", "success_rate")
 PERIODIC = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate")
+# Beside the checkpoints: the last checkpointed chunk's metrics per seed (summary.json's
+# final_chunk_per_seed, the MSR KL of the last line, for a resume that trains no chunk).
+LAST_CHUNK = "last_chunk.json"
 # Speed figures a resume that trains no chunk keeps from the summary before it.
 SPEED = ("steps_per_second", "steps_per_second_per_seed", "compile_time_s", "train_time_s")
 
@@ -276,7 +279,7 @@ def _import_in_background(module: str) -> threading.Thread:
 
 def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool = False, msr_hp=None,
         seed_index=None, heatmap_seeds: dict | None = None, groups: dict | None = None,
-        lock: RunDirLock | None = None, log=print) -> dict:
+        lock: RunDirLock | None = None, log=print, again: str | None = None) -> dict:
     """Train `cfg.num_seeds` vmapped seeds of `agent` (from `make_train`) on `env`, in
     `cfg.run_dir` (locked for the run; pass `lock` when the caller holds it), then
     evaluate them and write the summary; `config` is what config.json records.
@@ -294,8 +297,11 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
 
     `cfg.time_budget`: stop after the first chunk that ends past that many minutes of
     training (compilation before it and the evaluation after it come on top),
-    checkpoint, and evaluate as if the run had ended; a resume continues it.
+    checkpoint, and evaluate as if the run had ended; a resume continues it. `again`: the
+    command a stopped run is continued with, as its lines say it (default `python train.py
+    --resume <run dir>`; reproduce's runs: the same reproduce command).
     """
+    again = again or f"python train.py --resume {cfg.run_dir}"
     if cfg.run_dir is None:
         raise ValueError("run: needs cfg.run_dir")
     if not env.vmappable and cfg.num_seeds != 1:
@@ -308,16 +314,18 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     with signals.handled():
         try:
             return _run(agent, env, cfg, config=config, resume=resume, msr_hp=msr_hp, seed_index=seed_index,
-                        heatmap_seeds=heatmap_seeds, groups=groups, lock=lock, log=log)
+                        heatmap_seeds=heatmap_seeds, groups=groups, lock=lock, log=log, again=again)
         except KeyboardInterrupt as sig:  # ours (signals.Interrupted), or a plain one where another handler is
             name = getattr(sig, "signame", "SIGINT")
-            log(f"{name}: {getattr(sig, 'note', None) or left_behind(Path(cfg.run_dir), signals.current_phase())}")
+            note = getattr(sig, "note", None) or left_behind(Path(cfg.run_dir), signals.current_phase(), again)
+            log(f"{name}: {note}")
             raise SystemExit(signals.EXIT_CODES.get(name, 130)) from None
 
 
-def left_behind(path: Path, phase: str) -> str:
-    """What an interruption in `phase` leaves in the run dir, and the command that goes on from it."""
-    resume = f"python train.py --resume {path}"
+def left_behind(path: Path, phase: str, again: str | None = None) -> str:
+    """What an interruption in `phase` leaves in the run dir, and the command that goes on from it
+    (`again`, default `python train.py --resume <path>`)."""
+    resume = again or f"python train.py --resume {path}"
     if phase == "evaluating":
         return f"interrupted during the final evaluation; the trained state is saved: {resume} evaluates it"
     if phase == "writing results":
@@ -351,7 +359,7 @@ def newest_checkpoint(path: Path) -> int | None:
 
 
 def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heatmap_seeds, groups, lock,
-         log) -> dict:
+         log, again) -> dict:
     t_start = time.perf_counter()
     # Several processes: process 0 writes the run dir; the others write their own logs to a
     # scratch dir and only their shards of each checkpoint to the run dir.
@@ -379,7 +387,8 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
         with Reporter(cfg.progress and main, log) as rep:
             try:
                 trained = train_loop(agent, env, cfg, path, run_keys, final, msr_hp=msr_hp, resume=resume,
-                                     rep=rep, t_start=t_start, checkpoints=Path(cfg.run_dir), groups=groups)
+                                     rep=rep, t_start=t_start, checkpoints=Path(cfg.run_dir), groups=groups,
+                                     again=again)
             finally:
                 if not signals.received():  # after a signal, nothing waits on a compilation
                     final.wait()
@@ -395,7 +404,7 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
             summary["eval_timings"] = dict(final.timings)
             summary["worst_case_steps"] = final.worst_steps
             summary["return_attack"] = final.gradient_env is not None
-            summary["host_faults"] = env.fault_summary()  # each was said when it happened
+            summary["host_faults"] = env.fault_counts()  # each was said when it happened
             if groups:
                 summary["groups"] = {name: list(runs) for name, runs in groups.items()}
             write_results(path, params, summary, grids, heatmap_seeds, env.spec, groups)
@@ -405,7 +414,9 @@ def _run(agent, env, cfg: RunConfig, *, config, resume, msr_hp, seed_index, heat
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
     if summary["host_faults"]:
-        log(summary["host_faults"])
+        from envs.hostpool import fault_line
+
+        log(fault_line(summary["host_faults"]))
     log(_summary_line(summary, cfg, agent, path, trained, msr_hp, groups))
     return {"summary": summary, "state": trained.state}
 
@@ -444,7 +455,8 @@ def _result_line(summary: dict, agent, trained: Trained, msr_hp, runs=None) -> s
     else:  # this process's chunks only: a resumed group's earlier sessions are not known per group
         active = np.broadcast_to(np.asarray(trained.msr_active_max), (len(per_seed["success_rate"]),))
         ever = bool(active[runs].max() > 0)
-    kl, hinge = stat(last.get("msr_kl", [np.nan]))[0], stat(last.get("msr_active", [np.nan]))[0]
+    unknown = [np.nan] * len(per_seed["success_rate"])  # no chunk's metrics recorded (a run dir of before)
+    kl, hinge = stat(last.get("msr_kl", unknown))[0], stat(last.get("msr_active", unknown))[0]
     return (line + f"  MSR KL {kl:.3g}, hinge active {100 * hinge:.1f} %"
             + ("" if ever else " (never active: KL stayed below β; MSR changed nothing)"))
 
@@ -473,9 +485,18 @@ def _summary_line(summary: dict, cfg: RunConfig, agent, path: Path, trained: Tra
         work = (f"{here:,} steps per seed{resumed} × {seeds} in {summary['wall_time_s']:.0f} s {times}; "
                 f"{summary['steps_per_second']:,.0f} env steps/s over all seeds")
     if summary.get("final_policy") == "best":
-        work += ("\nscored the policy of the best periodic evaluation, per seed after chunk "
-                 + ", ".join("- (the last)" if c is None else str(c) for c in summary["best_chunk_per_seed"]))
+        work += "\n" + _best_line(summary["best_chunk_per_seed"])
     return "\n".join(lines) + f"\n{work}\nresults in {path}/"
+
+
+def _best_line(chunks: list) -> str:
+    """Which policy --final-policy best scored, per seed (None: no periodic evaluation recorded one)."""
+    if all(c is None for c in chunks):
+        return "scored the last policy: no best policy is recorded (no periodic evaluation kept one)"
+    line = ("scored the policy of the best periodic evaluation, per seed after chunk "
+            + ", ".join("-" if c is None else str(c) for c in chunks))
+    none = [str(i) for i, c in enumerate(chunks) if c is None]
+    return line + (f"; the last policy of seed(s) {', '.join(none)}, for which none is recorded" if none else "")
 
 
 def _programs(agent, env, cfg: RunConfig, rep: Reporter, init_args):
@@ -508,7 +529,7 @@ def _programs(agent, env, cfg: RunConfig, rep: Reporter, init_args):
 
 def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluator, *, msr_hp=None,
                resume=False, rep: Reporter | None = None, t_start: float | None = None,
-               checkpoints: Path | None = None, groups: dict | None = None) -> Trained:
+               checkpoints: Path | None = None, groups: dict | None = None, again: str | None = None) -> Trained:
     """The chunks, each followed by the finiteness check, the CSV rows, the progress, a
     checkpoint when due, and the signal, time-budget and target checks. The chunk and
     `final` compile in background threads from the start, beside the init (XLA compiles
@@ -521,7 +542,7 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     chunk = Compiling(chunk_jit, abstract)
     final.compile_in_background(agent.params_of(abstract))
     try:
-        signals.phase("initialising")
+        signals.phase("compiling")  # as `_programs` showed: the init runs beside the compilation
         state = _waited(init, *init_args)
         signals.check()
         state, start, ckpt = _initial_state(agent, env, cfg, checkpoints or path, state, resume, rep.line)
@@ -533,11 +554,13 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
     periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
     timing, streams = CsvLog(path / "timing.csv", start, rep.line), _streams(cfg, path, start, groups, rep.line)
     out = Trained(state, start, start)
+    if resume:  # the restored chunk's metrics, for a resume that trains no chunk
+        out.last, out.msr_active_max = _last_chunk(checkpoints or path, start)
     if cfg.final_policy == "best":
         out.best_dir = checkpoints or path
         out.best = _kept_best(agent, cfg, out.best_dir, state, start, resume, rep.line)
     try:
-        signals.phase("compiling")
+        signals.phase("compiling", hook=False)  # again after a restore: the wait on the chunk's compilation
         compiled = chunk.result()
         signals.check()
         out.compile_time_s = chunk.seconds
@@ -560,7 +583,8 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
                 rep.chunk(i, agent.num_chunks, (i + 1) * agent.steps_per_chunk,
                           agent.num_chunks * agent.steps_per_chunk, row["rate"], row["return_mean"],
                           row["success_rate"], eta)
-                if _stop_after_chunk(agent, cfg, out, row, ckpt, time.perf_counter() - t_train, path, rep):
+                if _stop_after_chunk(agent, cfg, out, row, ckpt, time.perf_counter() - t_train,
+                                     again or f"python train.py --resume {path}", rep):
                     break
         out.train_time_s = float(np.sum(out.chunk_s))
     finally:
@@ -571,6 +595,20 @@ def train_loop(agent, env, cfg: RunConfig, path: Path, run_keys, final: Evaluato
         ckpt.close()
     out.traces = chunk_fn.traces
     return out
+
+
+def _last_chunk(run_dir: Path, chunk: int) -> tuple[dict | None, object]:
+    """(the per-seed metrics of chunk `chunk`, each run's largest hinge-active fraction up to it), as
+    its checkpoint recorded them (`LAST_CHUNK`); (None, 0.0) where the record is of another chunk
+    (a crash between the two writes), absent or unreadable."""
+    try:
+        record = json.loads((run_dir / LAST_CHUNK).read_text())
+        if record.get("chunk") != chunk or not isinstance(record.get("metrics"), dict):
+            return None, 0.0
+        metrics = {k: np.array(v, np.float32) for k, v in record["metrics"].items()}  # None: NaN
+        return metrics, np.array(record.get("msr_active_max", 0.0), np.float64)
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None, 0.0
 
 
 def _announce(agent, cfg: RunConfig, rep: Reporter, start: int) -> None:
@@ -626,7 +664,7 @@ def _log_chunk(agent, cfg: RunConfig, out: Trained, timing: CsvLog, streams: lis
     return {**row, "rate": rate}
 
 
-def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, trained_s: float, path,
+def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, trained_s: float, again: str,
                       rep: Reporter) -> bool:
     """Checkpoint when due; True to stop (time budget or target reached); `signals.Interrupted` on a signal."""
     out.out_of_time = (cfg.time_budget_s is not None and out.done < agent.num_chunks
@@ -639,15 +677,19 @@ def _stop_after_chunk(agent, cfg: RunConfig, out: Trained, row: dict, ckpt, trai
     if (out.done % cfg.checkpoint_every == 0 or out.done == agent.num_chunks or signalled or out.out_of_time
             or out.reached_target):
         _io(ckpt.save, out.done, out.state, what=f"checkpoint {out.done} in {ckpt.directory}")
+        if distributed.is_main():  # the chunk's metrics, for a resume that only evaluates this checkpoint
+            lists = {k: np.asarray(v).tolist() for k, v in out.last.items()}
+            _write(ckpt.directory.parent / LAST_CHUNK, json.dumps(to_jsonable(
+                {"chunk": out.done, "metrics": lists, "msr_active_max": np.asarray(out.msr_active_max).tolist()})))
     if signalled:
         raise signals.Interrupted(signals.received() or "SIGTERM",
                                   f"checkpoint saved at chunk {out.done}/{agent.num_chunks}"
                                   + ("" if signals.received() else " (another process was signalled)")
-                                  + f"; continue with: python train.py --resume {path}")
+                                  + f"; continue with: {again}")
     if out.out_of_time:
         rep.line(f"time budget of {cfg.time_budget:g} min of training reached after chunk "
                  f"{out.done}/{agent.num_chunks} ({trained_s:.0f} s); evaluating now "
-                 f"(python train.py --resume {path} trains on)")
+                 f"({again} trains on)")
     if out.reached_target:
         rep.line(f"success {row['eval_success_rate']:.3f} >= {cfg.target_success} after chunk "
                  f"{out.done}/{agent.num_chunks}; evaluating now")
@@ -720,10 +762,12 @@ def _kept_best(agent, cfg: RunConfig, run_dir: Path, state, start: int, resume: 
     kept, file = best.empty(cfg.num_seeds), run_dir / best.FILE
     if not resume or not file.exists():
         return kept
+    then = ("chosen from the periodic evaluations to come" if start < agent.num_chunks else
+            "none is recorded, so the final evaluation scores the last policy")
     try:
         kept, dropped = best.from_bytes(file.read_bytes(), on_one_device(agent.params_of(state)), start)
     except (OSError, ValueError, KeyError) as err:
-        log(f"{file.name} could not be read ({err}): the best policy is chosen from the evaluations to come")
+        log(f"{file.name} could not be read ({err}): the best policy is {then}")
         return kept
     if dropped:
         log(f"seed(s) {dropped}: their best policy came after chunk {start}, which is trained again; "

@@ -9,6 +9,8 @@ from __future__ import annotations
 import sys
 import time
 
+from msr_jax.runner import signals
+
 
 def _clock(seconds: float) -> str:
     s = int(round(seconds))
@@ -47,7 +49,9 @@ class Reporter:
         (self._progress.console.print if self._progress is not None else self.log)(text)
 
     def phase(self, name: str, total: int | None = None, info: str = "") -> None:
-        """Start waiting on `name` (ends the previous phase)."""
+        """Start waiting on `name` (ends the previous phase); from here a signal names it too
+        (`signals.phase`), so the phase an interruption names is the one last shown."""
+        signals.phase(name, hook=False)
         self._end_phase()
         self._phase = (name, time.perf_counter(), info)
         if self._progress is not None:

@@ -108,9 +108,12 @@ def current_phase() -> str:
     return _state["phase"]
 
 
-def phase(name: str) -> None:
-    """Enter phase `name` (see MSR_JAX_SIGNAL_AT for the test hook)."""
+def phase(name: str, hook: bool = True) -> None:
+    """Enter phase `name` (see MSR_JAX_SIGNAL_AT for the test hook; `hook` False: only name it,
+    as a progress line naming the phase the process is already in)."""
     _state["phase"] = name
+    if not hook:
+        return
     hook = os.environ.get(HOOK, "").split(":")
     if hook[0] != name or len(hook) < 2:
         return
