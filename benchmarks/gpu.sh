@@ -18,6 +18,9 @@
 #                 command line) and TAG a suffix of the file name
 #   time-to-success  wall time to 90 % success of the six Reach rows (ROWS=her,her-msr: those rows;
 #                 TAG: a suffix of the file name)
+#   panda-speed   what the Panda tasks cost on one call: MJX Reach and Push at 4096 envs with and without
+#                 the table contacts (FLOPs and bytes beside), `train.py --algo ppo|her --task reach` as
+#                 typed, cold, and the time to 90 % success of GC-PPO and HER on Reach
 #   reach-table   the six Reach rows x 5 seeds, fast preset (python -m msr_jax.reproduce), into
 #                 benchmarks/results/reproduce-reach-fast-<device>/, every run trained anew (--force);
 #                 ROWS=ppo,ppo-msr trains those rows and merges them into the table there
@@ -103,6 +106,18 @@ throughput() {
   bench throughput --task reach --backend mjx mujoco --batches 256 1024 4096 --steps 25 --repeats 2 \
     --tag "$tag-vs-mujoco-$(nproc)core" ${dry:+--batches 4} $tiny_timing
 }
+panda_speed() {
+  local b=${dry:+4}
+  bench throughput --task reach --backend mjx --batches "${b:-4096}" --steps 25 --repeats 3 --table-contacts on off \
+    --cost --tag "$tag-table-contacts-cost" $tiny_timing
+  bench throughput --task push --backend mjx --batches "${b:-4096}" --steps 25 --repeats 3 --table-contacts on off \
+    --cost --tag "$tag-table-contacts-cost" $tiny_timing
+  local runs=("ppo" "her")
+  [ -n "$dry" ] && runs=("ppo $tiny_ppo" "her $tiny_sac")
+  bench default_runs --task reach --runs "${runs[@]}" --timeout 240 --tag "$tag-panda-speed" ${dry:+--timeout 600}
+  bench time_to_success --task reach --rows ppo,her --tag "$tag-panda-speed" \
+    ${dry:+--task point --total-steps 8192 --shape accelerator}
+}
 compile_time() {  # XLA's compile timers in the children's logs, archived
   local task=${dry:+point} small=${dry:+--shape accelerator --chunks 1}
   TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1 \
@@ -161,6 +176,7 @@ case $step in
                  ${dry:+--workers 1 2 --steps 2 --envs-per-worker 2} ;;
   compile-time) logged compile_time ;;
   default-runs) logged default_runs ;;
+  panda-speed) logged panda_speed ;;
   time-to-success) logged bench time_to_success --task reach ${ROWS:+--rows "$ROWS"} --tag "$tag$suffix" \
                      ${dry:+--task point --total-steps 8192 --shape accelerator} ;;
   reach-table) FORCE=1 COLD=1 logged table reach ;;

@@ -15,6 +15,8 @@ thread per CPU; the ratio mujoco/raw is what the env adds around the physics.
 robot–table contacts (on, the default) and without them (off: the scene in which the
 arm passed through the table, runner "<backend>-no-table"), side by side, and gives
 their ratio per batch.
+`--cost` adds XLA's cost analysis of each compiled step (FLOPs and bytes per agent step, and
+their ratio with and without the table contacts): what a GPU computes too, read on a CPU.
 `--threads 1 2 4 8 16` times the C MuJoCo backend and the raw physics on that many
 host threads each (default: one per CPU) and reports each one's parallel efficiency
 (steps/s on T threads over T × steps/s on the first count given).
@@ -68,11 +70,12 @@ def interleaved(runners: dict, batch: int, steps: int, repeats: int) -> list[dic
 
 
 def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads: int = 0, host_call: str = "",
-               table_contacts: bool = True):
+               table_contacts: bool = True, cost: bool = False):
     """(backend name, call(i)): `steps` auto-reset env steps of random actions in one jitted scan
     (`threads`: the C MuJoCo backend's host threads, 0 for one per CPU; `host_call`: how XLA
     calls its step, "" for the backend's own choice, named in the result as "mujoco-<host_call>";
-    `table_contacts` False: the Panda scene without robot–table contacts, named "<backend>-no-table")."""
+    `table_contacts` False: the Panda scene without robot–table contacts, named "<backend>-no-table";
+    `cost`: `call.cost` holds XLA's cost analysis of the compiled scan, per agent step)."""
     options = {"mujoco_threads": threads} if threads and task in PANDA else {}
     if not table_contacts:
         options["table_contacts"] = False
@@ -97,6 +100,11 @@ def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads
         state, r = run(state, jax.random.PRNGKey(1 + i))
         jax.block_until_ready(r)
 
+    if cost:
+        analysis = run.lower(state, jax.random.PRNGKey(0)).compile().cost_analysis()
+        analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
+        call.cost = {"flops_per_agent_step": float(analysis.get("flops", float("nan"))) / (batch * steps),
+                     "bytes_per_agent_step": float(analysis.get("bytes accessed", float("nan"))) / (batch * steps)}
     name = env.env.task.sim.backend if task in PANDA else "jax"
     name = f"{name}-{host_call}" if host_call else name
     return (name if table_contacts else f"{name}-no-table"), call
@@ -156,6 +164,11 @@ def ratios(rows: list[dict]) -> list[dict]:
                 row[f"{num}/{den}"] = speeds[num] / speeds[den]
         for name in (n for n in speeds if f"{n}-no-table" in speeds):  # the table contacts' cost
             row[f"{name}/{name}-no-table"] = speeds[name] / speeds[f"{name}-no-table"]
+            for what in ("flops", "bytes"):  # XLA's count per agent step, with / without them
+                costs = {r["backend"]: r.get(f"{what}_per_agent_step") for r in rows
+                         if (r["batch"], r.get("threads")) == (b, t)}
+                if costs.get(name) and costs.get(f"{name}-no-table"):
+                    row[f"{what} {name}/{name}-no-table"] = costs[name] / costs[f"{name}-no-table"]
         out.append(row)
     return out
 
@@ -210,6 +223,8 @@ def main(argv=None):
                    help="how XLA calls C MuJoCo's step, one runner each ('': the backend's choice)")
     p.add_argument("--table-contacts", nargs="+", default=["on"], choices=["on", "off"],
                    help="reach/push: the scene with the robot-table contacts (on) and/or without them (off)")
+    p.add_argument("--cost", action="store_true",
+                   help="also XLA's cost analysis (FLOPs, bytes) of each compiled step, per agent step")
     p.add_argument("--tag", default=None, help="name in the output file (default: the device)")
     p.add_argument("--out", default=str(RESULTS))
     args = p.parse_args(argv)
@@ -223,7 +238,8 @@ def main(argv=None):
     rows = []
     for b in args.batches:
         for threads in args.threads or [0]:
-            runners = dict(jax_runner(args.task, b, args.steps, be, threads, hc, tc == "on") for be in args.backend
+            runners = dict(jax_runner(args.task, b, args.steps, be, threads, hc, tc == "on", args.cost)
+                           for be in args.backend
                            for hc in (args.host_call if be == "mujoco" else [""])
                            for tc in dict.fromkeys(args.table_contacts))
             close = None
@@ -236,6 +252,7 @@ def main(argv=None):
                     close()
             for row in batch_rows:
                 row.update({"threads": threads} if threads else {})
+                row.update(getattr(runners[row["backend"]], "cost", {}))
                 if args.task in PANDA:
                     row["table_contacts"] = not row["backend"].endswith("-no-table")
                 rows.append(row)

@@ -7,8 +7,11 @@ steps, several runs at once on this machine's cores, merged into one JSON.
 A variant is a name in `VARIANTS` (the extra `train.py` options over `--algo her --task vvc`).
 Runs are started in variant order, seed by seed, `--jobs` at a time, each with `--workers`
 simulator processes (`VVC_WORKERS`); none starts after `--deadline` seconds, and one still going at
-`--kill-after` is stopped and recorded as cut. A run dir that already holds a summary is read,
-not rerun, and `--merge` takes the runs of earlier JSONs of this script (another call, another
+`--kill-after` is stopped and recorded as cut. A run dir that already holds a summary of all its
+steps is read, not rerun; one that stopped short of them (its time budget, or cut with a
+checkpoint) is resumed (`train.py --resume`, the extra options' `--time-budget` again), so a
+table longer than one call grows over calls on one machine. `--merge` takes the runs of earlier
+JSONs of this script (another call, another
 machine of the same kind): each run keeps the machine it ran on, and the JSON says which runs came
 from where. `--archive` packs the run dirs (no checkpoints) and their logs into one .tgz.
 The JSON's `curves` keep each run's learning curve: env steps, training success and, where
@@ -138,6 +141,24 @@ def _record(entry: dict, run_dir: Path, curves: dict, **more) -> dict:
     return {**entry, "result": read_run(run_dir), **more}
 
 
+def run_state(run_dir: Path) -> str:
+    """"done" (a summary of all its steps), "short" (a summary short of them, or a checkpoint
+    without a summary: resumable) or "new"."""
+    try:
+        s = json.loads((run_dir / "summary.json").read_text())
+        return "done" if s["steps"] >= s["planned_steps"] else "short"
+    except (OSError, ValueError, KeyError):
+        ckpts = run_dir / "checkpoints"
+        return "short" if ckpts.is_dir() and any(p.name.isdigit() for p in ckpts.iterdir()) else "new"
+
+
+def resume_command(run_dir: Path, extra: str) -> list[str]:
+    """`train.py --resume` of a run that stopped short, with the extra options' time budget again."""
+    opts = extra.split()
+    budget = opts[opts.index("--time-budget"):][:2] if "--time-budget" in opts else []
+    return ["train.py", "--resume", str(run_dir), *budget, "--no-progress"]
+
+
 def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after: float, total_steps, extra):
     """Run `plan` [(variant, seed)] `jobs` at a time; the runs with their results, and each run's
     learning curve by run name."""
@@ -152,14 +173,16 @@ def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after
             run_dir = out / name
             cmd = command(variant, seed, total_steps, extra) + ["--run-dir", str(run_dir), "--overwrite"]
             entry = {"variant": variant, "seed": seed, "command": "python " + shlex.join(cmd[:-3])}
-            found = _record(entry, run_dir, curves, source="run dir found")
-            if found["result"] is not None:
-                runs.append(found)
+            state = run_state(run_dir)
+            if state == "done":
+                runs.append(_record(entry, run_dir, curves, source="run dir found"))
                 continue
-            log = open(out / f"{name}.log", "w")
+            if state == "short":  # trains on from its checkpoint
+                cmd, entry = resume_command(run_dir, extra), {**entry, "resumed": True}
+            log = open(out / f"{name}.log", "a" if state == "short" else "w")
             proc = subprocess.Popen([sys.executable, *cmd], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env=env)
             live.append((entry, run_dir, proc, log, time.monotonic()))
-            print(f"[{now:6.0f} s] started {name}", flush=True)
+            print(f"[{now:6.0f} s] {'resumed' if state == 'short' else 'started'} {name}", flush=True)
         if queue and now >= deadline:
             runs += [{"variant": v, "seed": s, "result": None, "status": "not started (deadline)"} for v, s in queue]
             queue = []

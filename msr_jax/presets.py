@@ -24,11 +24,18 @@ from msr_jax.runner.devices import SHAPES
 PRESETS = ("fast", "paper")
 
 # The fast preset's accelerator shape per (algo kind, family): what changes from the CPU
-# shape. Point and VVC keep theirs (point is tiny; VVC is bound by its host simulator pool).
+# shape. Point keeps its (it is tiny), VVC's PPO its (bound by its host simulator pool).
+# VVC's SAC/HER take the authors' update ratio there, one gradient step per env step (16 per
+# vector step of 16 aircraft): on an H100 machine HER reached 54.2 % deterministic success at
+# ~256k steps with it against 7.8 % with the CPU shape's 4 (2 seeds each;
+# benchmarks/results/vvc_ab-her-nvidia-h100-80gb-hbm3.json). On 2 CPU cores a gradient step on
+# VVC's batch of 1024 takes ~30 ms, so 16 a vector step are 4x the CPU shape's wall time per env
+# step (docs/tasks.md, row 14).
 ACCELERATOR = {
     ("ppo", "panda"): dict(num_envs=4096, n_steps=32, minibatch_size=16_384, chunk_steps=4096 * 32 * 8),
     ("sac", "panda"): dict(num_envs=512, updates_per_step=8, batch_size=2048, learning_starts=10_240,
                            chunk_steps=512 * 200),
+    ("sac", "vvc"): dict(updates_per_step=16),
 }
 # MSR in the fast preset's SAC/HER on Panda, both shapes: the paper's N = 16 perturbations on an
 # unbiased eighth of each batch (CPU 32 of 256 rows, accelerator 256 of 2048, the paper's batch;

@@ -42,6 +42,10 @@ def _code(key: str, shape: str) -> str:
                        for t in ("reach", "push"))
         assert reach == push, key  # one row for both tasks
         return " ".join(str(v) for v in reach)
+    if key == "sac.vvc":
+        values = {Experiment.from_preset(a, "vvc", shape=shape).algo.updates_per_step for a in ("sac", "her")}
+        assert len(values) == 1
+        return str(values.pop())
     if key.endswith(".total_steps"):
         algo = key.split(".")[0]
         return " / ".join(str(Experiment.from_preset(algo, t, shape=shape).algo.total_steps) for t in ("reach", "push"))

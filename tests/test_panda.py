@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 
 import jax
 import jax.numpy as jnp
@@ -197,7 +198,7 @@ def _pairs(m):
     return out
 
 
-ROBOT_TABLE = {frozenset((g, "table")) for g in ("link5", "link6", "link7", "hand", "fingers")}
+ROBOT_TABLE = {frozenset((g, "tabletop")) for g in ("link5", "link6", "link7", "hand", "fingers")}
 CUBE_PAIRS = {frozenset(p) for p in (("fingers", "object"), ("table", "object"), ("floor", "object"))}
 
 
@@ -207,12 +208,13 @@ def test_collision_pairs_and_friction():
     m = mujoco.MjModel.from_xml_path(panda.xml_path("push"))
     assert _pairs(m) == CUBE_PAIRS | ROBOT_TABLE
     fr = lambda a, b: max(m.geom(a).friction[0], m.geom(b).friction[0])  # noqa: E731  (MuJoCo: max)
-    assert fr("fingers", "object") == pytest.approx(0.5)
-    assert fr("table", "object") == pytest.approx(0.25)
-    # PyBullet's products: fingers 1.0 x table 0.5, links 0.5 x table 0.5
-    assert fr("fingers", "table") == pytest.approx(0.5)
-    for g in ("link5", "link6", "link7", "hand"):
-        assert fr(g, "table") == pytest.approx(0.25)
+    condim = lambda a, b: max(m.geom(a).condim[0], m.geom(b).condim[0])  # noqa: E731  (MuJoCo: max)
+    assert fr("fingers", "object") == pytest.approx(0.5) and condim("fingers", "object") == 3
+    assert fr("table", "object") == pytest.approx(0.25) and condim("table", "object") == 3
+    # the robot against the table top: a half-space, frictionless (one constraint row a contact)
+    assert m.geom("tabletop").type[0] == mujoco.mjtGeom.mjGEOM_PLANE and m.geom("tabletop").pos[2] == 0.0
+    for g in ("link5", "link6", "link7", "hand", "fingers"):
+        assert condim(g, "tabletop") == 1
     assert m.body("object").mass[0] == pytest.approx(1.0)
     np.testing.assert_allclose(m.geom("object").size, (0.02, 0.02, 0.02))
     assert m.jnt_type[m.joint("object").id] == mujoco.mjtJoint.mjJNT_FREE
@@ -220,6 +222,7 @@ def test_collision_pairs_and_friction():
     old = {t: mujoco.MjModel.from_xml_string(model.mjcf(t, table_contacts=False)) for t in ("reach", "push")}
     assert _pairs(old["reach"]) == set() and _pairs(old["push"]) == CUBE_PAIRS
     assert old["reach"].opt.iterations == 1 and old["push"].opt.iterations == m.opt.iterations == 10
+    assert (reach_m.opt.iterations, reach_m.opt.ls_iterations) == model.SOLVER_REACH[:2]
 
 
 def _lowest_points(m, q):
@@ -634,11 +637,31 @@ def test_the_arm_rests_on_the_table_top(task, backend, pressed):
     assert depth.max() < PENETRATION_TOL  # ... and none went through it
     ee = out["obs"][..., :3]
     over = _over_table(ee[..., :2])
-    assert over.mean() > 0.8 and ee[..., 2][over].min() > -PENETRATION_TOL
-    # past the table's edge the arm does go below its top (a box, not a plane)
-    assert (ee[:, OFF_EDGE, 2].min(0) < -0.1).all()
+    # the hand is held over the table most of the time (it slides on the top, which is frictionless
+    # for the robot), and never below the top: past the table's edge neither, a half-space
+    assert over.mean() > 0.7 and ee[..., 2].min() > -PENETRATION_TOL
     assert not over[-1, OFF_EDGE].any()
     assert np.isfinite(out["qvel"]).all() and np.abs(out["obs"][..., 3:6]).max() < 5.0
+
+
+def test_reachs_few_solver_iterations_follow_the_converged_path():
+    """Reach's solver (SOLVER_REACH: 3 Newton iterations, 2 line-search steps) presses the arm onto
+    the table along the path of 30 iterations and 50 line-search steps, where 2 iterations stray."""
+    def ee_path(iterations, ls):
+        xml = re.sub(r'iterations="\d+" ls_iterations="\d+"', f'iterations="{iterations}" ls_iterations="{ls}"',
+                     model.mjcf("reach"), count=1)
+        m = mujoco.MjModel.from_xml_string(xml)
+        q, d = _held_through_the_scene(m, steps=25), mujoco.MjData(m)
+        out = np.empty(q.shape[:2] + (3,))
+        for idx in np.ndindex(*q.shape[:2]):
+            d.qpos[:] = q[idx]
+            mujoco.mj_kinematics(m, d)
+            out[idx] = d.site_xpos[m.site("ee").id]
+        return out
+
+    converged = ee_path(30, 50)
+    assert np.abs(ee_path(*model.SOLVER_REACH[:2]) - converged).max() < 1e-4
+    assert np.abs(ee_path(2, 2) - converged).max() > 1e-3
 
 
 def test_both_backends_rest_the_arm_alike(pressed):

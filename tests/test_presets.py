@@ -61,6 +61,9 @@ def test_the_paper_preset_and_the_small_tasks_have_one_shape(algo):
     for task, preset in (("reach", "paper"), ("vvc", "paper"), ("point", "fast"), ("vvc", "fast")):
         cpu = Experiment.from_preset(algo, task, preset, platform="cpu")
         gpu = Experiment.from_preset(algo, task, preset, platform="tpu")
+        if (task, preset) == ("vvc", "fast") and algo != "ppo":  # the authors' update ratio on an accelerator
+            assert (cpu.algo.updates_per_step, gpu.algo.updates_per_step) == (4, 16) == (4, gpu.algo.num_envs)
+            gpu = dataclasses.replace(gpu, algo=dataclasses.replace(gpu.algo, updates_per_step=4))
         assert cpu.algo == gpu.algo, (task, preset)
     paper = Experiment.from_preset(algo, "reach", "paper", platform="gpu").algo
     assert paper.num_envs == (16 if algo == "ppo" else 1)  # Tables 4 and 5

@@ -119,3 +119,22 @@ def test_runs_are_read_from_their_dirs_and_a_second_call_reuses_them(tmp_path):
     assert {p: p.stat().st_mtime for p in out.glob("*/summary.json")} == stamp
     assert all(r["source"] == "run dir found" for r in again["runs"])
     assert again["table"] == data["table"] and again["curves"] == data["curves"]
+
+
+@pytest.mark.slow
+def test_a_run_that_stopped_short_resumes_on_the_next_call_and_one_that_finished_is_read(tmp_path):
+    """A table longer than one call: a run its time budget stopped trains on from its checkpoint when
+    the step is called again, until it has all its steps; a finished one is only read."""
+    out, js = tmp_path / "ab", tmp_path / "ab.json"
+    argv = ["--variants", "ours", "--seeds", "1", "--jobs", "1", "--workers", "1",
+            "--extra", TINY + " --checkpoint-every 1 --time-budget 0.0001", "--out", str(out), "--json", str(js)]
+    vvc_ab.main(argv)  # the budget stops it after its first chunk of 64 steps
+    first = json.loads(js.read_text())["runs"][0]
+    assert first["result"]["steps"] == 64 and vvc_ab.run_state(out / "ours-s0") == "short"
+    vvc_ab.main(argv)  # resumed: its second chunk, and it is done
+    again = json.loads(js.read_text())["runs"][0]
+    assert again["resumed"] and again["result"]["steps"] == 128 and vvc_ab.run_state(out / "ours-s0") == "done"
+    assert "--resume" in " ".join(vvc_ab.resume_command(out / "ours-s0", TINY + " --time-budget 6"))
+    assert vvc_ab.resume_command(out / "ours-s0", "--time-budget 6 --eval-every 1")[3:5] == ["--time-budget", "6"]
+    vvc_ab.main(argv)
+    assert json.loads(js.read_text())["runs"][0]["source"] == "run dir found"

@@ -77,6 +77,11 @@ SOLREF_LIMIT = (2 * TIMESTEP, 1.0)  # joint-limit constraint: stiff (MuJoCo's mi
 # (Reach without table contacts) is given that one step.
 SOLVER = (10, 8, 1e-6)
 SOLVER_NO_CONTACTS = (1, 4, 1e-6)
+# Reach's arm against the table top alone: its frictionless contacts on a half-space converge in
+# three Newton steps: the held actions that press the arm onto the table follow the path of 30
+# iterations (50 line-search steps) to 0.0 mm with 3 and 2 (2 iterations: 5 mm off, 1: unstable;
+# tests/test_panda.py). MJX runs every line-search step of every row, so both count.
+SOLVER_REACH = (3, 2, 1e-6)
 # Armature (reflected rotor inertia) per joint, kg·m²: evens out the joint-space
 # inertia over configurations so one set of servo gains is stable everywhere.
 ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1)
@@ -134,13 +139,23 @@ def _body_frame(a, d, alpha):
 # Collision bits. Two geoms collide where one's contype shares a bit with the
 # other's conaffinity: bit CUBE is set in the contype of what touches the cube
 # (fingers, table, floor) and in the cube's conaffinity; bit TABLE in the contype
-# of the robot geoms that can reach the table and in the table's conaffinity.
+# of the robot geoms that can reach the table and in the table top's conaffinity.
 # So MuJoCo (and MJX, whose cost grows with every pair) checks exactly
-# fingers–cube, cube–table, cube–floor and TABLE_GEOMS–table; no self-collision
+# fingers–cube, cube–table, cube–floor and TABLE_GEOMS–table top; no self-collision
 # (PyBullet's default, which panda-gym keeps). Links 1-4 stay above the table top
 # while these stay on it (tests/test_panda.py samples it), so they need no contact;
 # the robot has none with the floor, 40 cm down beside or behind the table, far
 # from every goal.
+# The robot meets the table top as a half-space (a plane at z = 0) with frictionless
+# contacts (condim 1): MJX computes every candidate contact at every step, touching or
+# not, and a capsule against a box goes through its general convex collision, where
+# against a plane it is a closed form; one constraint row a contact instead of four.
+# At batch 1024 on 2 CPU cores that took MJX Reach with the contacts from 0.40x the speed
+# without them to 0.87x (XLA's FLOPs per step 2.34x -> 1.37x), Push from 0.71x to 0.90x
+# (1.59x -> 1.16x): benchmarks/results/throughput-*-table-contacts-cost.json. Beyond
+# the table's edge the arm now stops at the top's height too, where panda-gym's
+# falls past it: no goal lies there. The cube keeps the table box (it can be pushed
+# off the edge) and its friction.
 CUBE_BIT, TABLE_BIT = 2, 4
 TABLE_GEOMS = ("link5", "link6", "link7", "hand", "fingers")
 
@@ -158,17 +173,18 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
     cube = CUBE_BIT if push else 0
     table_bit = TABLE_BIT if table_contacts else 0
     env_col = _col(cube)
-    table_col = _col(cube, table_bit)
+    table_col = _col(cube)
 
     def robot_col(name):
-        return _col((cube if name == "fingers" else 0) | (table_bit if name in TABLE_GEOMS else 0))
+        col = _col((cube if name == "fingers" else 0) | (table_bit if name in TABLE_GEOMS else 0))
+        return col + (' condim="1"' if table_contacts and name in TABLE_GEOMS else "")
 
     link_fr = f'friction="{FRICTION_LINK} 0.005 0.0001"'
     L = []
     a = L.append
     a(f'<mujoco model="panda_{task}">')
     a('  <compiler angle="radian" autolimits="true" fusestatic="true"/>')
-    it, ls_it, tol = SOLVER if push or table_contacts else SOLVER_NO_CONTACTS
+    it, ls_it, tol = SOLVER if push else SOLVER_REACH if table_contacts else SOLVER_NO_CONTACTS
     a(
         f'  <option timestep="{TIMESTEP}" integrator="{INTEGRATOR}" gravity="0 0 -9.81" '
         f'iterations="{it}" ls_iterations="{ls_it}" tolerance="{tol}"/>'
@@ -181,6 +197,9 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
       f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
     a(f'    <geom name="table" type="box" pos="{_f(TABLE_POS)}" size="{_f(TABLE_HALF)}" {table_col} '
       f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.6 0.5 0.4 1"/>')
+    if table_contacts:  # the table top, for the robot: a half-space (see TABLE_BIT)
+        a(f'    <geom name="tabletop" type="plane" pos="{_f((TABLE_POS[0], TABLE_POS[1], 0.0))}" '
+          f'size="{_f((TABLE_HALF[0], TABLE_HALF[1], 0.1))}" {_col(0, TABLE_BIT)} condim="1" rgba="0 0 0 0"/>')
     a(f'    <body name="link0" pos="{_f(BASE_POS)}">')
     a('      <geom name="link0_vis" type="cylinder" size="0.06 0.07" pos="0 0 0.07"/>')
     indent = "      "
