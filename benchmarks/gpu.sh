@@ -55,7 +55,8 @@
 # runs every step so, on a CPU): its training runs take the accelerator's defaults (--shape
 # accelerator: MJX, the worst-case search, the accelerator's envs, updates and batches) at a few
 # envs and steps, and its timings one repeat of the smallest size. A dry step's options come last
-# on its command lines, so they win over the step's own. What a dry step writes is no result.
+# on its command lines, so they win over the step's own; its default runs keep the compile cache
+# (default-runs and panda-speed share their programs). What a dry step writes is no result.
 # The steps that time a row whose task only names what they time (compile-time, time-to-success,
 # msr-sampler, vs-brax) run it on point when dry; default-runs and the table steps keep their task.
 # Everything it writes goes to OUT_DIR in at most 8 files (what a device call brings back):
@@ -114,7 +115,8 @@ panda_speed() {
     --cost --tag "$tag-table-contacts-cost" $tiny_timing
   local runs=("ppo" "her")
   [ -n "$dry" ] && runs=("ppo $tiny_ppo" "her $tiny_sac")
-  bench default_runs --task reach --runs "${runs[@]}" --timeout 240 --tag "$tag-panda-speed" ${dry:+--timeout 600}
+  bench default_runs --task reach --runs "${runs[@]}" --timeout 240 --tag "$tag-panda-speed" \
+    ${dry:+--timeout 600 --cache}
   bench time_to_success --task reach --rows ppo,her --tag "$tag-panda-speed" \
     ${dry:+--task point --total-steps 8192 --shape accelerator}
 }
@@ -130,7 +132,7 @@ default_runs() {
   local runs=("ppo" "her" "her --msr")
   [ -n "$dry" ] && runs=("ppo $tiny_ppo" "her $tiny_sac" "her --msr $tiny_sac")
   [ -n "${RUNS:-}" ] && IFS=';' read -ra runs <<< "$RUNS"
-  bench default_runs --task reach --runs "${runs[@]}" --timeout 240 --tag "$tag$suffix" ${dry:+--timeout 600}
+  bench default_runs --task reach --runs "${runs[@]}" --timeout 240 --tag "$tag$suffix" ${dry:+--timeout 600 --cache}
 }
 msr_sampler() {  # no MSR, uniform MSR and adversarial MSR (K = 1) on Reach, 5 seeds each, warm cache
   local runs=() algo seeds="--num-seeds 5${dry:+ $tiny_sac --num-seeds 1}" task=${dry:+point}

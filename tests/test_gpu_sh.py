@@ -63,8 +63,14 @@ def test_every_step_has_a_dry_run_here():
     assert set(_steps()) == set(BRINGS)
 
 
+# default-runs and panda-speed run the same train.py commands: on one worker, the second takes the
+# first's programs from the compile cache.
+SHARED = {"default-runs": "reach-default-runs", "panda-speed": "reach-default-runs"}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("step", _steps())
+@pytest.mark.parametrize("step", [pytest.param(s, marks=pytest.mark.xdist_group(SHARED[s])) if s in SHARED else s
+                                  for s in _steps()])
 def test_each_step_runs_dry_on_this_machine(tmp_path, step):
     """`DRY=1 gpu.sh STEP`: the step at a tiny size with the accelerator's defaults, to its files."""
     out = tmp_path / "out"

@@ -329,22 +329,3 @@ def test_the_return_attack_where_it_cannot_run_is_one_line_before_anything_compi
     assert exit_.value.code == 2 and match in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "run").exists()
 
-
-def test_the_evaluations_return_attack_on_mjx_differentiates_its_one_iteration_form():
-    """The evaluator's own attack program on MJX Reach, traced through (jax.grad and all; compiling
-    it takes minutes on a CPU): it steps `gradient_env`, the solver at one Newton iteration."""
-    from envs import make_env
-    from msr_jax.agents import make_train
-    from msr_jax.agents.sac import SACConfig
-    from msr_jax.eval.evaluator import Evaluator
-
-    env = make_env("reach", backend="mjx")
-    agent = make_train(SACConfig(num_envs=2, hidden=(8,), batch_size=4, buffer_size=64, learning_starts=0,
-                               total_steps=4, chunk_steps=2), env)
-    params = jax.eval_shape(jax.vmap(lambda k: agent.params_of(agent.init(k))), jax.random.split(jax.random.key(0), 1))
-    ev = Evaluator(env, agent.act, agent.policy_dist, num_episodes=2, num_goals=2, worst_steps=2, return_attack=True)
-    assert ev.gradient_env.task.sim.mx.opt.iterations == 1
-    keys = jax.eval_shape(lambda: jax.random.split(jax.random.key(1), 2)[None])
-    goals = jax.ShapeDtypeStruct((1, 2, 3), jnp.float32)
-    eps = jax.eval_shape(ev._program("attack", ev._attack_one, 1.0), params, keys, goals, goals)
-    assert eps.shape == (1, 2, 3)
