@@ -43,7 +43,11 @@
 #   vvc-ab-2   the same for MSR-HER (ours, the authors' rules, their goal-box clamp) and GC-SAC
 #   vvc-utd    HER on VVC, ours against one gradient step per env step alone (ours, utd1): a short call
 #   vvc-ab-utd HER on VVC at one gradient step per env step: ours, the terminal timeout, SB3's relabelling
-#              and all of the authors' rules (utd1, timeout_utd1, relabel_sb3_utd1, flycraft_utd1)
+#              and all of the authors' rules (utd1, timeout_utd1, relabel_sb3_utd1, flycraft_utd1), and the
+#              CPU shape's 4 per vector step (utd4); a run its time budget (TB) stops resumes on the next
+#              call of the step on the same machine, so SEEDS=3 TOTAL=500000 grows over calls
+# On an accelerator the fast preset's VVC HER already takes one gradient step per env step: there
+# `ours` is `utd1`, and `utd4` is the CPU shape's ratio.
 #   vvc-her    HER and MSR-HER on VVC at one gradient step per env step (utd1, msr_utd1), SEEDS seeds
 #              (default 3) of TOTAL steps (default 1e6), WORKERS simulator processes each (default 2),
 #              deterministic success every EVAL_EVERY chunks of 8,000 steps (default 32)
@@ -190,7 +194,7 @@ case $step in
   vvc-ab-1) ab her ours timeout relabel_sb3 relabel_sb3_scaled goal_input flycraft utd1 ;;
   vvc-ab-2) ab msr msr msr_flycraft msr_no_widen sac ;;
   vvc-utd) ab utd ours utd1 ;;
-  vvc-ab-utd) ab utd-base utd1 timeout_utd1 relabel_sb3_utd1 flycraft_utd1 ;;
+  vvc-ab-utd) ab utd-base utd1 timeout_utd1 relabel_sb3_utd1 flycraft_utd1 utd4 ;;
   vvc-her) TOTAL=${TOTAL:-1000000} WORKERS=${WORKERS:-2} EVAL_EVERY=${EVAL_EVERY:-32} ab her-utd1 utd1 msr_utd1 ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac

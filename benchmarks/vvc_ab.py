@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 BASE = "--algo her --task vvc"
 FLYCRAFT = "--vvc.timeout terminate --vvc.relabel sb3 --vvc.goal-input flycraft"  # all of the authors' rules
 UTD1 = "--algo.updates-per-step 16"  # one gradient step per env step, as the paper's single env
+# (the fast preset's own on an accelerator; on a CPU it makes 4 per vector step, `utd4`)
 # name -> the options over BASE (and over the fast preset's defaults) that make the variant.
 VARIANTS = {
     "ours": "",
@@ -48,6 +49,7 @@ VARIANTS = {
     "flycraft": FLYCRAFT,
     "flycraft_bug": FLYCRAFT.replace("relabel sb3", "relabel sb3_scaled"),
     "utd1": UTD1,
+    "utd4": "--algo.updates-per-step 4",
     "timeout_utd1": f"--vvc.timeout terminate {UTD1}",
     "relabel_sb3_utd1": f"--vvc.relabel sb3 {UTD1}",
     "flycraft_utd1": f"{FLYCRAFT} {UTD1}",
