@@ -29,7 +29,7 @@
               <body name="link5" pos="-0.0825 0.384 0" quat="0.7071067812 -0.7071067812 0 0" gravcomp="1">
                 <inertial pos="0 0.04 -0.12" mass="3.0" diaginertia="0.0325 0.025525 0.013025"/>
                 <joint name="joint5" type="hinge" axis="0 0 1" range="-2.8973 2.8973" armature="0.1" solreflimit="0.016 1" actuatorgravcomp="true" actuatorfrcrange="-12.0 12.0"/>
-                <geom name="link5" type="capsule" fromto="0 0 -0.26 0 0 0" size="0.05" contype="4" conaffinity="0" condim="1" friction="0.25 0.005 0.0001"/>
+                <geom name="link5" type="capsule" fromto="0 0 -0.26 0 0 0" size="0.05"/>
                 <body name="link6" pos="0 0 0" quat="0.7071067812 0.7071067812 0 0" gravcomp="1">
                   <inertial pos="0.04 0 0" mass="1.3" diaginertia="0.002394166667 0.004214166667 0.004441666667"/>
                   <joint name="joint6" type="hinge" axis="0 0 1" range="-0.0175 3.7525" armature="0.1" solreflimit="0.016 1" actuatorgravcomp="true" actuatorfrcrange="-120.0 120.0"/>
