@@ -198,7 +198,7 @@ def _pairs(m):
     return out
 
 
-ROBOT_TABLE = {frozenset((g, "tabletop")) for g in ("link6", "link7", "hand", "fingers")}
+ROBOT_TABLE = {frozenset((g, "tabletop")) for g in ("link6", "hand", "fingers")}
 CUBE_PAIRS = {frozenset(p) for p in (("fingers", "object"), ("table", "object"), ("floor", "object"))}
 
 
@@ -213,7 +213,7 @@ def test_collision_pairs_and_friction():
     assert fr("table", "object") == pytest.approx(0.25) and condim("table", "object") == 3
     # the robot against the table top: a half-space, frictionless (one constraint row a contact)
     assert m.geom("tabletop").type[0] == mujoco.mjtGeom.mjGEOM_PLANE and m.geom("tabletop").pos[2] == 0.0
-    for g in ("link6", "link7", "hand", "fingers"):
+    for g in ("link6", "hand", "fingers"):
         assert condim(g, "tabletop") == 1
     assert m.body("object").mass[0] == pytest.approx(1.0)
     np.testing.assert_allclose(m.geom("object").size, (0.02, 0.02, 0.02))
@@ -240,15 +240,17 @@ def _lowest_points(m, q):
 
 
 def test_links_without_table_contacts_stay_above_the_table_top():
-    """Links 1-5 have no table contact: wherever the geoms that have one are above the
-    table top, so are they (20 000 uniform joint configurations; link 5 by 4 mm at the least)."""
+    """Links 1-5 and 7 have no table contact: wherever the geoms that have one are above the
+    table top, so are they (20 000 uniform joint configurations; link 5 by 4 mm at the least,
+    link 7 by 11 mm)."""
     m = mujoco.MjModel.from_xml_path(panda.xml_path("reach"))
     low = _lowest_points(m, np.random.default_rng(0).uniform(LO, HI, (20_000, 7)))
     touching = [m.geom(n).id for n in model.TABLE_GEOMS]
-    others = [m.geom(f"link{i}").id for i in range(1, 6)]
+    others = [m.geom(f"link{i}").id for i in (1, 2, 3, 4, 5, 7)]
     allowed = (low[:, touching] >= 0).all(1)
     assert allowed.sum() > 5_000
-    assert low[allowed][:, others[:4]].min() > 0.02 and low[allowed][:, others[4]].min() > 0.003
+    above = low[allowed]
+    assert above[:, others[:4]].min() > 0.02 and above[:, others[4]].min() > 0.003 and above[:, others[5]].min() > 0.01
     assert low[:, touching].min() < -0.3  # the sample does reach far below the table top
 
 

@@ -142,7 +142,7 @@ def _body_frame(a, d, alpha):
 # of the robot geoms that can reach the table and in the table top's conaffinity.
 # So MuJoCo (and MJX, whose cost grows with every pair) checks exactly
 # fingers–cube, cube–table, cube–floor and TABLE_GEOMS–table top; no self-collision
-# (PyBullet's default, which panda-gym keeps). Links 1-5 stay above the table top
+# (PyBullet's default, which panda-gym keeps). Links 1-5 and 7 stay above the table top
 # while these stay on it (tests/test_panda.py samples it), so they need no contact;
 # the robot has none with the floor, 40 cm down beside or behind the table, far
 # from every goal.
@@ -151,13 +151,13 @@ def _body_frame(a, d, alpha):
 # not, and a capsule against a box goes through its general convex collision, where
 # against a plane it is a closed form; one constraint row a contact instead of four.
 # At batch 1024 on 2 CPU cores that took MJX Reach with the contacts from 0.42x the speed
-# without them to 0.73x (XLA's FLOPs per step 2.34x -> 1.31x), Push from 0.71x to 0.99x
-# (1.59x -> 1.13x): benchmarks/results/throughput-*-table-contacts-cost.json. Beyond
+# without them to 0.79x (XLA's FLOPs per step 2.34x -> 1.26x), Push from 0.71x to 0.94x
+# (1.59x -> 1.10x): benchmarks/results/throughput-*-table-contacts-cost.json. Beyond
 # the table's edge the arm now stops at the top's height too, where panda-gym's
 # falls past it: no goal lies there. The cube keeps the table box (it can be pushed
 # off the edge) and its friction.
 CUBE_BIT, TABLE_BIT = 2, 4
-TABLE_GEOMS = ("link6", "link7", "hand", "fingers")
+TABLE_GEOMS = ("link6", "hand", "fingers")
 
 
 def _col(contype: int, conaffinity: int = 0) -> str:

@@ -37,7 +37,7 @@
                   <body name="link7" pos="0.088 0 0" quat="0.7071067812 0.7071067812 0 0" gravcomp="1">
                     <inertial pos="0 0 0.08" mass="0.2" diaginertia="0.000333333333 0.000333333333 0.000333333333"/>
                     <joint name="joint7" type="hinge" axis="0 0 1" range="-2.8973 2.8973" armature="0.1" solreflimit="0.016 1" actuatorgravcomp="true" actuatorfrcrange="-120.0 120.0"/>
-                    <geom name="link7" type="capsule" fromto="0 0 0 0 0 0.107" size="0.04" contype="4" conaffinity="0" condim="1" friction="0.25 0.005 0.0001"/>
+                    <geom name="link7" type="capsule" fromto="0 0 0 0 0 0.107" size="0.04"/>
                     <body name="hand" pos="0 0 0.107" quat="0.9238795325 0 0 -0.3826834324" gravcomp="1">
                       <inertial pos="0 0 0.0476039604" mass="1.01" diaginertia="0.004730166667 0.001321416667 0.00401475"/>
                       <geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033" contype="4" conaffinity="0" condim="1" friction="0.25 0.005 0.0001"/>
