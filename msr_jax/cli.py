@@ -74,6 +74,7 @@ class _FirstPass(argparse.ArgumentParser):
 def _defaults(argv):
     """The `Train` whose values --algo, --task, --preset, --shape, --backend, --msr and --resume
     make the defaults of the rest."""
+    from msr_jax import config_json
     from msr_jax import experiment as ex
 
     Train = options()
@@ -83,7 +84,7 @@ def _defaults(argv):
     p.add_argument("--msr", action="store_true")
     a, _ = p.parse_known_args(argv)
     if a.resume is not None:
-        exp = ex.load(a.resume, for_resume=True)
+        exp = config_json.load(a.resume, for_resume=True)
         return Train(algorithm=exp.algo_name, resume=a.resume,
                      exp=exp.with_run(run_dir=a.resume, overwrite=False, progress=True))
     exp = ex.Experiment.from_preset(a.algo or "her", a.task or "point", a.preset or "fast", msr=a.msr,
@@ -138,11 +139,14 @@ def _main(argv: list) -> dict:
     import envs
 
     envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
+    from msr_jax import config_json
     from msr_jax import experiment as ex
     from msr_jax.runner import compile_cache, distributed
     from msr_jax.runner.checkpoint import CheckpointError
+    from msr_jax.runner.config import Sweep
     from msr_jax.runner.devices import check_devices
-    from msr_jax.runner.loop import RunIOError, TrainingDiverged, newest_checkpoint, open_run_dir, refuse_shorter, run
+    from msr_jax.runner.loop import TrainingDiverged, run
+    from msr_jax.runner.rundir import RunIOError, newest_checkpoint, open_run_dir, refuse_shorter
 
     signals.check()
     signals.phase("parsing the options")
@@ -172,8 +176,9 @@ def _main(argv: list) -> dict:
         # A reproduce run dir resumed here keeps its record and its rows (a row beside its twin,
         # an ablation's values): each reported apart, as reproduce does.
         made_by = _reproduce_record(exp.run.run_dir) if resume else {}
-        return run(agent, env, exp.run, config=ex.to_json(exp, **made_by), resume=resume, lock=lock,
-                   msr_hp=exp.msr_hparams(env.spec), **_layout(made_by))
+        sweep = Sweep(msr_hp=exp.msr_hparams(env.spec), **_layout(made_by))
+        config = config_json.to_json(exp, **made_by)
+        return run(agent, env, exp.run, config=config, resume=resume, lock=lock, sweep=sweep)
     except signals.Interrupted as sig:
         sig.note = sig.note or (_untouched(exp.run.run_dir, resume) if lock is not None else None)
         raise

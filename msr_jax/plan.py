@@ -27,14 +27,15 @@ import tyro
 from envs import make_env
 from envs.registry import TASKS, task_info
 from msr_jax.agents.common import stack_msr_hparams
+from msr_jax.config_json import from_json, to_json
 from msr_jax.eval.table import PAPER, RowResult, paper_note
-from msr_jax.experiment import ALGOS, Experiment, from_json, make_agent, paper_name, rounded_steps, to_json
+from msr_jax.experiment import ALGOS, Experiment, make_agent, paper_name, rounded_steps
 from msr_jax.msr import MSRConfig
-from msr_jax.runner.config import RunConfig
+from msr_jax.runner.config import RunConfig, Sweep
 from msr_jax.runner.devices import device_tag, shape_for
 from msr_jax.runner.jsonable import to_jsonable
-from msr_jax.runner.loop import heatmap_name
 from msr_jax.runner.loop import run as run_loop
+from msr_jax.runner.summary import heatmap_name
 
 # Row id -> (algorithm, MSR on, the paper's name), in the table's order.
 ROWS = {f"{algo}{'-msr' if msr else ''}": (algo, msr, paper_name(algo, msr))
@@ -168,6 +169,11 @@ class RunPlan:
     def run_dir(self) -> Path:
         return Path(self.exp.run.run_dir)
 
+    def sweep(self, exp: Experiment) -> Sweep:
+        """What tells apart the runs of this plan's program, for the run loop."""
+        return Sweep(msr_hp=exp.msr_hparams(self.env.spec), seed_index=self.seed_index,
+                     heatmap_seeds=self.heatmap_seeds, groups=self.groups)
+
     def status(self, force: bool) -> str:
         """'done' (summary.json written), 'partial' (has a checkpoint) or 'new'; refuses a
         dir whose run had other settings unless `force`."""
@@ -203,8 +209,7 @@ class RunPlan:
         exp = self.exp.with_run(overwrite=not resume)
         try:
             run_loop(make_agent(exp, self.env), self.env, exp.run, config=to_json(exp, reproduce=self.spec),
-                     resume=resume, msr_hp=exp.msr_hparams(self.env.spec), seed_index=self.seed_index,
-                     heatmap_seeds=self.heatmap_seeds, groups=self.groups, again=AGAIN)
+                     resume=resume, sweep=self.sweep(exp), again=AGAIN)
         finally:
             self.env.close()
 

@@ -164,13 +164,14 @@ def test_nothing_that_verifies_is_one_line_and_deletes_nothing(tmp_path):
 def test_a_checkpoint_from_before_digests_restores_and_stays_accepted(tmp_path):
     # tests/data/v1-run: HER on point (8 envs, 1000 env steps a chunk, learning_starts 200,
     # buffer 512 = 64 rows per env, horizon 50) stopped after chunk 1, with no digest.
-    from msr_jax import experiment
-    from msr_jax.runner import loop as run
+    from msr_jax import config_json, experiment
+    from msr_jax.agents.common import seed_map
+    from msr_jax.runner.config import Sweep
 
     shutil.copytree(ROOT / "tests" / "data" / "v1-run", tmp_path / "v1")
-    exp = experiment.load(tmp_path / "v1")
+    exp = config_json.load(tmp_path / "v1")
     agent, env = experiment.build(exp)
-    like = jax.eval_shape(run.seed_map(agent.init, env.vmappable), run._run_keys(1, None)(exp.run.seed))
+    like = jax.eval_shape(seed_map(agent.init, env.vmappable), Sweep().keys(1)(exp.run.seed))
     ckpt = Checkpointer(tmp_path / "v1")
     assert ckpt.verify(1) is None and ckpt.latest_verified() == 1
     state, chunk = ckpt.restore(like)
@@ -207,14 +208,14 @@ def test_a_checkpoint_of_another_shape_is_said_to_misfit_the_config_not_to_be_co
 FULL_DISK = """
 import resource, signal, sys
 import numpy as np
-from msr_jax.runner import loop
+from msr_jax.runner import rundir
 from msr_jax.runner.checkpoint import Checkpointer
 ckpt = Checkpointer(sys.argv[1])
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (2000, resource.RLIM_INFINITY))
 try:
-    loop._io(ckpt.save, 1, {"a": np.arange(100_000.0)}, what="checkpoint 1")
-except loop.RunIOError as err:
+    rundir.guarded(ckpt.save, 1, {"a": np.arange(100_000.0)}, what="checkpoint 1")
+except rundir.RunIOError as err:
     print(err)
 """
 

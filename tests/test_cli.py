@@ -106,9 +106,9 @@ def test_a_run_dir_holding_a_run_is_not_overwritten(tmp_path):
 def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_path, capsys, monkeypatch):
 
     import train
-    from msr_jax.runner import loop
+    from msr_jax.runner import background
 
-    result = loop.Compiling.result
+    result = background.Compiling.result
 
     def said_when_run(self):  # the chunk's executable, printing a line when it starts to run
         chunk = result(self)
@@ -119,7 +119,7 @@ def test_a_plain_log_shows_each_phase_the_steps_that_run_and_an_inert_msr(tmp_pa
 
         return run
 
-    monkeypatch.setattr(loop.Compiling, "result", said_when_run)
+    monkeypatch.setattr(background.Compiling, "result", said_when_run)
     from envs.core import GoalEnv
 
     counts = {"worker_deaths": 2, "hangs": 1, "restarts": 3}  # what a host env would count

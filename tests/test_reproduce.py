@@ -22,9 +22,11 @@ from flax import serialization
 
 from msr_jax import plan as pl
 from msr_jax import reproduce as rp
+from msr_jax.config_json import from_json, to_json
 from msr_jax.eval import table as tb
-from msr_jax.experiment import Experiment, build, from_json, to_json
+from msr_jax.experiment import Experiment, build
 from msr_jax.msr import MSRConfig
+from msr_jax.runner.config import Sweep
 from msr_jax.runner.loop import run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -402,7 +404,7 @@ def test_the_twins_msr_off_half_is_the_plain_row(twin, tmp_path):
     exp = (Experiment.from_preset("ppo", "point", "fast").with_algo(total_steps=6000, chunk_steps=8192)
            .with_run(run_dir=str(plain), num_seeds=4, eval_episodes=50, continuity_goals=0, progress=False))
     agent, env = build(exp)
-    run(agent, env, exp.run, seed_index=(0, 1, 0, 1))
+    run(agent, env, exp.run, sweep=Sweep(seed_index=(0, 1, 0, 1)))
     ours = serialization.msgpack_restore((out / "runs" / "ppo+ppo-msr" / "params.msgpack").read_bytes())
     ref = serialization.msgpack_restore((plain / "params.msgpack").read_bytes())
     for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):

@@ -216,12 +216,12 @@ def test_ctrl_c_in_the_final_evaluation_exits_130_and_resume_total_steps_trains_
     assert out["resumed_at_chunk"] == 2 and out["steps"] == 32768
     _same_run(full_runs("ppo"), tmp_path / "r")
     assert json.loads((tmp_path / "r" / "config.json").read_text())["experiment"]["algo"]["total_steps"] == 32768
-    from msr_jax.runner import loop
+    from msr_jax.runner import background
 
     def compiled(*_):
         raise AssertionError("compiled before refusing")
 
-    monkeypatch.setattr(loop.Compiling, "__init__", compiled)
+    monkeypatch.setattr(background.Compiling, "__init__", compiled)
     with pytest.raises(SystemExit) as e:  # shorter than trained: refused in one line, before compiling
         train.main(["--resume", str(tmp_path / "r"), "--no-progress", "--total-steps", "8192"])
     err = capsys.readouterr().err
@@ -287,7 +287,7 @@ def test_run_dir_problems_are_one_line_before_anything_compiles(tmp_path, monkey
 def test_a_run_written_before_config_json_had_a_version_still_resumes(tmp_path):
     # tests/data/v1-run: HER on point, stopped by its time budget after chunk 1 of 4, written by
     # train.py when config.json held its flat flags ("args") beside the algorithm config.
-    from msr_jax import experiment
+    from msr_jax import config_json, experiment
 
     run = tmp_path / "v1"
     shutil.copytree(ROOT / "tests" / "data" / "v1-run", run)
@@ -296,7 +296,7 @@ def test_a_run_written_before_config_json_had_a_version_still_resumes(tmp_path):
                            hidden=(16, 16))
                 .with_run(run_dir="/tmp/v1run", eval_episodes=10, continuity_goals=0, time_budget=1e-6,
                           checkpoint_every=1, progress=False, worst_case_steps=None, eval_batch=None))
-    assert experiment.load(run) == expected  # the fields it predates left to the machine, as it ran then
+    assert config_json.load(run) == expected  # the fields it predates left to the machine, as it ran then
     first_row = (run / "metrics.csv").read_text().splitlines()[:2]
     out = train.main(["--resume", str(run), "--no-progress", "--time-budget", "60"])
     s = out["summary"]

@@ -65,19 +65,19 @@ def test_a_full_disk_while_writing_results_names_the_file_and_leaves_it_whole_or
     import io
     import os
 
-    from msr_jax.runner import loop
+    from msr_jax.runner import rundir
 
     class FullDisk(io.BytesIO):
         def write(self, data):
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     real_open = open
-    monkeypatch.setattr(loop, "open", lambda path, mode="r", *a, **k: FullDisk() if "w" in mode
+    monkeypatch.setattr(rundir, "open", lambda path, mode="r", *a, **k: FullDisk() if "w" in mode
                         else real_open(path, mode, *a, **k), raising=False)
     (tmp_path / "summary.json").write_text('{"before": 1}')
     for name in ("summary.json", "params.msgpack"):
-        with pytest.raises(loop.RunIOError) as err:
-            loop._write(tmp_path / name, "{}")
+        with pytest.raises(rundir.RunIOError) as err:
+            rundir.write_atomic(tmp_path / name, "{}")
         assert str(err.value) == f"{tmp_path / name} could not be written: No space left on device"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]
     assert (tmp_path / "summary.json").read_text() == '{"before": 1}'

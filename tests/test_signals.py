@@ -55,7 +55,8 @@ def test_a_signal_whose_raise_is_swallowed_is_still_raised_at_the_next_check(cap
 DRIVER = """
 import contextlib, io, json, os, sys, threading
 import train
-from msr_jax.runner import loop
+from pathlib import Path
+from msr_jax.runner.rundir import newest_checkpoint
 run, sac = sys.argv[1], json.loads(sys.argv[2])
 steps = [("importing", "SIGINT", sac), ("parsing the options", "SIGTERM", sac), ("building the env", "SIGINT", sac),
          ("preparing the run dir", "SIGINT", sac), ("compiling", "SIGTERM", sac),
@@ -73,7 +74,7 @@ for phase, sig, argv in steps:
         except SystemExit as e:
             code = e.code
     out.append({"phase": phase, "code": code, "last": text.getvalue().splitlines()[-1],
-                "checkpoint": loop.newest_checkpoint(loop.Path(run)), "summary": os.path.exists(run + "/summary.json")})
+                "checkpoint": newest_checkpoint(Path(run)), "summary": os.path.exists(run + "/summary.json")})
     for t in threading.enumerate():  # compilations a stopped run left going fill the cache for the next
         if t.name in ("chunk-compile", "evaluator-compile", "init"):
             t.join()

@@ -31,7 +31,9 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
-from msr_jax.runner import distributed
+from msr_jax.runner import best, distributed, signals
+from msr_jax.runner.devices import on_one_device
+from msr_jax.runner.rundir import refuse_shorter
 
 # Orbax logs every save at INFO; the run loop reports what matters.
 logging.getLogger("absl").setLevel(logging.WARNING)
@@ -355,3 +357,46 @@ class Checkpointer:
         except OSError:
             return None  # e.g. a read-only run dir: restoring still works, saving will say why not
         return target
+
+
+def initial_state(agent, env, cfg, path: Path, state, resume: bool, log):
+    """(the state to start from, its chunk, the checkpointer): `state`, or the latest checkpoint
+    in `path` where `resume` asks for it."""
+    with signals.deferred():  # orbax's calls are never cut in the middle
+        ckpt = Checkpointer(path, cfg.keep_checkpoints)
+    signals.check()
+    if not resume:
+        return state, 0, ckpt
+    if ckpt.latest() is None:  # stopped before its first checkpoint was complete: nothing to continue from
+        log(f"no checkpoint in {ckpt.directory} yet (the run stopped before its first was complete): training "
+            "from the start")
+        return state, 0, ckpt
+    signals.phase("restoring")
+    with signals.deferred():
+        state, start = ckpt.restore(state)
+    signals.check()
+    for skipped in ckpt.skipped:
+        log(skipped)
+    refuse_shorter(path, agent, start)
+    log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
+        + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
+    return state, start, ckpt
+
+
+def restore_best(agent, cfg, run_dir: Path, state, start: int, resume: bool, log) -> best.Best:
+    """The best policies kept so far (--final-policy best): none for a new run; a resumed run's
+    from `best.FILE` in its run dir."""
+    kept, file = best.empty(cfg.num_seeds), run_dir / best.FILE
+    if not resume or not file.exists():
+        return kept
+    then = ("chosen from the periodic evaluations to come" if start < agent.num_chunks else
+            "none is recorded, so the final evaluation scores the last policy")
+    try:
+        kept, dropped = best.from_bytes(file.read_bytes(), on_one_device(agent.params_of(state)), start)
+    except (OSError, ValueError, KeyError) as err:
+        log(f"{file.name} could not be read ({err}): the best policy is {then}")
+        return kept
+    if dropped:
+        log(f"seed(s) {dropped}: their best policy came after chunk {start}, which is trained again; "
+            "chosen anew from the evaluations to come")
+    return kept

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated, Literal, Optional
+from typing import Annotated, Any, Literal, Optional
 
+import jax
+import numpy as np
 import tyro
 
 from msr_jax.runner import logger
@@ -128,3 +130,31 @@ class RunConfig:
     @property
     def time_budget_s(self) -> float | None:
         return None if self.time_budget is None else 60.0 * self.time_budget
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """What tells apart the runs one program trains on its seed axis (`msr_jax.plan` builds it).
+
+    `msr_hp`: each run's traced MSR hyper-parameters (`msr_hparams` leaves with a leading run
+    axis; None: the experiment's own). `seed_index`: the seed each run uses (default 0, 1, ...);
+    runs sharing a seed start from the same key and are evaluated on the same goals, so they
+    differ only by their hyper-parameters. `heatmap_seeds`: {run index: name} of the runs whose
+    adjacent grids are drawn (default run 0, named after the run dir). `groups`: {name: run
+    indices} of runs that are different things (a row and its MSR twin, a sweep's values): each
+    gets its own metrics.csv, TensorBoard run and curves in `<run_dir>/<name>/`, and its own line
+    in the summary."""
+
+    msr_hp: Any = None
+    seed_index: Optional[tuple] = None
+    heatmap_seeds: Optional[dict] = None
+    groups: Optional[dict] = None
+
+    def keys(self, num_seeds: int):
+        """`base -> [num_seeds] keys`: one per seed, or the keys of the seeds in `seed_index`."""
+        if self.seed_index is None:
+            return lambda base: jax.random.split(jax.random.PRNGKey(base), num_seeds)
+        index = np.asarray(self.seed_index, np.int64)
+        if index.shape != (num_seeds,) or (index < 0).any():
+            raise ValueError(f"seed_index: needs {num_seeds} seeds >= 0, got {self.seed_index!r}")
+        return lambda base: jax.random.split(jax.random.PRNGKey(base), int(index.max()) + 1)[index]

@@ -24,6 +24,7 @@ import re
 import jax
 import numpy as np
 
+from msr_jax.agents.common import seed_map
 from msr_jax.runner import distributed
 
 SHAPES = ("auto", "cpu", "accelerator")
@@ -175,3 +176,27 @@ class TraceCounter:
 
 __all__ = ["TraceCounter", "check_devices", "data_mesh", "data_shardings", "device_tag", "fewer_than_asked",
            "machine_info", "on_mesh", "on_one_device", "seed_mesh"]
+
+
+def programs(agent, env, cfg, init_args):
+    """(init, the chunk's TraceCounter, its jit, the train state's shapes, notes to say): the seeds
+    laid out over a mesh of devices, or one seed's envs split over them (data parallel), or one
+    device. A host-simulated env's calls are split where the agent was built
+    (`msr_jax.experiment.make_agent`)."""
+    mesh = seed_mesh(cfg.num_seeds, cfg.devices if env.vmappable else "1")
+    data = None if mesh is not None or agent.env_axes is None else (
+        data_mesh(agent.num_envs, cfg.devices) if env.vmappable else agent.host_mesh)
+    used = mesh.size if mesh is not None else data.size if data is not None else 1
+    notes = [n for n in [fewer_than_asked(cfg.devices, used, cfg.num_seeds, agent.num_envs)] if n is not None]
+    chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk, env.vmappable), mesh))
+    init_fn = on_mesh(seed_map(agent.init, env.vmappable), mesh)
+    abstract = jax.eval_shape(init_fn, *init_args)
+    if data is None:
+        return jax.jit(init_fn), chunk_fn, jax.jit(chunk_fn, donate_argnums=0), abstract, notes
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    notes.append(f"data parallel: each seed's {agent.num_envs} envs split over {data.size} devices")
+    shard = data_shardings(agent, abstract, data)
+    chunk_jit = jax.jit(chunk_fn, donate_argnums=0, in_shardings=(shard,),
+                        out_shardings=(shard, NamedSharding(data, PartitionSpec())))
+    return jax.jit(init_fn, out_shardings=shard), chunk_fn, chunk_jit, abstract, notes

@@ -86,3 +86,25 @@ class Reporter:
         elif name != "training":
             self.log(f"{name}: done in {time.perf_counter() - t0:.1f} s")
         self._phase, self._task = None, None
+
+
+def announce_training(rep: Reporter, agent, cfg, start: int) -> None:
+    """What the training phase does, said once before its first chunk (or that none is left)."""
+    if start >= agent.num_chunks:
+        rep.line(f"all {agent.num_chunks} chunks were trained before: evaluating")
+        return
+    if cfg.time_budget is not None:
+        rep.line(f"time budget: {cfg.time_budget:g} min of training; the run stops after the chunk that passes it, "
+                 "then evaluates (compilation before and the evaluation after come on top)")
+    total = agent.num_chunks * agent.steps_per_chunk  # compilation ends here: the first chunk is training
+    rep.phase("training", total=total, info=f"{agent.num_chunks - start} chunk(s) to go")
+    rep.step(start * agent.steps_per_chunk, total)
+
+
+def stop_line(agent, cfg, trained, row: dict, trained_s: float, again: str) -> str:
+    """Why the run stops before its last chunk (`trained`: the loop's record): its time budget or its target."""
+    if trained.out_of_time:
+        return (f"time budget of {cfg.time_budget:g} min of training reached after chunk "
+                f"{trained.done}/{agent.num_chunks} ({trained_s:.0f} s); evaluating now ({again} trains on)")
+    return (f"success {row['eval_success_rate']:.3f} >= {cfg.target_success} after chunk "
+            f"{trained.done}/{agent.num_chunks}; evaluating now")

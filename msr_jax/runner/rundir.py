@@ -4,6 +4,9 @@ run, and its CSV logs appended so that a resumed run keeps the rows it checkpoin
 Only a dir msr-jax made is ever reused or cleared: one it created or took is marked with
 `MARK`, and an existing dir is taken only when it is empty, marked, or a run written
 before the mark (nothing in it but the files a run writes, its config.json ours).
+Files are written whole (`write_atomic`), a failure to write is one line (`guarded`), and
+what a resume reads before it compiles (the newest checkpoint, the last chunk's metrics,
+the summary before) is read here, without orbax.
 """
 
 from __future__ import annotations
@@ -13,8 +16,13 @@ import errno
 import fnmatch
 import json
 import os
+import re
 import shutil
 from pathlib import Path
+
+import numpy as np
+
+from msr_jax.runner.jsonable import to_jsonable
 
 RUN_FILES = ("config.json", "metrics.csv", "timing.csv", "summary.json", "params.msgpack")
 LOCK = ".lock"
@@ -22,6 +30,15 @@ MARK = ".msr-jax-run"
 # Every name a run writes into its dir (TensorBoard's and W&B's logs, the plots, checkpoints).
 WRITTEN = (*RUN_FILES, LOCK, MARK, "checkpoints", "curves.png", "heatmap*.png", "events.out.tfevents.*", "wandb",
            "*.tmp")
+
+# Beside the checkpoints: the last checkpointed chunk's metrics per seed (summary.json's
+# final_chunk_per_seed, the MSR KL of the last line, for a resume that trains no chunk).
+LAST_CHUNK = "last_chunk.json"
+
+
+class RunIOError(OSError):
+    """Writing the run's files failed (a full disk, a read-only mount): one line, the path in it."""
+
 
 class RunDirError(ValueError):
     pass
@@ -261,3 +278,104 @@ def _fields(line: str) -> list[str] | None:
         return next(csv.reader([line]), None)
     except csv.Error:  # e.g. a field past csv's size limit
         return None
+
+
+def guarded(fn, *args, what: str | None = None):
+    """`fn(*args)`, a failure to write turned into one line (RunIOError) with the path."""
+    try:
+        return fn(*args)
+    except OSError as err:
+        raise RunIOError(f"{what or err.filename or 'a run file'}: {err.strerror or err}") from None
+    except Exception as err:  # orbax wraps the OSError of a full or read-only disk in its own errors
+        cause = err
+        while cause is not None and not isinstance(cause, OSError):
+            cause = cause.__cause__ or cause.__context__
+        code = re.search(r"os_error_code='(\d+)'", str(err))  # tensorstore's report of the OSError
+        if cause is None and code is None and "No space left" not in str(err) and "Read-only" not in str(err):
+            raise
+        reason = (cause.strerror if cause is not None and cause.strerror else
+                  os.strerror(int(code[1])) if code else str(err).splitlines()[0][:200])
+        raise RunIOError(f"{what or 'a run file'} could not be written: {reason}") from None
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    """Write `path` through a temporary file renamed over it: a full disk leaves the file as it
+    was (or absent), never cut short or empty, and the error names it."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise RunIOError(f"{path} could not be written: {err.strerror or err}") from None
+
+
+def newest_checkpoint(path: Path) -> int | None:
+    """The newest complete (digest written) checkpoint's chunk in `path`, from its listing."""
+    try:
+        done = [int(p.name) for p in (path / "checkpoints").iterdir()
+                if p.name.isdigit() and (p / "sha256.json").exists()]
+    except OSError:
+        return None
+    return max(done, default=None)
+
+
+def refuse_shorter(path: Path, agent, trained: int | None) -> None:
+    """RunDirError if the run in `path` has trained more than `agent`'s chunks (`trained` of
+    them): a resume cannot train backwards. The command line checks the newest checkpoint
+    before compiling; the loop, the one it restored."""
+    if trained is not None and trained > agent.num_chunks:
+        raise RunDirError(f"--total-steps: the run in {path} has trained {trained * agent.steps_per_chunk:,} steps "
+                          f"per seed already, more than the {agent.num_chunks * agent.steps_per_chunk:,} asked")
+
+
+def left_behind(path: Path, phase: str, again: str | None = None) -> str:
+    """What an interruption in `phase` leaves in the run dir, and the command that goes on from it
+    (`again`, default `python train.py --resume <path>`)."""
+    resume = again or f"python train.py --resume {path}"
+    if phase == "evaluating":
+        return f"interrupted during the final evaluation; the trained state is saved: {resume} evaluates it"
+    if phase == "writing results":
+        return f"interrupted while writing the results; the trained state is saved: {resume} evaluates it again"
+    if phase == "restoring":
+        return f"stopped while restoring the checkpoint; {path} is as it was: {resume} continues"
+    latest = newest_checkpoint(path)
+    if latest is None:
+        return (f"stopped while {phase}, before the first checkpoint: nothing trained is kept; the same command "
+                f"starts over in {path} (or remove it)")
+    return f"stopped while {phase}; the checkpoint of chunk {latest} is kept: {resume} continues"
+
+
+def write_last_chunk(path: Path, chunk: int, metrics: dict, msr_active_max) -> None:
+    """`path`/LAST_CHUNK: the metrics per seed of the chunk just checkpointed."""
+    lists = {k: np.asarray(v).tolist() for k, v in metrics.items()}
+    record = {"chunk": chunk, "metrics": lists, "msr_active_max": np.asarray(msr_active_max).tolist()}
+    write_atomic(path / LAST_CHUNK, json.dumps(to_jsonable(record)))
+
+
+def read_last_chunk(path: Path, chunk: int) -> tuple[dict | None, object]:
+    """(metrics per seed, the largest hinge-active fraction per run) of checkpoint `chunk`, from
+    LAST_CHUNK; (None, 0.0) where it is of another chunk (a crash between the two writes),
+    absent or unreadable."""
+    try:
+        record = json.loads((path / LAST_CHUNK).read_text())
+        if record.get("chunk") != chunk or not isinstance(record.get("metrics"), dict):
+            return None, 0.0
+        metrics = {k: np.array(v, np.float32) for k, v in record["metrics"].items()}  # None: NaN
+        return metrics, np.array(record.get("msr_active_max", 0.0), np.float64)
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None, 0.0
+
+
+def previous_summary(path: Path) -> dict:
+    """summary.json of the run in `path`, or {} where there is none to read."""
+    try:
+        return json.loads((path / "summary.json").read_text())
+    except (OSError, ValueError):
+        return {}
