@@ -28,8 +28,9 @@ def _version() -> str:
 __version__ = _version()
 del _version
 
-__all__ = ["MSRConfig", "WorstCase", "gaussian_kl", "msr_loss", "sample_goal_perturbations", "worst_case_goals"]
-_WORST_CASE = ("WorstCase", "worst_case_goals")
+__all__ = ["MSRConfig", "WorstCase", "adversarial_perturbations", "gaussian_kl", "msr_loss",
+           "sample_goal_perturbations", "worst_case_goals"]
+_WORST_CASE = ("WorstCase", "adversarial_perturbations", "worst_case_goals")
 
 
 def __getattr__(name: str):

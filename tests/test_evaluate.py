@@ -10,6 +10,7 @@ import pytest
 from envs import Wrapper, make_env
 from msr_jax.eval import metrics, plots
 from msr_jax.eval import reference as ev
+from msr_jax.eval.metrics import EvalConfig, Grid
 
 DELTA = 0.05  # point's δ
 SPEED = 0.1  # point's max_speed
@@ -141,8 +142,8 @@ def test_fixed_batch_env_runs_in_chunks(env):
     b = ev.rollout_with_goals(env, flip_act, None, None, goals, reset_keys=keys)
     for k in b:
         np.testing.assert_allclose(a[k], b[k], atol=1e-6)
-    cm = ev.continuity_metrics(pool, perfect_act, perfect_dist, None, None, goals[:3], jnp.ones(3, bool), 1.0, 3,
-                               reset_keys=keys[:3], goal_batch=2)  # 2 goals x 9 cells: chunks of 8, padded
+    cm = ev.continuity_metrics(pool, perfect_act, perfect_dist, None, goals[:3], jnp.ones(3, bool), keys[:3],
+                               Grid(1.0, 3, goal_batch=2))  # 2 goals x 9 cells: chunks of 8, padded
     assert float(cm["num_achievable"]) == 3 and float(cm["adjacent_success_rate"]) == pytest.approx(1.0)
 
 
@@ -174,8 +175,8 @@ def test_goal_independent_policy_has_zero_kl_and_predicted_success(env):
     keys, pos = _starts(env, 8, 10, lambda p: (np.abs(p) < 0.9).all(-1))
     goals = jnp.asarray(pos)  # the zero policy succeeds where it starts (after one step)
     mult, size = 1.1, 11  # ε = 0.055: cells with a²+b² ≤ 20 (in steps of ε/5) are within δ
-    cm = jax.jit(lambda g, k: ev.continuity_metrics(env, zero_act, zero_dist, None, None, g, jnp.ones(8, bool),
-                                                    mult, size, reset_keys=k, goal_batch=3))(goals, keys)
+    cm = jax.jit(lambda g, k: ev.continuity_metrics(env, zero_act, zero_dist, None, g, jnp.ones(8, bool), k,
+                                                    Grid(mult, size, goal_batch=3)))(goals, keys)
     assert float(cm["num_achievable"]) == 8
     np.testing.assert_array_equal(cm["grids"]["kl"], 0.0)
     assert float(cm["kl_adjacent"]) == 0.0
@@ -212,8 +213,8 @@ def test_designed_discontinuity_gives_predicted_cells(env):
     far = lambda p: (np.abs(p) < 0.9).all(-1) & (np.abs(p - [TAU, 0.0]).max(-1) > 0.6)  # noqa: E731
     keys, _ = _starts(env, n, 11, far)
     goals = jnp.asarray(goals)
-    f = jax.jit(lambda g, k, d: ev.continuity_metrics(env, flip_act, flip_dist, None, None, g, jnp.ones(n, bool),
-                                                      1.0, size, reset_keys=k, goal_batch=4, kl_direction=d),
+    f = jax.jit(lambda g, k, d: ev.continuity_metrics(env, flip_act, flip_dist, None, g, jnp.ones(n, bool), k,
+                                                      Grid(1.0, size, goal_batch=4, kl_direction=d)),
                 static_argnums=2)
     cm = f(goals, keys, "perturbed||clean")
     assert float(cm["num_achievable"]) == n
@@ -250,8 +251,8 @@ def test_perfect_controller_adjacent_success_is_one(env):
     ach = ev.achievable_goals(env, perfect_act, None, jax.random.PRNGKey(12), num_goals=8)
     assert int(ach["count"]) == 8 and int(ach["tries"]) == 8  # a single round
     goals = ach["goals"].at[0].set(jnp.array([1.0, -1.0]))  # a corner goal: cells clipped into the box
-    cm = jax.jit(lambda g, k: ev.continuity_metrics(env, perfect_act, perfect_dist, None, None, g, ach["mask"],
-                                                    1.0, 11, reset_keys=k, goal_batch=4))(goals, ach["reset_keys"])
+    cm = jax.jit(lambda g, k: ev.continuity_metrics(env, perfect_act, perfect_dist, None, g, ach["mask"], k,
+                                                    Grid(1.0, 11, goal_batch=4)))(goals, ach["reset_keys"])
     assert float(cm["num_achievable"]) == 8
     np.testing.assert_array_equal(cm["grids"]["success"], 1.0)
     assert float(cm["adjacent_success_rate"]) == pytest.approx(1.0, abs=1e-6)
@@ -261,8 +262,8 @@ def test_perfect_controller_adjacent_success_is_one(env):
 
 def test_evaluate_full_flat_dict(env):
     key = jax.random.PRNGKey(13)
-    f = jax.jit(lambda k: ev.evaluate_full(env, flip_act, flip_dist, None, k, num_episodes=64, num_goals=4,
-                                           multiplier=(0.1, 1.0), size=5, goal_batch=2))
+    f = jax.jit(lambda k: ev.evaluate_full(env, flip_act, flip_dist, None, k, EvalConfig(
+        num_episodes=64, num_goals=4, multipliers=(0.1, 1.0), size=5, goal_batch=2)))
     out = {k: float(v) for k, v in jax.device_get(f(key)).items()}
     ref = ev.evaluate_policy(env, flip_act, None, jax.random.split(key)[0], 64)
     assert out["success_rate"] == pytest.approx(float(ref["success_rate"]))
@@ -272,16 +273,16 @@ def test_evaluate_full_flat_dict(env):
         for k in ("kl_adjacent", "return_gap", "adjacent_success_rate"):
             assert np.isfinite(out[f"{k}_x{m}"])
     assert all(isinstance(v, float) for v in out.values())
-    single = jax.eval_shape(lambda k: ev.evaluate_full(env, perfect_act, perfect_dist, None, k, num_episodes=32,
-                                                       num_goals=2, size=3), key)
+    single = jax.eval_shape(lambda k: ev.evaluate_full(env, perfect_act, perfect_dist, None, k,
+                                                       EvalConfig(num_episodes=32, num_goals=2, size=3)), key)
     assert all(v.shape == () for v in single.values())
     assert {"success_rate", "return_mean", "num_achievable", "kl_adjacent", "return_gap",
             "adjacent_success_rate", "achievable_tries"} <= set(single)
 
 
 def test_no_achievable_goal_gives_nan(env):
-    cm = ev.continuity_metrics(env, zero_act, zero_dist, None, jax.random.PRNGKey(0), jnp.zeros((2, 2)),
-                               jnp.zeros(2, bool), 1.0, 3)
+    cm = ev.continuity_metrics(env, zero_act, zero_dist, None, jnp.zeros((2, 2)), jnp.zeros(2, bool),
+                               jax.random.split(jax.random.PRNGKey(0), 2), Grid(1.0, 3))
     assert float(cm["num_achievable"]) == 0 and np.isnan(float(cm["kl_adjacent"]))
 
 

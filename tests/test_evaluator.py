@@ -9,7 +9,7 @@ import pytest
 from envs import Wrapper, make_env
 from msr_jax.agents import make_train
 from msr_jax.eval import reference as ev
-from msr_jax.eval.evaluator import Evaluator
+from msr_jax.eval.evaluator import EvalConfig, Evaluator
 from msr_jax.experiment import Experiment
 
 # Counts are equal exactly; the continuous metrics to float32 rounding: the rollouts run at
@@ -44,9 +44,8 @@ def _compare(ref, got):
 
 
 def _reference(env, agent, params, keys, E, N, mults):
-    m = mults[0] if len(mults) == 1 else tuple(mults)
-    f = jax.jit(jax.vmap(lambda p, k: ev.evaluate_full(env, agent.act, agent.policy_dist, p, k, num_episodes=E,
-                                                       num_goals=N, multiplier=m, with_grids=True)))
+    config = EvalConfig(num_episodes=E, num_goals=N, multipliers=tuple(mults))
+    f = jax.jit(jax.vmap(lambda p, k: ev.evaluate_full(env, agent.act, agent.policy_dist, p, k, config, True)))
     return jax.device_get(f(params, keys))
 
 
@@ -56,8 +55,8 @@ def test_evaluator_gives_evaluate_fulls_numbers_on_point(batch):
     keys = jax.random.split(jax.random.PRNGKey(7), 2)
     # A fresh policy reaches few goals: the search runs every round, counts differ per seed.
     ref, ref_grids = _reference(env, agent, params, keys, 200, 12, (1.0,))
-    got, grids = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, num_episodes=200, num_goals=12,
-                                          batch=batch)(params, keys))
+    got, grids = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, EvalConfig(num_episodes=200, num_goals=12,
+                                          batch=batch))(params, keys))
     _compare(ref, got)
     for k in ("kl", "return_gap", "success"):
         np.testing.assert_allclose(ref_grids[1.0]["grids"][k], grids[1.0]["grids"][k], rtol=1e-5, atol=1e-6,
@@ -78,11 +77,11 @@ def test_a_perfect_policy_finds_its_goals_in_the_first_round_on_a_fixed_batch_en
 
     params = jnp.zeros((1, 1))  # one seed; the policy ignores it
     keys = jax.random.split(jax.random.PRNGKey(3), 1)
-    f = jax.jit(jax.vmap(lambda p, k: ev.evaluate_full(base, act, dist, p, k, num_episodes=40, num_goals=20,
-                                                       multiplier=(0.1, 1.0), size=5, with_grids=False)))
+    config = EvalConfig(num_episodes=40, num_goals=20, multipliers=(0.1, 1.0), size=5)
+    f = jax.jit(jax.vmap(lambda p, k: ev.evaluate_full(base, act, dist, p, k, config)))
     ref = jax.device_get(f(params, keys))
-    got, _ = jax.device_get(Evaluator(env, act, dist, num_episodes=40, num_goals=20, multipliers=(0.1, 1.0),
-                                      size=5)(params, keys))
+    got, _ = jax.device_get(Evaluator(env, act, dist, EvalConfig(num_episodes=40, num_goals=20, multipliers=(0.1, 1.0),
+                                      size=5))(params, keys))
     _compare(ref, got)
     assert got["achievable_tries"][0] == 20 and got["num_achievable_x1"][0] == 20
 
@@ -91,7 +90,7 @@ def test_without_goals_it_is_evaluate_policy():
     env, agent, params = _agent("point")
     keys = jax.random.split(jax.random.PRNGKey(4), 2)
     ref = jax.device_get(jax.jit(jax.vmap(lambda p, k: ev.evaluate_policy(env, agent.act, p, k, 150)))(params, keys))
-    evaluator = Evaluator(env, agent.act, agent.policy_dist, num_episodes=150, num_goals=0, batch=64)
+    evaluator = Evaluator(env, agent.act, agent.policy_dist, EvalConfig(num_episodes=150, num_goals=0, batch=64))
     got, grids = jax.device_get(evaluator(params, keys))
     assert grids is None
     for k in ref:
@@ -101,7 +100,7 @@ def test_without_goals_it_is_evaluate_policy():
 def test_a_resized_evaluator_shares_the_compiled_rollout():
     env, agent, params = _agent("point", seeds=1)
     keys = jax.random.split(jax.random.PRNGKey(5), 1)
-    big = Evaluator(env, agent.act, agent.policy_dist, num_episodes=64, num_goals=4, batch=64)
+    big = Evaluator(env, agent.act, agent.policy_dist, EvalConfig(num_episodes=64, num_goals=4, batch=64))
     big.compile(params)
     small = big.resized(32, 2)
     out, _ = small(params, keys)
@@ -115,6 +114,6 @@ def test_evaluator_gives_evaluate_fulls_numbers_on_reach_with_host_physics():
     env, agent, params = _agent("reach", seeds=1)
     keys = jax.random.split(jax.random.PRNGKey(2), 1)
     ref, _ = _reference(env, agent, params, keys, 64, 4, (1.0,))
-    got, _ = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, num_episodes=64, num_goals=4,
-                                      batch=128)(params, keys))
+    got, _ = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, EvalConfig(num_episodes=64, num_goals=4,
+                                      batch=128))(params, keys))
     _compare(ref, got)

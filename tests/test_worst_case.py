@@ -104,8 +104,8 @@ def test_masked_states_do_not_count_and_jit_gives_the_same():
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    ({"steps": 0}, "steps must be a positive"),
-    ({"restarts": 1.5}, "restarts must be a positive"),
+    ({"steps": 0}, "steps must be an int >= 1"),
+    ({"restarts": 1.5}, "restarts must be an int >= 1"),
     ({"method": "lbfgs"}, "method must be one of"),
     ({"fixed_dims": (3,)}, "fixed_dims must be goal dimensions"),
     ({"epsilon": -0.1}, "epsilon must be >= 0"),
@@ -129,15 +129,15 @@ def _steer(params, obs, goal):
 
 def test_the_evaluation_adds_the_worst_neighbour_without_changing_the_grid():
     from envs import make_env
-    from msr_jax.eval.evaluator import Evaluator
+    from msr_jax.eval.evaluator import EvalConfig, Evaluator
 
     env = make_env("point")
     params, keys = jnp.zeros((2, 1)), jax.random.split(jax.random.PRNGKey(7), 2)
     act = lambda p, o, g: jnp.clip(_steer(p, o, g)[0], -1.0, 1.0)  # noqa: E731
 
     def evaluate(steps):
-        return jax.device_get(Evaluator(env, act, _steer, num_episodes=64, num_goals=6, batch=64,
-                                        worst_steps=steps, worst_restarts=4)(params, keys))
+        return jax.device_get(Evaluator(env, act, _steer, EvalConfig(num_episodes=64, num_goals=6, batch=64,
+                                        worst_steps=steps, worst_restarts=4))(params, keys))
 
     plain, _ = evaluate(0)
     got, grids = evaluate(40)
@@ -221,7 +221,7 @@ def test_the_return_attack_lowers_the_surrogate_and_stays_in_the_box():
     env, state = _point_start()
     delta = jnp.asarray(env.spec.distance_threshold)
     lo, hi = offset_box(state.desired_goal, delta, env.spec.goal_low, env.spec.goal_high)
-    eps = return_attack(env, _steer_act, None, state, jnp.zeros_like(state.desired_goal), lo, hi, 20)
+    eps = return_attack(env, _steer_act, None, state, jnp.zeros_like(state.desired_goal), (lo, hi), 20)
     assert np.all(np.asarray(eps) >= np.asarray(lo) - 1e-6) and np.all(np.asarray(eps) <= np.asarray(hi) + 1e-6)
 
     def value(e):

@@ -121,7 +121,7 @@ def validate_msr_epsilon(msr: MSRConfig, goal_dim: int) -> None:
 MSR_OFF = {"msr_loss": 0.0, "msr_kl": 0.0, "msr_active": 0.0}
 
 
-def whole_or(fraction: float | None) -> float:
+def msr_batch_share(fraction: float | None) -> float:
     """The batch share MSR runs on: `fraction`, or the whole batch for None (no preset chose)."""
     return 1.0 if fraction is None else fraction
 
@@ -139,13 +139,13 @@ def msr_term(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key):
         policy_fn, params, obs, goal, key, perturbations=perturbations,
         epsilon=hp["epsilon"], beta=hp["beta"], num_perturbations=msr.num_perturbations, strength=hp["strength"],
         goal_low=low, goal_high=high, margin=msr.margin, stop_gradient_clean=msr.stop_gradient_clean,
-        precision=msr.precision, widen_box=msr.widen_goal_box, batch_fraction=whole_or(msr.batch_fraction),
+        precision=msr.precision, widen_box=msr.widen_goal_box, batch_fraction=msr_batch_share(msr.batch_fraction),
     )
     return loss, {"msr_loss": loss, "msr_kl": info["kl_mean"], "msr_active": info["active_fraction"]}
 
 
-def add_msr_grad(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, key, grads):
-    """(the actor's RL-loss gradient `grads` + ∇L_MSR, MSR's diagnostics).
+def add_msr_grad(msr: MSRConfig, hp: dict, spec, policy_fn, params, batch: tuple, key, grads):
+    """(the actor's RL-loss gradient `grads` + ∇L_MSR on `batch` = (obs, goal), MSR's diagnostics).
 
     ∇L_MSR is its own backward pass, added only where λ > 0: where λ = 0 (the MSR-off
     half of a twin run, which trains a row and its MSR twin in one program) `grads`
@@ -154,6 +154,7 @@ def add_msr_grad(msr: MSRConfig, hp: dict, spec, policy_fn, params, obs, goal, k
     CPU, SAC's agree to float32 rounding (tests/test_agents.py)."""
     if not msr.enabled:
         return grads, {k: jnp.float32(v) for k, v in MSR_OFF.items()}
+    obs, goal = batch
     with jax.named_scope("msr"):  # profiles (benchmarks/msr_profile.py) tell MSR's kernels apart by it
         (_, info), g = jax.value_and_grad(
             lambda p: msr_term(msr, hp, spec, policy_fn, p, obs, goal, key), has_aux=True)(params)

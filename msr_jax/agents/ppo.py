@@ -224,8 +224,8 @@ def loss_fn(ppo: PPO, params, mb: Rollout, adv, ret):
 def minibatch_grads(ppo: PPO, params, mb: Rollout, adv, ret, msr_hp, key):
     """∇(PPO loss + L_MSR) of one minibatch, and the diagnostics."""
     (_, info), grads = jax.value_and_grad(partial(loss_fn, ppo), has_aux=True)(params, mb, adv, ret)
-    actor, msr_info = add_msr_grad(ppo.cfg.msr, msr_hp, ppo.env.spec, ppo.policy_dist, params["actor"], mb.obs,
-                                   mb.goal, key, grads["actor"])
+    actor, msr_info = add_msr_grad(ppo.cfg.msr, msr_hp, ppo.env.spec, ppo.policy_dist, params["actor"],
+                                   (mb.obs, mb.goal), key, grads["actor"])
     return {**grads, "actor": actor}, {**info, **msr_info}
 
 

@@ -194,8 +194,8 @@ def actor_update(sac: SAC, ts: TrainState, b: replay.Transition, q_params, alpha
         return (alpha * logp - q).mean(), logp
 
     (rl, logp), grads = jax.value_and_grad(rl_loss, has_aux=True)(ts.actor_params)
-    grads, info = add_msr_grad(sac.cfg.msr, ts.msr_hp, sac.env.spec, sac.policy_dist, ts.actor_params, b.obs,
-                               b.desired_goal, k_msr, grads)
+    grads, info = add_msr_grad(sac.cfg.msr, ts.msr_hp, sac.env.spec, sac.policy_dist, ts.actor_params,
+                               (b.obs, b.desired_goal), k_msr, grads)
     upd, actor_opt = sac.tx.update(grads, ts.actor_opt, ts.actor_params)
     return optax.apply_updates(ts.actor_params, upd), actor_opt, rl, logp, info
 

@@ -32,15 +32,15 @@ def surrogate_return(env, act: Callable, params, state) -> jax.Array:
     return total
 
 
-def return_attack(env, act: Callable, params, state, eps0, lo, hi, steps: int, step_size: float = 0.25):
+def return_attack(env, act: Callable, params, state, eps0, box: tuple, steps: int, step_size: float = 0.25):
     """ε `[B, G]` from `eps0` by `steps` signed-gradient steps down the surrogate return of the
     episodes from `state` (its goals g, ε added to them), each of ``step_size`` times the box's
-    half-width, decayed to 0 (cosine), and kept in [`lo`, `hi`]; the best iterate per episode.
+    half-width, decayed to 0 (cosine), and kept in `box` = (lo, hi); the best iterate per episode.
 
     Each episode's surrogate depends on its own ε alone, so one gradient of the batch's sum
     gives every episode's. A non-finite gradient entry (contact-rich physics) counts as 0.
     """
-    goal = state.desired_goal
+    goal, (lo, hi) = state.desired_goal, box
     half = 0.5 * (hi - lo)
 
     def value(eps):

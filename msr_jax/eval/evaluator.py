@@ -24,7 +24,7 @@ import copy
 import math
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from functools import partial
 
 import jax
@@ -33,6 +33,7 @@ import numpy as np
 
 from msr_jax.agents.common import seed_map
 from msr_jax.eval import attack, metrics
+from msr_jax.eval.metrics import EvalConfig
 from msr_jax.worst_case import offset_box, worst_case_goals
 
 # Episodes per rollout call where the caller gives none (the run loop gives its shape's,
@@ -41,7 +42,7 @@ DEFAULT_BATCH = 1024
 
 
 class Evaluator:
-    """`Evaluator(env, act, policy_dist, ...)(params, keys) -> (results, grids)`.
+    """`Evaluator(env, act, policy_dist, EvalConfig(...))(params, keys) -> (results, grids)`.
 
     `params` and `keys` lead with the seed axis; `results` maps each metric of
     `evaluate_full` (or of `evaluate_policy` when `num_goals` is 0) to its value per
@@ -49,23 +50,20 @@ class Evaluator:
     `timings` gives the seconds of the last call, per part.
     """
 
-    def __init__(self, env, act: Callable, policy_dist: Callable, *, num_episodes: int, num_goals: int,
-                 multipliers: Sequence[float] = (1.0,), size: int = 11, goal_batch: int = 10,
-                 max_tries: int | None = None, batch: int | None = None, dims=None,
-                 kl_direction: str = "perturbed||clean", worst_steps: int = 0, worst_restarts: int = 4,
-                 return_attack: bool | None = None):
-        self.env, self.act, self.policy_dist = env, act, policy_dist
-        self.num_episodes, self.num_goals = int(num_episodes), int(num_goals)
-        self.multipliers, self.size, self.goal_batch = tuple(multipliers), int(size), int(goal_batch)
-        self.max_tries = 10 * self.num_goals if max_tries is None else int(max_tries)
-        self.batch = env.num_envs or int(batch or DEFAULT_BATCH)
-        self.dims = tuple(env.spec.grid_dims if dims is None else dims)
-        self.kl_direction = kl_direction
+    def __init__(self, env, act: Callable, policy_dist: Callable, config: EvalConfig):
+        self.env, self.act, self.policy_dist, self.config = env, act, policy_dist, config
+        self.num_episodes, self.num_goals = int(config.num_episodes), int(config.num_goals)
+        self.multipliers, self.size = tuple(config.multipliers), int(config.size)
+        self.goal_batch = int(config.goal_batch)
+        self.max_tries = 10 * self.num_goals if config.max_tries is None else int(config.max_tries)
+        self.batch = env.num_envs or int(config.batch or DEFAULT_BATCH)
+        self.dims = tuple(env.spec.grid_dims if config.dims is None else config.dims)
+        self.kl_direction = config.kl_direction
         # The worst-case neighbour of each achievable goal (0 steps: the grid alone), and from it
         # the return attack through `gradient_env` (the env's differentiable form; None: where the
         # env is differentiable as simulated).
-        self.worst_steps, self.worst_restarts = int(worst_steps), int(worst_restarts)
-        return_attack = env.differentiable if return_attack is None else return_attack
+        self.worst_steps, self.worst_restarts = int(config.worst_steps), int(config.worst_restarts)
+        return_attack = env.differentiable if config.return_attack is None else config.return_attack
         self.gradient_env = env.gradient_env() if return_attack and self.worst_steps else None
         if return_attack and self.worst_steps and self.gradient_env is None:
             raise ValueError(f"return_attack: {type(env).__name__} has no differentiable form (its physics runs "
@@ -155,7 +153,7 @@ class Evaluator:
         lo, hi = offset_box(goals, multiplier * jnp.asarray(spec.distance_threshold, jnp.float32), spec.goal_low,
                             spec.goal_high)
         state = env.reset(keys).replace(desired_goal=goals)
-        return attack.return_attack(env, self.act, params, state, eps0, lo, hi, self.worst_steps)
+        return attack.return_attack(env, self.act, params, state, eps0, (lo, hi), self.worst_steps)
 
     def _summary_one(self, multiplier, kl, gap, succ, valid):
         axes = metrics.grid_axes(self.env.spec, multiplier, self.size, self.dims)
@@ -258,7 +256,7 @@ class Evaluator:
             succ = _pad(pert["success"].reshape(S, run, C).astype(jnp.float32), n, 0.0)
             cm = self._program("summary", self._summary_one, m)(kl, gap, succ, valid)
             if self.worst_steps:
-                cm.update(self._worst(m, params, obs, alive, goals, reset_keys, base, valid, run))
+                cm.update(self._worst(m, params, (obs, alive), goals, reset_keys, base, valid, run))
             grids[m] = cm
             sfx = "" if len(self.multipliers) == 1 else f"_x{m:g}"
             for k in ("num_achievable", "kl_adjacent", "return_gap", "adjacent_success_rate", *WORST):
@@ -266,14 +264,15 @@ class Evaluator:
                     out[k + sfx] = cm[k]
         return grids
 
-    def _worst(self, m, params, obs, alive, goals, reset_keys, base, valid, run) -> dict:
-        """The worst-case neighbours of every achievable goal and one episode at each from the
+    def _worst(self, m, params, states: tuple, goals, reset_keys, base, valid, run) -> dict:
+        """The worst-case neighbours of every achievable goal (`states`: the (obs, alive) of each
+        goal's trajectory) and one episode at each from the
         goal's own reset: g + ε* by gradient on the KL, and with the return attack on g + ε_J
         by gradient of the return from ε*. The worse of the two counts for the return gap and
         success: a goal's worst neighbour succeeds only if both do. Both are scored by episodes
         of the env itself."""
         t0 = time.perf_counter()
-        eps, kl = self._program("worst", self._worst_one, m)(params, obs, alive, goals)
+        eps, kl = self._program("worst", self._worst_one, m)(params, *states, goals)
         n, keys = goals.shape[1], reset_keys[:, :run]
         at = self._episodes(params, keys, (goals + eps)[:, :run])
         gap, succ = at["return"] - base["return"], at["success"]

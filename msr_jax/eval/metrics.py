@@ -13,6 +13,7 @@ the tests' oracle), so a metric changes in one place.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 
 import jax
@@ -22,6 +23,36 @@ import numpy as np
 from msr_jax.distributions import gaussian_kl
 
 KL_DIRECTIONS = ("perturbed||clean", "clean||perturbed")
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """The adjacent grid around a goal: ±multiplier·δ over `size` × `size` cells in goal dims `dims`
+    (default the spec's), the goals run `goal_batch` at a time, and the KL's direction."""
+
+    multiplier: float = 1.0
+    size: int = 11
+    dims: tuple | None = None
+    goal_batch: int = 10
+    kl_direction: str = "perturbed||clean"
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """What the final evaluation measures, and at which sizes."""
+
+    num_episodes: int = 1000  # sampled goals per seed: success and J(π)
+    num_goals: int = 100  # achievable goals per seed whose adjacent grids are measured (0: none)
+    multipliers: Sequence[float] = (1.0,)  # grid half-widths, in success thresholds
+    size: int = 11  # grid cells per side
+    goal_batch: int = 10
+    max_tries: int | None = None  # candidate goals tried for achievable ones (default 10 per goal)
+    batch: int | None = None  # episodes per rollout call of the Evaluator (default its DEFAULT_BATCH)
+    dims: tuple | None = None  # the goal dims the grid spans (default the env's)
+    kl_direction: str = "perturbed||clean"
+    worst_steps: int = 0  # the worst-case search's ascent steps (0: the grid alone)
+    worst_restarts: int = 4
+    return_attack: bool | None = None  # None: where the env is differentiable as simulated
 
 
 # --------------------------------------------------------------------------- episodes

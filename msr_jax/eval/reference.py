@@ -33,13 +33,15 @@ by the env interface); `step` computes reward, success and termination from
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 
 from msr_jax.eval.metrics import (
     KL_DIRECTIONS,
+    EvalConfig,
+    Grid,
     adjacent_grid,
     cell_kl,
     episode_summary,
@@ -62,6 +64,9 @@ def evaluate_policy(env, act: Callable, params, key: jax.Array, num_episodes: in
     return episode_summary(ep)
 
 
+DEFAULT_GRID, DEFAULT_EVAL = Grid(), EvalConfig()
+
+
 def _take(x, idx):
     return jax.tree.map(lambda a: a[idx], x)
 
@@ -76,7 +81,6 @@ def rollout_with_goals(
     reset_keys: jax.Array | None = None,
     num_episodes: int | None = None,
     trajectory: bool = True,
-    env_batch: int | None = None,
 ) -> dict:
     """Run one episode per desired goal, B episodes as one batched env.
 
@@ -88,8 +92,9 @@ def rollout_with_goals(
       reset_keys: `[B]` keys for `env.reset`; equal keys give equal start
         states, so pass the same key for a goal and its perturbed versions.
       trajectory: also return the states the policy acted in.
-      env_batch: the batch the env accepts (default `env.num_envs`, which is
-        None for envs that take any); B is then padded and run in `lax.map` chunks.
+
+    An env of a fixed batch (`env.num_envs`; None for one that takes any) runs B padded to
+    it, in `lax.map` chunks.
 
     Returns:
       `return`, `success`, `length` `[B]`; `goal` `[B, G]` (the goals used);
@@ -118,7 +123,7 @@ def rollout_with_goals(
         ep["goal"] = state.desired_goal
         return ep
 
-    n = env_batch if env_batch is not None else env.num_envs
+    n = env.num_envs
     if n is None or n == B:
         return run(reset_keys, goals)
     chunks = -(-B // n)
@@ -203,30 +208,24 @@ def continuity_metrics(
     act: Callable,
     policy_dist: Callable,
     params,
-    key: jax.Array,
     goals: jax.Array,
     mask: jax.Array,
-    multiplier=1.0,
-    size: int = 11,
-    *,
-    reset_keys: jax.Array | None = None,
-    goal_batch: int = 10,
-    dims: Sequence[int] | None = None,
-    kl_direction: str = "perturbed||clean",
+    reset_keys: jax.Array,
+    grid: Grid = DEFAULT_GRID,
 ) -> dict:
     """Continuity of the policy around achievable goals (the paper's Fig. 1).
 
     For each goal g (`goals` `[n, G]` where `mask`) an episode is run on g from
-    the start state of `reset_keys[i]` (default: keys split from `key`), and one
-    episode on every cell g+ε of `adjacent_grid(g, ...)` from the SAME start
-    state. Per cell:
+    the start state of `reset_keys[i]`, and one episode on every cell g+ε of
+    `adjacent_grid(g, ...)` (the `grid`'s multiplier, size and dims) from the SAME
+    start state. Per cell:
 
     - `kl`: D_KL(π_{g+ε}, π_g), read as KL(π(·|s, g+ε) ‖ π(·|s, g)) (the first
       argument is the perturbed policy, as the paper writes it), of the Gaussians
       `policy_dist(params, obs, goal) -> (mean, log_std)` (pre-tanh for SAC,
       which is exact for the squashed policy too), summed over action dims and
       averaged over the states s of g's trajectory (those the policy acted in).
-      `kl_direction="clean||perturbed"` gives KL(π_g ‖ π_{g+ε}), the direction
+      `grid.kl_direction="clean||perturbed"` gives KL(π_g ‖ π_{g+ε}), the direction
       of the MSR loss.
     - `return_gap`: J(π_{g+ε}) − J(π_g), the return of the episode on g+ε
       (rewarded on g+ε) minus that on g.
@@ -234,7 +233,7 @@ def continuity_metrics(
 
     Only goals with `mask` AND a successful episode on g count (with the keys of
     `achievable_goals` that is every masked goal); `num_achievable` says how
-    many. Goals run in `lax.map` chunks of `goal_batch` goals (B = goal_batch·
+    many. Goals run in `lax.map` chunks of `grid.goal_batch` goals (B = goal_batch·
     size² episodes per batched rollout), so memory stays bounded.
 
     Returns:
@@ -245,13 +244,11 @@ def continuity_metrics(
       all cells, centre included, of all counted goals) and `num_achievable`;
       `valid` `[n]`, the goals counted. With no counted goal the means are NaN.
     """
-    if kl_direction not in KL_DIRECTIONS:
-        raise ValueError(f"kl_direction must be one of {KL_DIRECTIONS}, got {kl_direction!r}")
-    spec = env.spec
+    if grid.kl_direction not in KL_DIRECTIONS:
+        raise ValueError(f"kl_direction must be one of {KL_DIRECTIONS}, got {grid.kl_direction!r}")
+    spec, (multiplier, size, dims) = env.spec, (grid.multiplier, grid.size, grid.dims)
     n = goals.shape[0]
-    if reset_keys is None:
-        reset_keys = jax.random.split(key, n)
-    gb = max(1, min(int(goal_batch), n))
+    gb = max(1, min(int(grid.goal_batch), n))
     chunks = -(-n // gb)
     C = size * size
     idx = jnp.minimum(jnp.arange(chunks * gb), n - 1).reshape(chunks, gb)
@@ -261,12 +258,12 @@ def continuity_metrics(
     def chunk(x):
         g, keys, ok = x  # [gb, G], [gb], [gb]
         base = rollout_with_goals(env, act, params, None, g, reset_keys=keys, trajectory=True)
-        grid = jax.vmap(lambda gi: adjacent_grid(gi, spec, multiplier, size, dims)[0])(g)  # [gb, C, G]
+        cells = jax.vmap(lambda gi: adjacent_grid(gi, spec, multiplier, size, dims)[0])(g)  # [gb, C, G]
         rep = jnp.repeat(jnp.arange(gb), C)
         pert = rollout_with_goals(
-            env, act, params, None, grid.reshape(gb * C, -1), reset_keys=_take(keys, rep), trajectory=False
+            env, act, params, None, cells.reshape(gb * C, -1), reset_keys=_take(keys, rep), trajectory=False
         )
-        kl = cell_kl(policy_dist, params, base["obs"], base["alive"], g, grid, kl_direction)
+        kl = cell_kl(policy_dist, params, base["obs"], base["alive"], g, cells, grid.kl_direction)
         gap = pert["return"].reshape(gb, C) - base["return"][:, None]
         succ = pert["success"].reshape(gb, C).astype(jnp.float32)
         return kl, gap, succ, ok & base["success"]
@@ -286,24 +283,16 @@ def evaluate_full(
     policy_dist: Callable,
     params,
     key: jax.Array,
-    *,
-    num_episodes: int = 1000,
-    num_goals: int = 100,
-    max_tries: int | None = None,
-    multiplier: float | Sequence[float] = 1.0,
-    size: int = 11,
-    goal_batch: int = 10,
-    dims: Sequence[int] | None = None,
-    kl_direction: str = "perturbed||clean",
+    config: EvalConfig = DEFAULT_EVAL,
     with_grids: bool = False,
 ):
     """The paper's evaluation of one policy as a flat dict of float32 scalars.
 
     Keys: `success_rate`, `return_mean` (J(π)), `episode_length` over
-    `num_episodes` sampled goals (the same numbers as `evaluate_policy` for the
+    `config.num_episodes` sampled goals (the same numbers as `evaluate_policy` for the
     same key); `num_achievable`, `achievable_tries`; `kl_adjacent`,
-    `return_gap`, `adjacent_success_rate` (`continuity_metrics`). With a
-    sequence of multipliers the last three (and `num_achievable`) are given per
+    `return_gap`, `adjacent_success_rate` (`continuity_metrics`). With several
+    `config.multipliers` the last three (and `num_achievable`) are given per
     multiplier as `<name>_x<m>` (e.g. `kl_adjacent_x0.1`).
 
     Pure and jittable (close over the static arguments:
@@ -311,23 +300,17 @@ def evaluate_full(
     `(flat, grids)` with `grids[m]` the `continuity_metrics` dict of multiplier m.
     """
     k_eval, k_goal = jax.random.split(key)
-    ep = rollout_with_goals(env, act, params, k_eval, None, num_episodes=num_episodes, trajectory=False)
+    ep = rollout_with_goals(env, act, params, k_eval, None, num_episodes=config.num_episodes, trajectory=False)
     out = dict(episode_summary(ep))
-    ach = achievable_goals(env, act, params, k_goal, num_goals, max_tries)
+    ach = achievable_goals(env, act, params, k_goal, config.num_goals, config.max_tries)
     out["achievable_tries"] = ach["tries"].astype(jnp.float32)
-    scalar = not isinstance(multiplier, (list, tuple))
-    mults = [multiplier] if scalar else list(multiplier)
     grids = {}
-    for m in mults:
-        cm = continuity_metrics(
-            env, act, policy_dist, params, None, ach["goals"], ach["mask"], m, size,
-            reset_keys=ach["reset_keys"], goal_batch=goal_batch, dims=dims, kl_direction=kl_direction,
-        )
+    for m in config.multipliers:
+        grid = Grid(m, config.size, config.dims, config.goal_batch, config.kl_direction)
+        cm = continuity_metrics(env, act, policy_dist, params, ach["goals"], ach["mask"], ach["reset_keys"], grid)
         grids[m] = cm
-        sfx = "" if scalar else f"_x{m:g}"
-        out["num_achievable" + sfx] = cm["num_achievable"]
-        out["kl_adjacent" + sfx] = cm["kl_adjacent"]
-        out["return_gap" + sfx] = cm["return_gap"]
-        out["adjacent_success_rate" + sfx] = cm["adjacent_success_rate"]
+        sfx = "" if len(config.multipliers) == 1 else f"_x{m:g}"
+        for k in ("num_achievable", "kl_adjacent", "return_gap", "adjacent_success_rate"):
+            out[k + sfx] = cm[k]
     out = {k: jnp.asarray(v, jnp.float32) for k, v in out.items()}
     return (out, grids) if with_grids else out
