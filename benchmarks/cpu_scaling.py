@@ -118,7 +118,7 @@ def jit_steps_per_s(workers: int, per_worker: int, steps: int) -> float:
     import jax
 
     from envs import AutoResetGoalEnv
-    from envs.vvc.pool import VVCConfig, VVCEnv
+    from envs.vvc.env import VVCConfig, VVCEnv
 
     B = workers * per_worker
     env = VVCEnv(VVCConfig(num_envs=B, num_workers=workers))

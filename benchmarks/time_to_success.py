@@ -28,7 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax
 
 import envs
-from msr_jax.experiment import Experiment, build, to_json
+from msr_jax.config_json import to_json
+from msr_jax.experiment import Experiment, build
 from msr_jax.plan import ROWS, parse_rows
 from msr_jax.runner import compile_cache
 from msr_jax.runner.devices import device_tag, machine_info

@@ -169,7 +169,7 @@ def main(argv=None):
 
     import jax
 
-    from envs.panda.model import resolve_backend
+    from envs.panda.sim import resolve_backend
     from msr_jax.runner.devices import device_tag, machine_info
 
     result = {"benchmark": "vs_sb3", "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),

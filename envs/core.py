@@ -282,6 +282,17 @@ class DistanceGoalTask(JaxGoalTask):
         return d < self.config.distance_threshold
 
 
+# The physics backends a task may run on ("auto": chosen when the env is built); the Panda
+# tasks take them all, the others none (`envs.registry.TaskInfo.physics_backends`).
+BACKENDS = ("auto", "mjx", "mujoco")
+
+
+def check_backend(owner: str, backend: str, allowed: tuple[str, ...] = BACKENDS) -> None:
+    """One-line ValueError unless `backend` is one of `allowed`."""
+    if backend not in allowed:
+        raise ValueError(f"{owner}: backend must be one of {', '.join(allowed)}, got {backend!r}")
+
+
 def check_distance_task_config(task: str, cfg) -> None:
     """The checks every DistanceGoalTask config shares; one-line errors."""
     if cfg.reward_type not in ("dense", "sparse"):

@@ -19,8 +19,8 @@ Per call, env i is first reset (if `reset_mask[i]`, with `seeds[i]`), then
 stepped (if `step_mask[i]`); its result row is what the last of the two
 returned. Rows of envs neither reset nor stepped keep their previous values.
 The factory must be picklable by reference to an importable module (not a
-class defined in a script's `__main__`); it may carry `action_shape` and
-`result_spec` attributes instead of passing them to `HostPool`.
+class defined in a script's `__main__`), and declares what the pool carries:
+`action_shape`, `result_spec` and (default float32) `action_dtype` attributes.
 
 Determinism: workers hold no rng; every reset gets its seed from the caller,
 per env, so results do not depend on the worker count.
@@ -52,18 +52,18 @@ import subprocess
 import sys
 import threading
 import time
-import traceback
 import weakref
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from multiprocessing.connection import Connection, Pipe, wait
 from typing import Any
 
 import numpy as np
 
-__all__ = ["HostPool", "HostSimError", "fault_counts", "fault_line", "split_jax_step", "split_slices"]
+from envs import host_worker
+from envs.host_worker import ERROR, QUIT, READY, STEP, TAG
 
-_ALIGN = 64
-_INPUTS = ("actions", "seeds", "reset_mask", "step_mask")
+__all__ = ["HostPool", "HostSimError", "fault_counts", "fault_line", "split_slices"]
+
 
 
 class HostSimError(RuntimeError):
@@ -108,34 +108,6 @@ def split_slices(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
 # ----------------------------------------------------------------------------- shared block
 
 
-def _layout(num_envs: int, action_shape, action_dtype, result_spec) -> tuple[dict, int]:
-    """name -> (offset, shape, dtype) for every array in the shared block."""
-    fields = {
-        "actions": ((num_envs, *action_shape), np.dtype(action_dtype)),
-        "seeds": ((num_envs,), np.dtype(np.uint32)),
-        "reset_mask": ((num_envs,), np.dtype(np.bool_)),
-        "step_mask": ((num_envs,), np.dtype(np.bool_)),
-    }
-    for name, (shape, dtype) in result_spec.items():
-        if name in fields or name == "restarted":
-            raise ValueError(f"HostPool: result field name {name!r} is reserved")
-        fields["r:" + name] = ((num_envs, *tuple(shape)), np.dtype(dtype))
-    layout, offset = {}, 0
-    for name, (shape, dtype) in fields.items():
-        layout[name] = (offset, shape, dtype.str)
-        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
-        offset += -(-max(nbytes, 1) // _ALIGN) * _ALIGN
-    return layout, max(offset, _ALIGN)
-
-
-def _views(buf, layout) -> dict[str, np.ndarray]:
-    out = {}
-    for name, (offset, shape, dtype) in layout.items():
-        count = int(np.prod(shape, dtype=np.int64))
-        out[name] = np.frombuffer(buf, dtype=np.dtype(dtype), count=count, offset=offset).reshape(shape)
-    return out
-
-
 class _SharedBlock:
     """Anonymous shared memory handed to workers as a file descriptor.
 
@@ -167,120 +139,6 @@ class _SharedBlock:
             self._shm.unlink()
         else:
             os.close(self.fd)
-
-
-# ----------------------------------------------------------------------------- worker side
-
-# Runs as `python -c _BOOT <hostpool.py> <package> <package dir> <conn fd> <mem fd> <parent pid>`.
-# A stub package module lets `envs.hostpool` and the factory's module (e.g.
-# `envs.vvc.jsbsim_sim`) import without executing `envs/__init__.py`.
-_BOOT = r"""
-import os, signal, sys, types, importlib.util
-signal.signal(signal.SIGINT, signal.SIG_IGN)
-if sys.platform.startswith("linux"):  # killed with the parent, even when stopped (SIGSTOP) or in a new session
-    import ctypes
-    ctypes.CDLL(None).prctl(1, int(signal.SIGKILL))  # PR_SET_PDEATHSIG
-    if os.getppid() != int(sys.argv[6]):  # the parent died before prctl
-        sys.exit(0)
-path, pkg, pkg_dir = sys.argv[1], sys.argv[2], sys.argv[3]
-if pkg:
-    stub = types.ModuleType(pkg)
-    stub.__path__ = [pkg_dir]
-    stub.__package__ = pkg
-    sys.modules[pkg] = stub
-    mod = importlib.import_module(pkg + ".hostpool")
-else:
-    spec = importlib.util.spec_from_file_location("_hostpool_worker", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-mod._worker_main(int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6]))
-"""
-
-
-def _worker_main(conn_fd: int, mem_fd: int, parent_pid: int) -> None:
-    conn = Connection(conn_fd)
-    try:
-        payload = pickle.loads(conn.recv_bytes())
-    except EOFError:
-        return
-    for p in reversed(payload["sys_path"]):
-        if p not in sys.path:
-            sys.path.insert(0, p)
-    mm = mmap.mmap(mem_fd, payload["size"])
-    os.close(mem_fd)
-    views = _views(mm, payload["layout"])
-    lo, hi = payload["slice"]
-    result_names = [n[2:] for n in payload["layout"] if n.startswith("r:")]
-    sims = []
-    try:
-        try:
-            factory = pickle.loads(payload["factory"])
-            sims = [factory(i) for i in range(lo, hi)]
-            if payload["initial_reset"]:
-                seeds = views["seeds"]
-                for j, i in enumerate(range(lo, hi)):
-                    _write(views, result_names, i, sims[j].reset(int(seeds[i])))
-        except BaseException:
-            conn.send_bytes(b"E" + bytes(8) + traceback.format_exc().encode())
-            return
-        conn.send_bytes(b"R")
-        _serve(conn, views, sims, lo, hi, result_names, parent_pid)
-    finally:
-        for sim in sims:
-            close = getattr(sim, "close", None)
-            if close is not None:
-                try:
-                    close()
-                except Exception:
-                    pass
-        del views
-        try:
-            mm.close()
-        except BufferError:
-            pass
-
-
-def _write(views, names, i, result: Mapping[str, Any]) -> None:
-    for name in names:
-        views["r:" + name][i] = result[name]
-
-
-def _serve(conn, views, sims, lo, hi, names, parent_pid) -> None:
-    actions, seeds = views["actions"], views["seeds"]
-    reset_mask, step_mask = views["reset_mask"], views["step_mask"]
-    while True:
-        # Poll with a timeout so an orphaned worker notices its parent is gone
-        # even if some other process still holds the parent's end of the pipe.
-        if not conn.poll(0.5):
-            if os.getppid() != parent_pid:
-                return
-            continue
-        try:
-            msg = conn.recv_bytes()
-        except (EOFError, OSError):
-            return
-        kind, seq = msg[:1], msg[1:9]
-        if kind == b"Q":
-            return
-        if kind != b"S":
-            continue
-        try:
-            for j, i in enumerate(range(lo, hi)):
-                res = None
-                if reset_mask[i]:
-                    res = sims[j].reset(int(seeds[i]))
-                if step_mask[i]:
-                    res = sims[j].step(actions[i])
-                if res is not None:
-                    _write(views, names, i, res)
-            reply = b"D" + seq
-        except Exception:
-            reply = b"E" + seq + traceback.format_exc().encode()
-        try:
-            conn.send_bytes(reply)
-        except (BrokenPipeError, OSError):
-            return
 
 
 # ----------------------------------------------------------------------------- parent side
@@ -350,7 +208,7 @@ class _Resources:
     def kill_worker(self, w: _Worker, graceful: bool = False, timeout: float = 2.0) -> None:
         if w.conn is not None and graceful:
             try:
-                w.conn.send_bytes(b"Q")
+                w.conn.send_bytes(QUIT)
             except (OSError, ValueError):
                 pass
         if w.proc is not None:
@@ -376,7 +234,7 @@ class _Resources:
         for w in self.workers:  # ask all first, then wait: they quit in parallel
             if w.conn is not None:
                 try:
-                    w.conn.send_bytes(b"Q")
+                    w.conn.send_bytes(QUIT)
                 except (OSError, ValueError):
                     pass
         for w in self.workers:
@@ -385,12 +243,12 @@ class _Resources:
         self.block.close()
 
 
-def _package_of_this_module() -> tuple[str, str]:
-    """('envs', '/path/to/envs') when imported as envs.hostpool; ('', '') standalone."""
-    if "." not in __name__:
+def _worker_package() -> tuple[str, str]:
+    """('envs', '/path/to/envs') when the worker module is imported as envs.host_worker; ('', '')
+    standalone."""
+    if "." not in host_worker.__name__:
         return "", ""
-    pkg = __name__.split(".")[0]
-    return pkg, os.path.dirname(os.path.abspath(__file__))
+    return host_worker.__name__.split(".")[0], os.path.dirname(os.path.abspath(host_worker.__file__))
 
 
 class HostPool:
@@ -400,9 +258,8 @@ class HostPool:
       factory: picklable callable `factory(env_index) -> sim` (see module doc).
       num_envs: batch size B.
       num_workers: processes (default `os.cpu_count()`, at most B).
-      action_shape / action_dtype: per-env action (default from the factory).
-      result_spec: `{name: (shape, dtype)}` per env (default from the factory).
-        Dtypes: 4-byte (float32, int32, uint32) or bool, so one uint32 block carries them all.
+      (The factory's `action_shape`, `action_dtype` and `result_spec` = `{name: (shape, dtype)}`
+      per env: 4-byte dtypes (float32, int32, uint32) or bool, so one uint32 block carries them all.)
       step_timeout: seconds a worker may take for one call before it is
         declared hung, killed and restarted.
       start_timeout: seconds a worker may take to build its simulators.
@@ -417,9 +274,6 @@ class HostPool:
         num_envs: int,
         *,
         num_workers: int | None = None,
-        action_shape: tuple[int, ...] | None = None,
-        action_dtype=None,
-        result_spec: Mapping[str, tuple[tuple[int, ...], Any]] | None = None,
         step_timeout: float = 60.0,
         start_timeout: float = 300.0,
         max_restarts: int = 3,
@@ -433,10 +287,9 @@ class HostPool:
             raise ValueError(f"HostPool: num_workers must be > 0, got {num_workers}")
         self.num_envs = int(num_envs)
         self.num_workers = min(num_workers, self.num_envs)
-        self.action_shape = tuple(action_shape if action_shape is not None else factory.action_shape)
-        self.action_dtype = np.dtype(action_dtype or getattr(factory, "action_dtype", np.float32))
-        spec = result_spec if result_spec is not None else factory.result_spec
-        self.result_spec = {k: (tuple(s), np.dtype(d)) for k, (s, d) in spec.items()}
+        self.action_shape = tuple(factory.action_shape)
+        self.action_dtype = np.dtype(getattr(factory, "action_dtype", np.float32))
+        self.result_spec = {k: (tuple(s), np.dtype(d)) for k, (s, d) in factory.result_spec.items()}
         for name, (_, dtype) in [("action", ((), self.action_dtype)), *self.result_spec.items()]:
             if dtype.itemsize != 4 and dtype != np.bool_:
                 raise ValueError(f"HostPool: {name} must be a 4-byte or bool dtype, got {dtype}")
@@ -454,10 +307,10 @@ class HostPool:
         self._seq = 0
         self._inflight: dict[int, bytes] = {}  # worker index -> tag of its unanswered call
 
-        self._layout, size = _layout(self.num_envs, self.action_shape, self.action_dtype, self.result_spec)
+        self._layout, size = host_worker.layout(self.num_envs, self.action_shape, self.action_dtype, self.result_spec)
         block = _SharedBlock(size)
         self._res = _Resources(block)
-        self._res.views = _views(block.mm, self._layout)
+        self._res.views = host_worker.views(block.mm, self._layout)
         self._finalizer = weakref.finalize(self, _Resources.close, self._res)
         try:
             self._res.workers = [_Worker(k, lo, hi) for k, (lo, hi) in enumerate(self.slices)]
@@ -473,10 +326,10 @@ class HostPool:
 
     def _launch(self, w: _Worker, initial_reset: bool) -> None:
         parent_end, child_end = Pipe(duplex=True)
-        pkg, pkg_dir = _package_of_this_module()
+        pkg, pkg_dir = _worker_package()
         fd_c, fd_m = child_end.fileno(), self._res.block.fd
-        here = os.path.abspath(__file__)
-        cmd = [sys.executable, "-c", _BOOT, here, pkg, pkg_dir, str(fd_c), str(fd_m), str(os.getpid())]
+        here = os.path.abspath(host_worker.__file__)
+        cmd = [sys.executable, "-c", host_worker.BOOT, here, pkg, pkg_dir, str(fd_c), str(fd_m), str(os.getpid())]
         try:
             w.proc = _spawner().run(lambda: subprocess.Popen(cmd, pass_fds=(fd_c, fd_m), env=self._worker_env,
                                                               close_fds=True))
@@ -508,9 +361,9 @@ class HostPool:
             code = w.proc.wait() if w.proc is not None else None
             self._res.kill_worker(w)
             raise RuntimeError(f"HostPool: worker {w.index} died while starting (exit code {code})") from None
-        if msg[:1] != b"R":
+        if msg[:1] != READY:
             self._res.kill_worker(w)
-            raise HostSimError(f"HostPool: worker {w.index} failed to build its simulators:\n{msg[9:].decode()}")
+            raise HostSimError(f"HostPool: worker {w.index} failed to build its simulators:\n{msg[1 + TAG:].decode()}")
 
     def _restart(self, w: _Worker) -> None:
         """Kill (if needed) and relaunch worker `w`; its envs are reset with the current seeds."""
@@ -572,13 +425,13 @@ class HostPool:
                 code = _exit_code(w.proc) if why == "died" else None
                 self._restart(w)
                 restarted[w.lo : w.hi] = True
-                self._said(w, why, code)
+                self._report_fault(w, why, code)
             self.num_calls += 1
             out = {name: v["r:" + name].copy() for name in self.result_spec}
             out["restarted"] = restarted
             return out
 
-    def _said(self, w: _Worker, why: str, code: int | None) -> None:
+    def _report_fault(self, w: _Worker, why: str, code: int | None) -> None:
         """One line for a worker fault, its count kept for `fault_summary`."""
         self.faults[why] += 1
         what = (f"died (exit code {code})" if why == "died" and code is not None else why if why == "died"
@@ -597,13 +450,13 @@ class HostPool:
     def _call_workers(self, failed: list) -> list[tuple[_Worker, str]]:
         """Signal every worker (but the `failed`), wait for all; return those that died or hung, and which."""
         self._seq += 1
-        tag = self._seq.to_bytes(8, "little")
+        tag = self._seq.to_bytes(TAG, "little")
         busy = {w.index for w, _ in failed}
         for w in self._res.workers:
             if w.index in busy:
                 continue
             try:
-                w.conn.send_bytes(b"S" + tag)
+                w.conn.send_bytes(STEP + tag)
                 self._inflight[w.index] = tag
             except (OSError, ValueError):
                 failed.append((w, "died"))
@@ -636,11 +489,11 @@ class HostPool:
                     del self._inflight[w.index]
                     failed.append((w, "died"))
                     continue
-                if msg[1:9] != self._inflight[w.index]:
+                if msg[1:1 + TAG] != self._inflight[w.index]:
                     continue  # stale answer
                 del self._inflight[w.index]
-                if msg[:1] == b"E":
-                    errors.append(f"worker {w.index} (envs {w.lo}..{w.hi - 1}):\n{msg[9:].decode()}")
+                if msg[:1] == ERROR:
+                    errors.append(f"worker {w.index} (envs {w.lo}..{w.hi - 1}):\n{msg[1 + TAG:].decode()}")
         for k in list(self._inflight):
             failed.append((workers[k], "hung"))
             del self._inflight[k]
@@ -657,103 +510,8 @@ class HostPool:
         mask = np.ones(self.num_envs, bool) if mask is None else mask
         return self.step(None, reset_mask=mask, seeds=seeds, step_mask=np.zeros(self.num_envs, bool))
 
-    # -- JAX
-    #
-    # The cost of a host callback grows with its number of arguments and
-    # results (each is a separate transfer and conversion), so inputs travel
-    # packed into one uint32 [B, A + 3] array and results come back packed into
-    # one uint32 [B, K] array: 32-bit fields are bitcast, bools stored as 0/1.
-
-    def _packing(self):
-        """[(name, column slice, shape, dtype)] of the packed results."""
-        fields = [*self.result_spec.items(), ("restarted", ((), np.dtype(np.bool_)))]
-        cols, c = [], 0
-        for name, (shape, dtype) in fields:
-            n = int(np.prod(shape, dtype=np.int64))
-            cols.append((name, slice(c, c + n), shape, dtype))
-            c += n
-        return cols
-
     def jax_step(self, actions, reset_mask, seeds, step_mask=None) -> dict:
-        """`step` as ONE ordered host callback; usable inside jit / lax.scan.
+        """`step` as ONE ordered host callback, usable inside jit / lax.scan (`envs.host_bridge`)."""
+        from envs.host_bridge import jax_step
 
-        Returns the result dict (plus `restarted`) as JAX arrays. Not vmappable:
-        the simulators are one shared, stateful batch.
-        """
-        import jax
-        from jax.experimental import io_callback
-
-        packed_in = self._pack(actions, reset_mask, seeds, step_mask, self.num_envs)
-        shape = jax.ShapeDtypeStruct((self.num_envs, self._width()), np.uint32)
-        return self._unpack(io_callback(self._packed_callback, shape, packed_in, ordered=True))
-
-    def _width(self) -> int:
-        return self._packing()[-1][1].stop
-
-    def _pack(self, actions, reset_mask, seeds, step_mask, B: int):
-        """The inputs of a batch of B envs as one uint32 [B, A + 3] array (JAX)."""
-        import jax
-        import jax.numpy as jnp
-
-        u32 = jnp.uint32
-        step_mask = jnp.ones((B,), bool) if step_mask is None else step_mask
-        actions = jnp.asarray(actions, self.action_dtype).reshape((B, *self.action_shape))
-        return jnp.concatenate(
-            [
-                jax.lax.bitcast_convert_type(actions, u32).reshape(B, -1),
-                jnp.asarray(reset_mask, bool).reshape(B).astype(u32)[:, None],
-                jnp.asarray(step_mask, bool).reshape(B).astype(u32)[:, None],
-                jnp.asarray(seeds).astype(u32).reshape(B)[:, None],
-            ],
-            axis=1,
-        )
-
-    def _unpack(self, packed) -> dict:
-        """The packed results of a batch (JAX) as {name: array}."""
-        import jax
-
-        B = packed.shape[0]
-        out = {}
-        for name, cols, shape, dtype in self._packing():
-            block = packed[:, cols]
-            value = block != 0 if dtype == np.bool_ else jax.lax.bitcast_convert_type(block, dtype)
-            out[name] = value.reshape((B, *shape))
-        return out
-
-    def _packed_callback(self, packed_in):
-        packed_in = np.asarray(packed_in)
-        B, n_act = self.num_envs, packed_in.shape[1] - 3
-        actions = np.ascontiguousarray(packed_in[:, :n_act]).view(self.action_dtype).reshape((B, *self.action_shape))
-        out = self.step(actions, packed_in[:, n_act] != 0, packed_in[:, n_act + 2], packed_in[:, n_act + 1] != 0)
-        packing = self._packing()
-        packed = np.empty((B, packing[-1][1].stop), np.uint32)
-        for name, cols, _shape, dtype in packing:
-            value = np.asarray(out[name]).reshape(B, -1)
-            packed[:, cols] = value.astype(np.uint32) if dtype == np.bool_ else value.astype(dtype).view(np.uint32)
-        return packed
-
-
-def split_jax_step(pools: Sequence[HostPool | None], mesh, actions, reset_mask, seeds, step_mask=None) -> dict:
-    """`HostPool.jax_step` over a batch split on `mesh`'s "data" axis: the envs of the i-th
-    device are one callback into `pools[i]`, run by the process that owns that device, so
-    each process flies its own devices' envs (`pools[i]` is None for another process's).
-    The pools are alike (same factory), each of batch / mesh size envs."""
-    import jax
-    from jax.experimental import io_callback
-    from jax.sharding import PartitionSpec as P
-
-    like = next(p for p in pools if p is not None)
-
-    def one_device(actions, reset_mask, seeds, step_mask):
-        B = actions.shape[0]
-        i = jax.lax.axis_index("data")
-        shape = jax.ShapeDtypeStruct((B, like._width()), np.uint32)
-        packed = io_callback(lambda i, x: pools[int(i)]._packed_callback(x), shape, i,
-                             like._pack(actions, reset_mask, seeds, step_mask, B), ordered=True)
-        return like._unpack(packed)
-
-    B = actions.shape[0]
-    step_mask = jax.numpy.ones((B,), bool) if step_mask is None else step_mask
-    split = P("data")
-    return jax.shard_map(one_device, mesh=mesh, in_specs=(split,) * 4, out_specs=split)(
-        actions, reset_mask, seeds, step_mask)
+        return jax_step(self, actions, reset_mask, seeds, step_mask)

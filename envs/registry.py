@@ -11,9 +11,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
-from envs.core import GoalEnv, VmapGoalEnv
-
-BACKENDS = ("auto", "mjx", "mujoco")
+from envs.core import BACKENDS, GoalEnv, VmapGoalEnv
+from envs.core import check_backend as check_one_of
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +45,7 @@ def _panda(name):
 
 
 def _vvc(num_envs, backend, **options):
-    from envs.vvc.pool import VVCConfig, VVCEnv
+    from envs.vvc.env import VVCConfig, VVCEnv
 
     return VVCEnv(VVCConfig(**({} if num_envs is None else {"num_envs": num_envs}), **options))
 
@@ -77,7 +76,7 @@ def check_backend(name: str, backend: str) -> None:
     if backend not in info.physics_backends:
         if info.physics_backends == ("auto",):
             raise ValueError(f"backend: only the Panda tasks (reach, push) have a physics backend, not {name!r}")
-        raise ValueError(f"{name}: backend must be one of {', '.join(info.physics_backends)}, got {backend!r}")
+        check_one_of(name, backend, info.physics_backends)
 
 
 def make_env(name: str, *, backend: str = "auto", num_envs: int | None = None, **options) -> GoalEnv:

@@ -1,7 +1,7 @@
 """Margin-Based Policy Self-Regularization (MSR) for goal-conditioned policies.
 
-Pure JAX; no environment, flax or distribution-library imports (the closed-form KL
-comes from `msr_jax.distributions`). The loss for a batch
+Pure JAX; no environment, flax or distribution-library imports (the closed-form KL and the
+reading of a policy's output as (mean, log_std) come from `msr_jax.distributions`). The loss for a batch
 (s_i, g_i), i = 1..M, with N goal perturbations per sample is (Algorithm 1 of the paper)::
 
     eps_ij ~ U(-eps', +eps')                      independently per goal dimension
@@ -13,6 +13,9 @@ The per-sample hinge (``margin="sample"``) is what Algorithm 1 and the authors' 
 the batch hinge (``margin="batch"``) is Eq. 6 as printed. For tanh-squashed (SAC) policies pass
 the pre-tanh Gaussian: tanh is a bijection shared by both branches, so the pre-tanh KL equals
 the KL of the squashed distributions.
+
+The file reads top-down: `msr_loss`, the functions that compute it, `MSRConfig`, and last the
+rules, the checks `msr_loss` and `MSRConfig` share (each names the argument or field it refuses).
 
 Public API: :func:`gaussian_kl`, :func:`sample_goal_perturbations`, :func:`msr_loss`,
 :class:`MSRConfig`.
@@ -30,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msr_jax.distributions import gaussian_kl
+from msr_jax.distributions import as_mean_log_std, gaussian_kl, policy_output
 
 __all__ = [
     "MSRConfig",
@@ -51,157 +54,7 @@ SAMPLERS = get_args(Sampler)
 INDEX_MAX = 2**31 - 1  # XLA indexes the policy's rows with int32
 
 
-# ----------------------------------------------------------------------------- helpers
-
-
-def _is_tracer(x: Any) -> bool:
-    return isinstance(x, jax.core.Tracer)
-
-
-def _concrete(name: str, value: Any) -> np.ndarray | None:
-    """`value` as a float64 array, or None if it is absent or traced (under jit / vmap / grad)."""
-    if value is None or _is_tracer(value):
-        return None
-    try:
-        return np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a number (or an array of them), got {value!r}") from exc
-
-
-def _check_nonneg(name: str, value: Any) -> None:
-    """Raise ValueError if ``value`` is concrete and has an entry < 0, NaN or infinite.
-
-    Traced values (under jit / vmap / grad) are not checked.
-    """
-    arr = _concrete(name, value)
-    if arr is None:
-        return
-    if not np.all(np.isfinite(arr)):  # inf eps' or lambda makes the loss inf or NaN, not an error
-        raise ValueError(f"{name} must be finite (every entry), got {value!r}")
-    if not np.all(arr >= 0):
-        raise ValueError(f"{name} must be >= 0 (every entry), got {value!r}")
-
-
-def _check_num_perturbations(n: Any) -> int:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"num_perturbations must be a positive Python int (>= 1), got {n!r}")
-    return _check_rows(int(n), int(n))
-
-
-def _check_rows(n: int, rows: int) -> int:
-    """`n` if the `rows` it makes (goals, or policy rows) fit an int32 index; ValueError otherwise."""
-    if rows > INDEX_MAX:
-        raise ValueError(f"num_perturbations N = {n} is too large: {rows} rows, beyond the int32 index limit "
-                         "2**31 - 1")
-    return n
-
-
-def _check_box(low: Any, high: Any) -> None:
-    """Concrete goal bounds must not be NaN, and goal_low <= goal_high in every dimension."""
-    lo, hi = _concrete("goal_low", low), _concrete("goal_high", high)
-    for name, arr in (("goal_low", lo), ("goal_high", hi)):
-        if arr is not None and np.any(np.isnan(arr)):
-            raise ValueError(f"{name} has NaN entries: {arr.tolist()}")
-    if lo is not None and hi is not None and np.any(lo > hi):
-        dims = np.flatnonzero(np.broadcast_to(lo > hi, np.broadcast_shapes(lo.shape, hi.shape))).tolist()
-        raise ValueError(f"goal_low > goal_high (dimension(s) {dims}): low {lo.tolist()}, high {hi.tolist()}")
-
-
-def _as_goal_vector(name: str, value: Any, goal_dim: int) -> jax.Array:
-    """Scalar or [G] -> array broadcastable against [..., G]; ValueError on wrong length."""
-    arr = jnp.asarray(value)
-    if arr.ndim == 0:
-        return arr
-    if arr.ndim == 1 and arr.shape[0] in (1, goal_dim):
-        return arr
-    raise ValueError(
-        f"{name} must be a scalar or have shape [G] = [{goal_dim}], got shape {tuple(arr.shape)}"
-    )
-
-
-def _to_mean_log_std(out: Any) -> tuple[jax.Array, jax.Array]:
-    """Normalise a policy output to (mean, log_std).
-
-    Accepts a ``(mean, log_std)`` pair, or a distribution object with ``.loc`` and
-    ``.scale_diag`` / ``.scale`` (distrax / tfp-like Normal or MultivariateNormalDiag). A
-    transformed distribution exposing ``.distribution`` (e.g. a tanh-squashed Normal) is
-    unwrapped to its base distribution.
-    """
-    if hasattr(out, "loc"):
-        mean = jnp.asarray(out.loc)
-        scale = getattr(out, "scale_diag", None)
-        if scale is None:
-            scale = getattr(out, "scale", None)
-        if scale is None:
-            raise ValueError("distribution object has .loc but neither .scale_diag nor .scale")
-        if not isinstance(scale, (jax.Array, np.ndarray, numbers.Number)):
-            # e.g. a tfp LinearOperator: try its diagonal.
-            diag = getattr(scale, "diag_part", None)
-            if diag is None:
-                raise ValueError(
-                    f"cannot read a diagonal scale from {type(scale).__name__}; "
-                    "return (mean, log_std) instead"
-                )
-            scale = diag()
-        log_std = jnp.log(jnp.asarray(scale))
-    elif hasattr(out, "distribution") and not isinstance(out, (tuple, list)):
-        return _to_mean_log_std(out.distribution)
-    elif isinstance(out, (tuple, list)) and len(out) == 2:
-        mean, log_std = jnp.asarray(out[0]), jnp.asarray(out[1])
-    else:
-        raise ValueError(
-            "policy_fn must return (mean, log_std) or a distribution object with .loc and "
-            f".scale_diag/.scale, got {type(out).__name__}"
-        )
-    return mean, log_std
-
-
-def _policy_output(out: Any, rows: int, what: str = "policy_fn") -> tuple[jax.Array, jax.Array]:
-    """(mean, log_std) `[rows, A]` of a policy output; ValueError naming the shapes otherwise.
-
-    A state-independent log_std (shape [A], [1, A] or scalar) is broadcast to the batch. Any
-    other mismatch is refused: broadcasting `[rows]` against `[rows, 1]` would give `[rows, rows]`
-    and sum the KL over the batch.
-    """
-    mean, log_std = _to_mean_log_std(out)
-    if mean.ndim != 2 or mean.shape[0] != rows:
-        raise ValueError(f"{what}: mean must have shape [rows, A] = [{rows}, A], got shape {tuple(mean.shape)}"
-                         + (" (a squeezed action dim? A = 1 needs shape [rows, 1])" if mean.ndim == 1 else ""))
-    a = mean.shape[1]
-    if log_std.shape not in (mean.shape, (a,), (1, a), ()):
-        raise ValueError(f"{what}: log_std must have the shape of mean, [rows, A] = {list(mean.shape)} (or [A] = "
-                         f"[{a}]), got shape {tuple(log_std.shape)}")
-    return mean, jnp.broadcast_to(log_std, mean.shape)
-
-
-# ----------------------------------------------------------------------------- public API
-
-
-def sample_goal_perturbations(key, num_perturbations, goal_shape_or_batch_shape, epsilon) -> jax.Array:
-    """Sample eps ~ U(-epsilon, +epsilon) independently per goal dimension.
-
-    Args:
-      key: PRNG key.
-      num_perturbations: N, a positive Python int.
-      goal_shape_or_batch_shape: ``(M, G)`` (batch of goals) or ``(G,)`` / ``G``.
-      epsilon: scalar or [G] half-width, in goal units (may be traced).
-
-    Returns:
-      Array of shape ``(N, *goal_shape_or_batch_shape)``, e.g. ``[N, M, G]``.
-    """
-    n = _check_num_perturbations(num_perturbations)
-    if isinstance(goal_shape_or_batch_shape, (int, np.integer)):
-        shape = (int(goal_shape_or_batch_shape),)
-    else:
-        shape = tuple(int(s) for s in goal_shape_or_batch_shape)
-    if len(shape) == 0:
-        raise ValueError("goal_shape_or_batch_shape must have at least one (goal) dimension")
-    _check_rows(n, n * int(np.prod(shape[:-1], dtype=object)))
-    _check_nonneg("epsilon", epsilon)
-    eps = _as_goal_vector("epsilon", epsilon, shape[-1])
-    dtype = jnp.result_type(float)
-    u = jax.random.uniform(key, (n,) + shape, dtype=dtype, minval=-1.0, maxval=1.0)
-    return u * eps.astype(dtype)
+# ----------------------------------------------------------------------------- the method
 
 
 def msr_loss(
@@ -262,9 +115,9 @@ def msr_loss(
     _check_options(margin, precision, batch_fraction, beta=beta, strength=strength, epsilon=epsilon)
     goal, _, _ = _check_batch(obs, goal)
     _check_box(goal_low, goal_high)
-    obs, goal, perturbed_goal, clean = _perturbed_batch(key, obs, goal, clean, perturbations, epsilon,
-                                                        num_perturbations, batch_fraction, (goal_low, goal_high),
-                                                        widen_box)
+    offsets = (perturbations, epsilon, num_perturbations)
+    obs, goal, perturbed_goal, clean = _perturbed_batch(key, obs, goal, clean, offsets, batch_fraction,
+                                                        (goal_low, goal_high), widen_box)
     (mean_c, log_std_c), (mean_p, log_std_p) = _policy_passes(policy_fn, params, obs, goal, perturbed_goal,
                                                                clean, precision)
     clean = {"clean_mean": mean_c, "clean_log_std": log_std_c}  # with their gradient, for reuse
@@ -276,80 +129,66 @@ def msr_loss(
     return loss, {**jax.lax.stop_gradient(stats), **clean}
 
 
-def _perturbed_batch(key, obs, goal, clean, perturbations, epsilon, num_perturbations: int, batch_fraction: float,
-                     box, widen_box: bool):
-    """(obs, goal, perturbed goals [N, M', G], clean) of the rows the loss is taken over: all M,
-    or the `batch_fraction` drawn with one half of `key` (the other draws the perturbations)."""
+def _hinge(kl, beta, strength, margin: str):
+    """(L_MSR, the active fraction) of the KLs `[N, M]`, per sample or of their mean (`margin`)."""
+    if margin == "sample":
+        return strength * jnp.mean(jnp.maximum(kl - beta, 0.0)), jnp.mean((kl > beta).astype(jnp.float32))
+    kl_mean = jnp.mean(kl)
+    return strength * jnp.maximum(kl_mean - beta, 0.0), (kl_mean > beta).astype(jnp.float32)
+
+
+def sample_goal_perturbations(key, num_perturbations, goal_shape_or_batch_shape, epsilon) -> jax.Array:
+    """Sample eps ~ U(-epsilon, +epsilon) independently per goal dimension.
+
+    Args:
+      key: PRNG key.
+      num_perturbations: N, a positive Python int.
+      goal_shape_or_batch_shape: ``(M, G)`` (batch of goals) or ``(G,)`` / ``G``.
+      epsilon: scalar or [G] half-width, in goal units (may be traced).
+
+    Returns:
+      Array of shape ``(N, *goal_shape_or_batch_shape)``, e.g. ``[N, M, G]``.
+    """
+    n = _check_num_perturbations(num_perturbations)
+    if isinstance(goal_shape_or_batch_shape, (int, np.integer)):
+        shape = (int(goal_shape_or_batch_shape),)
+    else:
+        shape = tuple(int(s) for s in goal_shape_or_batch_shape)
+    if len(shape) == 0:
+        raise ValueError("goal_shape_or_batch_shape must have at least one (goal) dimension")
+    _check_rows(n, n * int(np.prod(shape[:-1], dtype=object)))
+    _check_nonneg("epsilon", epsilon)
+    eps = _as_goal_vector("epsilon", epsilon, shape[-1])
+    dtype = jnp.result_type(float)
+    u = jax.random.uniform(key, (n,) + shape, dtype=dtype, minval=-1.0, maxval=1.0)
+    return u * eps.astype(dtype)
+
+
+def _perturbed_batch(key, obs, goal, clean, offsets, batch_fraction: float, box, widen_box: bool):
+    """(obs, goal, perturbed goals [N, M', G], clean) of the rows the loss is taken over.
+
+    All M rows, or the `batch_fraction` drawn with one half of `key` (the other half draws the
+    perturbations, so the rows and the offsets are independent). `offsets` is
+    (perturbations, epsilon, num_perturbations), `box` (goal_low, goal_high).
+    """
     m, g_dim = goal.shape
     if batch_fraction < 1 and key is None:
         raise ValueError("key is required when batch_fraction < 1 (it draws the rows)")
     k_rows, key = jax.random.split(key) if batch_fraction < 1 else (None, key)
-    eps = _offsets(key, perturbations, epsilon, num_perturbations, m, g_dim)
+    eps = _offsets(key, offsets, m, g_dim)
     if batch_fraction < 1:
         obs, goal, eps, clean = _subsample(k_rows, batch_fraction, obs, goal, eps, clean)
     perturbed_goal = _clip(goal[None] + eps.astype(goal.dtype), goal, *box, g_dim, widen_box)
     return obs, goal, perturbed_goal, clean
 
 
-def _check_options(margin: str, precision: str, batch_fraction: Any, **nonneg) -> None:
-    """One-line errors for msr_loss's choices and for a negative beta, strength or epsilon."""
-    if margin not in MARGINS:
-        raise ValueError(f"margin must be one of {MARGINS}, got {margin!r}")
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-    check_batch_fraction("batch_fraction", batch_fraction, margin)
-    for name, value in nonneg.items():
-        _check_nonneg(name, value)
-
-
-def check_batch_fraction(name: str, fraction: Any, margin: str) -> None:
-    """`fraction` must be a Python number in (0, 1] (it sets a shape), and 1 for the batch hinge."""
-    if isinstance(fraction, bool) or not isinstance(fraction, (numbers.Real, np.floating, np.integer)) \
-            or not 0 < fraction <= 1:
-        raise ValueError(f"{name} must be a number in (0, 1] (not traced: it sets the rows' count), got {fraction!r}")
-    if fraction < 1 and margin != "sample":
-        raise ValueError(f"{name} < 1 needs margin 'sample': the batch hinge max(mean KL - beta, 0) is not a mean "
-                         f"over rows, so a subsample would bias it (got {fraction!r} with margin {margin!r}; 1 takes "
-                         "the whole batch)")
-
-
-def subsample_rows(m: int, fraction: float) -> int:
-    """How many of `m` rows MSR uses at `fraction`: ceil(fraction * m), at least 1."""
-    return max(1, min(m, math.ceil(fraction * m - 1e-9)))
-
-
-def _subsample(key, fraction: float, obs, goal, eps, clean):
-    """(obs, goal, eps, clean) at `subsample_rows` rows drawn uniformly without replacement:
-    each row is in the subsample with probability k / M, so a mean over the subsample is unbiased."""
-    m = goal.shape[0]
-    rows = jax.random.choice(key, m, (subsample_rows(m, fraction),), replace=False)
-    if clean is not None:
-        clean = tuple(x[rows] for x in _policy_output(clean, m, "clean"))
-    return jax.tree.map(lambda x: jnp.asarray(x)[rows], obs), goal[rows], eps[:, rows], clean
-
-
-def _check_batch(obs, goal):
-    """(goal as a float array, M, G); every obs leaf must lead with M."""
-    goal = jnp.asarray(goal)
-    if goal.ndim != 2:
-        raise ValueError(f"goal must have shape [M, G], got shape {tuple(goal.shape)}")
-    m, g_dim = goal.shape
-    if m == 0:
-        raise ValueError(f"empty batch: goal has shape {tuple(goal.shape)} (M = 0 samples)")
-    if g_dim == 0:
-        raise ValueError(f"goal has no dimensions to perturb: shape {tuple(goal.shape)} (G = 0)")
-    for leaf in jax.tree.leaves(obs):
-        if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != m:
-            raise ValueError(f"every obs leaf must have leading dimension M = {m}, got shape {jnp.shape(leaf)}")
-    if not jnp.issubdtype(goal.dtype, jnp.floating):
-        goal = goal.astype(jnp.result_type(float))
-    # At least float32: in bfloat16 / float16 a perturbation below the goal's spacing rounds away.
-    return goal.astype(jnp.promote_types(goal.dtype, jnp.float32)), m, g_dim
-
-
-def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int) -> jax.Array:
+def _offsets(key, offsets, m: int, g_dim: int) -> jax.Array:
     """The goal offsets `[N, M, G]`: given, or sampled U(-eps', eps') per goal dimension.
-    The policy sees (N + 1)·M rows, so N is refused (before anything is allocated) past int32."""
+
+    `offsets` is (perturbations, epsilon, num_perturbations). The policy sees (N + 1)·M rows, so
+    N is refused past int32 before anything is allocated.
+    """
+    perturbations, epsilon, num_perturbations = offsets
     if perturbations is None:
         n = _check_rows(_check_num_perturbations(num_perturbations), (num_perturbations + 1) * m)
         if epsilon is None:
@@ -376,8 +215,10 @@ def _offsets(key, perturbations, epsilon, num_perturbations, m: int, g_dim: int)
 
 
 def _clip(goals, goal, low, high, g_dim: int, widen: bool = True):
-    """`goals` (the perturbed `goal`) clipped to the box, widened (`widen`) to take in `goal`
-    itself, so a goal outside the box (a relabelled one) never moves further than its perturbation."""
+    """`goals` (the perturbed `goal`) clipped to the box, widened (`widen`) to take in `goal` itself.
+
+    Widened, a goal outside the box (a relabelled one) never moves further than its perturbation.
+    """
     if low is not None:
         low = _as_goal_vector("goal_low", low, g_dim)
         goals = jnp.maximum(goals, jnp.minimum(low, goal) if widen else low)
@@ -387,23 +228,44 @@ def _clip(goals, goal, low, high, g_dim: int, widen: bool = True):
     return goals
 
 
+def _subsample(key, fraction: float, obs, goal, eps, clean):
+    """(obs, goal, eps, clean) at `subsample_rows` rows drawn uniformly without replacement.
+
+    Each row is in the subsample with probability k / M, so a mean over the subsample is unbiased.
+    """
+    m = goal.shape[0]
+    rows = jax.random.choice(key, m, (subsample_rows(m, fraction),), replace=False)
+    if clean is not None:
+        clean = tuple(x[rows] for x in policy_output(clean, m, "clean"))
+    return jax.tree.map(lambda x: jnp.asarray(x)[rows], obs), goal[rows], eps[:, rows], clean
+
+
+def subsample_rows(m: int, fraction: float) -> int:
+    """How many of `m` rows MSR uses at `fraction`: ceil(fraction * m), at least 1."""
+    return max(1, min(m, math.ceil(fraction * m - 1e-9)))
+
+
 def _policy_passes(policy_fn, params, obs, goal, perturbed_goal, clean, precision: str):
-    """((mean, log_std) `[M, A]` at the clean goals, (mean, log_std) `[N, M, A]` at the perturbed
-    ones): one call over (N+1)*M rows, or the caller's `clean` beside one call over N*M rows;
-    in bfloat16 the perturbed call is its own, and the clean pass stays float32."""
+    """((mean, log_std) `[M, A]` at the clean goals, (mean, log_std) `[N, M, A]` at the perturbed ones).
+
+    One call over (N+1)*M rows, or the caller's `clean` beside one call over N*M rows; in bfloat16
+    the perturbed call is its own, so the clean pass stays float32.
+    """
     m = goal.shape[0]
     if clean is None and precision == "float32":
         return _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal)
     if clean is None:
-        clean = _policy_output(policy_fn(params, obs, goal), m)
+        clean = policy_output(policy_fn(params, obs, goal), m)
     perturbed_fn = policy_fn if precision == "float32" else _in_bfloat16(policy_fn)
     mean_p, log_std_p = _perturbed(perturbed_fn, params, obs, perturbed_goal)
     return _check_clean(clean, m, mean_p.shape[-1]), (mean_p, log_std_p)
 
 
 def _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal):
-    """One policy call over (N+1)*M rows: ((mean, log_std) at the clean goals `[M, A]`,
-    (mean, log_std) at the perturbed ones `[N, M, A]`)."""
+    """One policy call over (N+1)*M rows: (mean, log_std) at the clean `[M, A]` and perturbed `[N, M, A]` goals.
+
+    One call, not two: the clean rows are one more block of the same batched forward pass.
+    """
     n, m, g_dim = perturbed_goal.shape
 
     def tile(x):
@@ -411,7 +273,7 @@ def _clean_and_perturbed(policy_fn, params, obs, goal, perturbed_goal):
         return jnp.broadcast_to(x[None], (n + 1,) + x.shape).reshape(((n + 1) * m,) + x.shape[1:])
 
     goals = jnp.concatenate([goal[None], perturbed_goal], axis=0).reshape((n + 1) * m, g_dim)
-    mean, log_std = _policy_output(policy_fn(params, jax.tree.map(tile, obs), goals), (n + 1) * m)
+    mean, log_std = policy_output(policy_fn(params, jax.tree.map(tile, obs), goals), (n + 1) * m)
     mean, log_std = (x.reshape((n + 1, m) + x.shape[1:]) for x in (mean, log_std))
     return (mean[0], log_std[0]), (mean[1:], log_std[1:])
 
@@ -424,22 +286,24 @@ def _perturbed(policy_fn, params, obs, perturbed_goal):
         x = jnp.asarray(x)
         return jnp.broadcast_to(x[None], (n,) + x.shape).reshape((n * m,) + x.shape[1:])
 
-    mean, log_std = _policy_output(policy_fn(params, jax.tree.map(tile, obs), perturbed_goal.reshape(n * m, g_dim)),
-                                   n * m)
+    mean, log_std = policy_output(policy_fn(params, jax.tree.map(tile, obs), perturbed_goal.reshape(n * m, g_dim)),
+                                  n * m)
     return tuple(x.reshape((n, m) + x.shape[1:]) for x in (mean, log_std))
 
 
 def _in_bfloat16(policy_fn):
-    """`policy_fn` on bfloat16 params, giving float32 (mean, log_std). The observation and the
-    perturbed goal stay float32: in bfloat16 a goal of 200 moves in steps of 1, and an offset below
-    that would round away (our networks compute their first layer from them in float32 and the
-    layers after it in the weights' bfloat16, `networks.MLP`)."""
+    """`policy_fn` on bfloat16 params, giving float32 (mean, log_std).
+
+    The observation and the perturbed goal stay float32: in bfloat16 a goal of 200 moves in steps
+    of 1, and an offset below that would round away (our networks compute their first layer from
+    them in float32 and the layers after it in the weights' bfloat16, `networks.MLP`).
+    """
     def cast(x):
         x = jnp.asarray(x)
         return x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x
 
     def fn(params, obs, goal):
-        mean, log_std = _to_mean_log_std(policy_fn(jax.tree.map(cast, params), obs, goal))
+        mean, log_std = as_mean_log_std(policy_fn(jax.tree.map(cast, params), obs, goal))
         return mean.astype(jnp.float32), log_std.astype(jnp.float32)
 
     return fn
@@ -447,18 +311,10 @@ def _in_bfloat16(policy_fn):
 
 def _check_clean(clean, m: int, a: int):
     """The caller's clean (mean, log_std), which must be `[M, A]` with the policy's A."""
-    mean, log_std = _policy_output(clean, m, "clean")
+    mean, log_std = policy_output(clean, m, "clean")
     if mean.shape[1] != a:
         raise ValueError(f"clean has A = {mean.shape[1]} actions, the policy returns A = {a}")
     return mean, log_std
-
-
-def _hinge(kl, beta, strength, margin: str):
-    """(L_MSR, the active fraction) of the KLs `[N, M]`."""
-    if margin == "sample":
-        return strength * jnp.mean(jnp.maximum(kl - beta, 0.0)), jnp.mean((kl > beta).astype(jnp.float32))
-    kl_mean = jnp.mean(kl)
-    return strength * jnp.maximum(kl_mean - beta, 0.0), (kl_mean > beta).astype(jnp.float32)
 
 
 # ----------------------------------------------------------------------------- config
@@ -506,55 +362,185 @@ class MSRConfig:
     batch_fraction: float | None = None
 
     def __post_init__(self):
-        def real(x):  # finite: an inf eps', beta or lambda only shows up as a NaN loss later
-            return (isinstance(x, (numbers.Real, np.floating, np.integer)) and not isinstance(x, bool)
-                    and math.isfinite(x))
-
-        if not isinstance(self.enabled, (bool, np.bool_)):
-            raise ValueError(f"MSRConfig.enabled must be True or False, got {self.enabled!r}")
-        eps = self.epsilon
-        if eps is not None:
-            if isinstance(eps, (list, tuple, np.ndarray)):
-                entries = tuple(np.asarray(eps, dtype=object).reshape(-1).tolist())
-                if len(entries) == 0 or not all(real(e) and e >= 0 for e in entries):
-                    raise ValueError(
-                        "MSRConfig.epsilon must be None, a finite number >= 0 or a non-empty tuple of "
-                        f"them, got {eps!r}"
-                    )
-                object.__setattr__(self, "epsilon", tuple(float(e) for e in entries))
-            elif not (real(eps) and eps >= 0):
-                raise ValueError(
-                    "MSRConfig.epsilon must be None, a finite number >= 0 or a non-empty tuple of "
-                    f"them, got {eps!r}"
-                )
-        if not (real(self.beta) and self.beta >= 0):
-            raise ValueError(f"MSRConfig.beta must be a finite number >= 0, got {self.beta!r}")
-        if not (real(self.strength) and self.strength >= 0):
-            raise ValueError(f"MSRConfig.strength must be a finite number >= 0, got {self.strength!r}")
-        n = self.num_perturbations
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"MSRConfig.num_perturbations must be an int >= 1, got {n!r}")
-        if self.margin not in MARGINS:
-            raise ValueError(f"MSRConfig.margin must be one of {MARGINS}, got {self.margin!r}")
-        if not isinstance(self.stop_gradient_clean, (bool, np.bool_)):
-            raise ValueError(
-                f"MSRConfig.stop_gradient_clean must be True or False, got {self.stop_gradient_clean!r}"
-            )
-        for name in ("clip_to_goal_box", "widen_goal_box"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise ValueError(f"MSRConfig.{name} must be True or False, got {getattr(self, name)!r}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"MSRConfig.precision must be one of {PRECISIONS}, got {self.precision!r}")
-        if self.sampler not in SAMPLERS:
-            raise ValueError(f"MSRConfig.sampler must be one of {SAMPLERS}, got {self.sampler!r}")
-        k = self.adversarial_steps
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-            raise ValueError(f"MSRConfig.adversarial_steps must be an int >= 1, got {k!r}")
+        _check_bool("MSRConfig.enabled", self.enabled)
+        if self.epsilon is not None:  # stored as a hashable tuple where given as a sequence
+            object.__setattr__(self, "epsilon", _check_numbers("MSRConfig.epsilon", self.epsilon, many=True))
+        _check_numbers("MSRConfig.beta", self.beta)
+        _check_numbers("MSRConfig.strength", self.strength)
+        _check_count("MSRConfig.num_perturbations", self.num_perturbations)
+        _check_choice("MSRConfig.margin", self.margin, MARGINS)
+        for name in ("stop_gradient_clean", "clip_to_goal_box", "widen_goal_box"):
+            _check_bool(f"MSRConfig.{name}", getattr(self, name))
+        _check_choice("MSRConfig.precision", self.precision, PRECISIONS)
+        _check_choice("MSRConfig.sampler", self.sampler, SAMPLERS)
+        _check_count("MSRConfig.adversarial_steps", self.adversarial_steps)
         if self.batch_fraction is not None:
             check_batch_fraction("MSRConfig.batch_fraction", self.batch_fraction, self.margin)
 
     def static(self) -> MSRConfig:
-        """What fixes the compiled program: this config with the traced fields and `enabled` (a run
-        of a program with MSR may have it off) at their defaults. Runs of one program share it."""
+        """What fixes the compiled program: this config with the traced fields and `enabled` at their defaults.
+
+        Runs of one program share it: the traced fields are read from the train state, and a run of a
+        program with MSR may have it off.
+        """
         defaults = {f.name: f.default for f in dataclasses.fields(self) if f.name in (*self.TRACED, "enabled")}
         return dataclasses.replace(self, **defaults)
+
+
+# ----------------------------------------------------------------------------- the rules
+# One set of checks for msr_loss's arguments and MSRConfig's fields: each takes the name its
+# message starts with ("beta" from msr_loss, "MSRConfig.beta" from the config).
+
+
+def _check_options(margin: str, precision: str, batch_fraction: Any, **nonneg) -> None:
+    """msr_loss's choices, its batch_fraction, and a negative or non-finite beta, strength or epsilon.
+
+    Checked before anything is traced or allocated, so a wrong option is a one-line error.
+    """
+    _check_choice("margin", margin, MARGINS)
+    _check_choice("precision", precision, PRECISIONS)
+    check_batch_fraction("batch_fraction", batch_fraction, margin)
+    for name, value in nonneg.items():
+        _check_nonneg(name, value)
+
+
+def _check_batch(obs, goal):
+    """(goal as a float array, M, G); every obs leaf must lead with M.
+
+    The goal is at least float32: in bfloat16 / float16 a perturbation below the goal's spacing
+    rounds away.
+    """
+    goal = jnp.asarray(goal)
+    if goal.ndim != 2:
+        raise ValueError(f"goal must have shape [M, G], got shape {tuple(goal.shape)}")
+    m, g_dim = goal.shape
+    if m == 0:
+        raise ValueError(f"empty batch: goal has shape {tuple(goal.shape)} (M = 0 samples)")
+    if g_dim == 0:
+        raise ValueError(f"goal has no dimensions to perturb: shape {tuple(goal.shape)} (G = 0)")
+    for leaf in jax.tree.leaves(obs):
+        if jnp.ndim(leaf) < 1 or jnp.shape(leaf)[0] != m:
+            raise ValueError(f"every obs leaf must have leading dimension M = {m}, got shape {jnp.shape(leaf)}")
+    if not jnp.issubdtype(goal.dtype, jnp.floating):
+        goal = goal.astype(jnp.result_type(float))
+    return goal.astype(jnp.promote_types(goal.dtype, jnp.float32)), m, g_dim
+
+
+def _check_box(low: Any, high: Any) -> None:
+    """Concrete goal bounds must not be NaN, and goal_low <= goal_high in every dimension."""
+    lo, hi = _concrete("goal_low", low), _concrete("goal_high", high)
+    for name, arr in (("goal_low", lo), ("goal_high", hi)):
+        if arr is not None and np.any(np.isnan(arr)):
+            raise ValueError(f"{name} has NaN entries: {arr.tolist()}")
+    if lo is not None and hi is not None and np.any(lo > hi):
+        dims = np.flatnonzero(np.broadcast_to(lo > hi, np.broadcast_shapes(lo.shape, hi.shape))).tolist()
+        raise ValueError(f"goal_low > goal_high (dimension(s) {dims}): low {lo.tolist()}, high {hi.tolist()}")
+
+
+def _as_goal_vector(name: str, value: Any, goal_dim: int) -> jax.Array:
+    """Scalar or [G] -> array broadcastable against [..., G]; ValueError on wrong length."""
+    arr = jnp.asarray(value)
+    if arr.ndim == 0:
+        return arr
+    if arr.ndim == 1 and arr.shape[0] in (1, goal_dim):
+        return arr
+    raise ValueError(
+        f"{name} must be a scalar or have shape [G] = [{goal_dim}], got shape {tuple(arr.shape)}"
+    )
+
+
+def _check_num_perturbations(n: Any) -> int:
+    """N for msr_loss and sample_goal_perturbations: a count whose N goals fit an int32 index."""
+    n = _check_count("num_perturbations", n)
+    return _check_rows(n, n)
+
+
+def _check_rows(n: int, rows: int) -> int:
+    """`n` if the `rows` it makes (goals, or policy rows) fit an int32 index; ValueError otherwise."""
+    if rows > INDEX_MAX:
+        raise ValueError(f"num_perturbations N = {n} is too large: {rows} rows, beyond the int32 index limit "
+                         "2**31 - 1")
+    return n
+
+
+def _check_count(name: str, n: Any) -> int:
+    """`n` as a Python int >= 1: a Python or NumPy int, not a bool and not traced (it fixes the program)."""
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {n!r}")
+    return int(n)
+
+
+def _check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    """`value` must be one of `choices` (a Literal's arguments, e.g. MARGINS)."""
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {choices}, got {value!r}")
+
+
+def _check_bool(name: str, value: Any) -> None:
+    """A switch must be a bool (NumPy's too): a truthy string or number would pass as True unseen."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
+def _check_numbers(name: str, value: Any, many: bool = False) -> Any:
+    """A config field's number: real, finite and >= 0 (`many`: or a non-empty sequence, returned as a tuple).
+
+    The field is hashed into the compiled program, so a bool, string, array or tracer is refused
+    here, where msr_loss takes them; the value rule is `_check_nonneg`'s, worded as the field's.
+    """
+    expected = "None, a finite number >= 0 or a non-empty tuple of them" if many else "a finite number >= 0"
+    sequence = many and isinstance(value, (list, tuple, np.ndarray))
+    entries = np.asarray(value, dtype=object).reshape(-1).tolist() if sequence else [value]
+    if not entries or not all(_is_number(e) for e in entries):
+        raise ValueError(f"{name} must be {expected}, got {value!r}")
+    _check_nonneg(name, value, expected)
+    return tuple(float(e) for e in entries) if sequence else value
+
+
+def _check_nonneg(name: str, value: Any, expected: str | None = None) -> None:
+    """Raise ValueError if ``value`` is concrete and has an entry < 0, NaN or infinite.
+
+    An infinite eps', beta or lambda is no error later, only an inf or NaN loss. Traced values
+    (under jit / vmap / grad) are not checked. `expected` words the refusal ("{name} must be
+    {expected}"); without it, the message says which of finite and >= 0 failed.
+    """
+    arr = _concrete(name, value)
+    if arr is None:
+        return
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be {expected or 'finite (every entry)'}, got {value!r}")
+    if not np.all(arr >= 0):
+        raise ValueError(f"{name} must be {expected or '>= 0 (every entry)'}, got {value!r}")
+
+
+def check_batch_fraction(name: str, fraction: Any, margin: str) -> None:
+    """`fraction` must be a Python number in (0, 1] (it sets a shape), and 1 for the batch hinge.
+
+    The batch hinge max(mean KL - beta, 0) is not a mean over rows, so a subsample would bias it.
+    """
+    if isinstance(fraction, bool) or not isinstance(fraction, (numbers.Real, np.floating, np.integer)) \
+            or not 0 < fraction <= 1:
+        raise ValueError(f"{name} must be a number in (0, 1] (not traced: it sets the rows' count), got {fraction!r}")
+    if fraction < 1 and margin != "sample":
+        raise ValueError(f"{name} < 1 needs margin 'sample': the batch hinge max(mean KL - beta, 0) is not a mean "
+                         f"over rows, so a subsample would bias it (got {fraction!r} with margin {margin!r}; 1 takes "
+                         "the whole batch)")
+
+
+def _concrete(name: str, value: Any) -> np.ndarray | None:
+    """`value` as a float64 array, or None if it is absent or traced (under jit / vmap / grad)."""
+    if value is None or _is_tracer(value):
+        return None
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be a number (or an array of them), got {value!r}") from exc
+
+
+def _is_number(x: Any) -> bool:
+    """A real number (Python's or NumPy's), not a bool."""
+    return isinstance(x, (numbers.Real, np.floating, np.integer)) and not isinstance(x, bool)
+
+
+def _is_tracer(x: Any) -> bool:
+    return isinstance(x, jax.core.Tracer)

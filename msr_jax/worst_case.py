@@ -27,8 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msr_jax.distributions import gaussian_kl
-from msr_jax.msr import _as_goal_vector, _check_box, _check_nonneg, _policy_output, sample_goal_perturbations
+from msr_jax.distributions import gaussian_kl, policy_output
+from msr_jax.msr import _as_goal_vector, _check_box, _check_count, _check_nonneg, sample_goal_perturbations
 
 __all__ = ["DIRECTIONS", "METHODS", "WorstCase", "adversarial_perturbations", "offset_box", "worst_case_goals"]
 
@@ -104,11 +104,11 @@ def worst_case_goals(
     u0 = jax.random.uniform(key, (k, restarts, g_dim), minval=lo[:, None], maxval=hi[:, None])
 
     def one_goal(obs_k, g_k, mask_k, lo_k, hi_k, u0_k):
-        clean = jax.tree.map(jax.lax.stop_gradient, _policy_output(policy_fn(params, obs_k, _tile(g_k, t)), t))
+        clean = jax.tree.map(jax.lax.stop_gradient, policy_output(policy_fn(params, obs_k, _tile(g_k, t)), t))
         weight = mask_k / jnp.maximum(jnp.sum(mask_k), 1)
 
         def d(u):  # the mean KL at eps = u * eps'
-            mean_p, log_std_p = _policy_output(policy_fn(params, obs_k, _tile(g_k + u * scale, t)), t)
+            mean_p, log_std_p = policy_output(policy_fn(params, obs_k, _tile(g_k + u * scale, t)), t)
             kl = (gaussian_kl(clean[0], clean[1], mean_p, log_std_p) if direction == "clean||perturbed"
                   else gaussian_kl(mean_p, log_std_p, clean[0], clean[1]))
             return jnp.sum(weight * kl)
@@ -160,7 +160,7 @@ def adversarial_perturbations(
         lo_u, hi_u = _unit_box(goal, scale, scale > 0, goal_low, goal_high)
         lo, hi = lo_u * scale, hi_u * scale  # [M, G]
     n = eps0.shape[0]
-    mean_c, log_std_c = jax.lax.stop_gradient(_policy_output(policy_fn(params, obs, goal), m))
+    mean_c, log_std_c = jax.lax.stop_gradient(policy_output(policy_fn(params, obs, goal), m))
 
     def tile(x):
         x = jnp.asarray(x)
@@ -169,7 +169,7 @@ def adversarial_perturbations(
     flat_obs = jax.tree.map(tile, jax.lax.stop_gradient(obs))
 
     def total_kl(eps):  # each row's KL depends on its own offset: the gradient of the sum is per row
-        mean_p, log_std_p = _policy_output(policy_fn(params, flat_obs, (goal[None] + eps).reshape(n * m, g_dim)),
+        mean_p, log_std_p = policy_output(policy_fn(params, flat_obs, (goal[None] + eps).reshape(n * m, g_dim)),
                                            n * m)
         return jnp.sum(gaussian_kl(tile(mean_c), tile(log_std_c), mean_p, log_std_p))
 
@@ -247,12 +247,6 @@ def _free_dims(fixed_dims, g_dim: int) -> np.ndarray:
             raise ValueError(f"fixed_dims must be goal dimensions in [0, {g_dim}), got {fixed_dims!r}")
         free[d] = False
     return free
-
-
-def _check_count(name: str, n: Any) -> int:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"{name} must be a positive Python int, got {n!r}")
-    return int(n)
 
 
 def _check_states(obs, k: int) -> int:

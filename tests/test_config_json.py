@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from msr_jax import experiment as ex
+from msr_jax import config_json as ex
 
 ROOT = Path(__file__).resolve().parents[1]
 # Written by this package's to_json when the field checks came: every later field must be listed
-# in experiment.ADDED (with what its absence means), or this file stops loading. Never rewrite it.
+# in config_json.ADDED (with what its absence means), or this file stops loading. Never rewrite it.
 V2 = json.loads((ROOT / "tests" / "data" / "v2-config.json").read_text())
 
 

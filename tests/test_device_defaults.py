@@ -8,7 +8,7 @@ import pytest
 
 import train
 from envs.panda.host import host_call_for
-from envs.panda.model import resolve_backend
+from envs.panda.sim import resolve_backend
 from envs.registry import TASKS
 from msr_jax.experiment import Experiment
 from msr_jax.runner.devices import DEVICE_DEFAULTS, device_defaults, shape_for

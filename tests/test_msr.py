@@ -477,6 +477,22 @@ def test_distribution_object_policy_matches_tuple_form():
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-7)
 
 
+def test_the_distribution_adapter_reads_mean_and_log_std():
+    # msr_jax.distributions is where a policy's output is read; msr_loss calls it on every pass.
+    from msr_jax.distributions import as_mean_log_std, policy_output
+
+    mean, std = jnp.arange(6.0).reshape(3, 2), jnp.full((3, 2), 0.5)
+    for out in ((mean, jnp.log(std)), DiagNormal(mean, std), Normal(mean, std)):
+        got_mean, got_log_std = as_mean_log_std(out)
+        np.testing.assert_array_equal(got_mean, mean)
+        np.testing.assert_allclose(got_log_std, jnp.log(std), rtol=1e-6)
+    assert policy_output((mean, jnp.log(std[0])), 3)[1].shape == (3, 2)  # a state-independent log_std
+    with pytest.raises(ValueError, match=r"^clean: mean must have shape \[rows, A\] = \[4, A\]"):
+        policy_output((mean, jnp.log(std)), 4, "clean")
+    with pytest.raises(ValueError, match="^policy_fn must return"):
+        as_mean_log_std(mean)
+
+
 def test_state_independent_log_std_is_broadcast():
     def policy(p, o, g):
         return g @ p["W"].T, jnp.full((A,), math.log(SIGMA))  # log_std of shape [A]
@@ -674,6 +690,23 @@ def test_msr_config_refuses_non_finite_values():
         with pytest.raises(ValueError, match=f"MSRConfig.{field} must be .*finite") as err:
             MSRConfig(**kw)
         assert "\n" not in str(err.value)
+
+
+def test_msr_loss_and_msr_config_share_one_rule_per_option():
+    # One set of rules: msr_loss names the argument, MSRConfig the field, in the same words.
+    obs, goal = jnp.zeros((2, 3)), jnp.zeros((2, G))
+    for kw in (dict(num_perturbations=0), dict(num_perturbations=2.5), dict(margin="mean"), dict(precision="fp8"),
+               dict(batch_fraction=1.5), dict(margin="batch", batch_fraction=0.5)):
+        with pytest.raises(ValueError) as loss_err:
+            msr_loss(linear_policy, lin_params(), obs, goal, jax.random.PRNGKey(0), epsilon=0.1, **kw)
+        with pytest.raises(ValueError) as config_err:
+            MSRConfig(**kw)
+        assert str(config_err.value) == "MSRConfig." + str(loss_err.value)
+    # beta, strength and epsilon: the same rule (finite, >= 0), worded for a config field's number.
+    with pytest.raises(ValueError, match=r"^MSRConfig.beta must be a finite number >= 0, got -0.1$"):
+        MSRConfig(beta=-0.1)
+    with pytest.raises(ValueError, match=r"^MSRConfig.beta must be a finite number >= 0, got True$"):
+        MSRConfig(beta=True)  # msr_loss takes arrays and tracers; a config field is a number
 
 
 # ----------------------------------------------------------------------------- batch_fraction

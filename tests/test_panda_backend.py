@@ -32,7 +32,7 @@ import pytest
 
 import envs.panda as panda
 from envs import AutoResetGoalEnv, make_env
-from envs.panda import model
+from envs.panda import model, sim
 from envs.panda.host import HostPhysics
 from envs.panda.push import PushConfig
 from envs.panda.reach import ReachConfig
@@ -95,11 +95,11 @@ def trajectories():
 
 def test_backend_is_a_typed_config_field_resolved_at_construction():
     assert ReachConfig().backend == PushConfig().backend == "auto"
-    assert model.resolve_backend("auto") == ("mujoco" if jax.default_backend() == "cpu" else "mjx")
-    assert model.resolve_backend("mjx") == "mjx"
+    assert sim.resolve_backend("auto") == ("mujoco" if jax.default_backend() == "cpu" else "mjx")
+    assert sim.resolve_backend("mjx") == "mjx"
     env = make_env("reach", backend="mujoco", mujoco_threads=1)
     assert env.task.sim.backend == "mujoco" and env.task.config.backend == "mujoco"
-    assert panda.make("push").sim.backend == model.resolve_backend("auto")
+    assert panda.make("push").sim.backend == sim.resolve_backend("auto")
     for bad in ({"backend": "bullet"}, {"backend": "MJX"}, {"mujoco_threads": -1}):
         for task in ("reach", "push"):
             with pytest.raises(ValueError, match=task):

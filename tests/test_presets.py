@@ -9,7 +9,8 @@ import pytest
 
 import train
 from msr_jax import presets
-from msr_jax.experiment import Experiment, to_json
+from msr_jax.config_json import to_json
+from msr_jax.experiment import Experiment
 from msr_jax.msr import MSRConfig, subsample_rows
 from msr_jax.runner import compile_cache
 from msr_jax.runner.devices import shape_for

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 import train
-from msr_jax import experiment as ex
-from msr_jax import msr_loss
+from msr_jax import config_json, msr_loss
 
 ROOT = Path(__file__).resolve().parents[1]
 V2 = json.loads((ROOT / "tests" / "data" / "v2-config.json").read_text())
@@ -64,14 +63,14 @@ def test_config_json_whose_algo_contradicts_its_her_flag_is_refused():
     assert data["algo"] == "her" and data["experiment"]["algo"]["her"] is True
     data["algo"] = "sac"
     with pytest.raises(ValueError, match=r"^algo: 'sac' contradicts experiment\.algo\.her = true"):
-        ex.from_json(data)
+        config_json.from_json(data)
 
 
 def test_a_list_of_the_wrong_kind_is_said_in_plain_words():
     data = copy.deepcopy(V2)
     data["experiment"]["algo"]["hidden"] = "x"
     with pytest.raises(ValueError) as err:
-        ex.from_json(data)
+        config_json.from_json(data)
     assert "must be a list of integers" in str(err.value), err.value
 
 

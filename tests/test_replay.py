@@ -131,7 +131,7 @@ def _vvc_row(E, i, code, reward, achieved, goal, end=False):
 
 def test_her_on_vvc_redoes_goal_dependent_ends_and_keeps_the_others_with_their_reward():
     from envs.vvc import task
-    from envs.vvc.pool import VVCConfig, VVCEnv
+    from envs.vvc.env import VVCConfig, VVCEnv
 
     env = VVCEnv(VVCConfig(num_envs=1))  # the goal functions only: no simulator starts
     achieved, goal = (200.0, 5.0, 10.0), (160.0, -20.0, 40.0)  # far apart: no success on the old goal

@@ -16,8 +16,8 @@ import pytest
 from envs.core import AutoResetGoalEnv
 from envs.hostpool import HostPool
 from envs.vvc import task
+from envs.vvc.env import VVCConfig, VVCEnv
 from envs.vvc.jsbsim_sim import F16Config, F16Sim, F16SimFactory, fcs_commands, initial_result
-from envs.vvc.pool import VVCConfig, VVCEnv
 
 NEUTRAL = np.zeros(3)
 V, MU, CHI, PHI, H = 3, 4, 5, 0, 7

@@ -1,4 +1,4 @@
-"""VVC's rule options (`envs.vvc.pool.VVCSemantics`) against values worked out by hand:
+"""VVC's rule options (`envs.vvc.env.VVCSemantics`) against values worked out by hand:
 the timeout as a truncation at step 400 or FlyCraft's termination at 399, and HER's relabelled
 reward and termination for each way a stored row can have ended, under each relabel rule."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from envs.vvc import task
-from envs.vvc.pool import FLYCRAFT, VVCConfig, VVCEnv, VVCSemantics
+from envs.vvc.env import FLYCRAFT, VVCConfig, VVCEnv, VVCSemantics
 
 GAMMA, T = 0.995, 400
 
@@ -157,7 +157,8 @@ def test_semantics_reach_the_rules_and_the_network_box():
 
 
 def test_the_paper_preset_takes_the_authors_rules_and_other_tasks_refuse_them():
-    from msr_jax.experiment import Experiment, from_json, to_json
+    from msr_jax.config_json import from_json, to_json
+    from msr_jax.experiment import Experiment
 
     paper = Experiment.from_preset("her", "vvc", "paper", platform="cpu")
     assert paper.vvc == FLYCRAFT and paper.run.kl_direction == "clean||perturbed"

@@ -1,25 +1,17 @@
 """Our own MJCF of the Franka Panda scene of panda-gym v3, built from its facts
 (modified-DH kinematics, link masses, table, cube, friction, force limits) with
-primitive geometry only; `PandaSim` steps it on MJX or C MuJoCo (one control
-step = 5 physics steps). docs/panda-model.md gives the derivation of every
-piece and the calibration of the constants below.
+primitive geometry only (`envs.panda.sim.PandaSim` steps it). docs/panda-model.md
+gives the derivation of every piece and the calibration of the constants below.
 Regenerate the assets after editing this file:
 ``python -c "from envs.panda.model import write_assets; write_assets()"``.
 """
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import math
 import os
-from typing import ClassVar
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-
-from envs.core import check_distance_task_config
 
 ASSETS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "assets")
 TASKS = ("reach", "push")
@@ -63,18 +55,16 @@ FRICTION_CUBE_TABLE = 0.25
 # link–table 0.25 (fingers 1.0: finger–table 0.5); MuJoCo takes the max.
 FRICTION_LINK = 0.25
 
-# --- simulation choices (documented in envs/panda/__init__.py) ---------------
+# --- simulation choices (docs/panda-model.md, "Backends, control, time stepping") ---
 TIMESTEP = 0.008  # s
 SUBSTEPS = 5  # × TIMESTEP = 0.04 s = one 25 Hz control step
 INTEGRATOR = "implicitfast"
 SOLREF_LIMIT = (2 * TIMESTEP, 1.0)  # joint-limit constraint: stiff (MuJoCo's minimum, 2 timesteps)
-# Newton solver (iterations, line-search iterations, tolerance), both tasks. A
-# stiff servo-driven finger against a 1 kg cube needs ~10 iterations to converge
-# (with 4 the cube could be launched; 10 matched 30 in scripted pushes); an arm
-# pressed onto the table and sliding on it needs 5 (with 1 its path was tens of
-# cm off the converged one). Free of contacts, one Newton step solves the joint
-# limits and the solver stops there (tolerance); a scene with no contacts at all
-# (Reach without table contacts) is given that one step.
+# Newton solver (iterations, line-search iterations, tolerance) of Push. A stiff
+# servo-driven finger against a 1 kg cube needs ~10 iterations to converge (with 4
+# the cube could be launched; 10 matched 30 in scripted pushes). Free of contacts,
+# one Newton step solves the joint limits and the solver stops there (tolerance); a
+# scene with no contacts at all (Reach without table contacts) is given that one step.
 SOLVER = (10, 8, 1e-6)
 SOLVER_NO_CONTACTS = (1, 4, 1e-6)
 # Reach's arm against the table top alone: its frictionless contacts on a half-space converge in
@@ -86,8 +76,8 @@ SOLVER_REACH = (3, 2, 1e-6)
 # inertia over configurations so one set of servo gains is stable everywhere.
 ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1)
 # Servo: kp_i = W² I_i, kv_i = 2 ζ W I_i with I_i = M_ii(neutral) + armature_i,
-# (constant natural frequency W and damping ratio ζ for every joint; see
-# envs/panda/__init__.py for the calibration). The gains are baked into the
+# (constant natural frequency W and damping ratio ζ for every joint; the calibration
+# is in docs/panda-model.md). The gains are baked into the
 # MJCF by `servo_gains()`.
 SERVO_OMEGA = 70.0  # rad/s
 SERVO_ZETA = 1.0
@@ -302,197 +292,6 @@ def xml_path(task: str) -> str:
     if task not in TASKS:
         raise ValueError(f"panda: task must be one of {TASKS}, got {task!r}")
     return os.path.join(ASSETS, f"{task}.xml")
-
-
-# --- simulation shared by the tasks ---------------------------------------------
-
-# Physics backends of the tasks' `backend` config field; "auto" is resolved
-# when the env is built (`resolve_backend`).
-BACKENDS = ("auto", "mjx", "mujoco")
-
-
-def check_backend(task: str, backend: str, threads: int = 0) -> None:
-    """The config checks of the physics backend; one-line errors."""
-    if backend not in BACKENDS:
-        raise ValueError(f"{task}: backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
-    if threads < 0:
-        raise ValueError(f"{task}: mujoco_threads must be >= 0 (0: one per CPU), got {threads}")
-
-
-@dataclasses.dataclass(frozen=True)
-class PandaTaskConfig:
-    """The options both Panda tasks share; `ReachConfig`/`PushConfig` set their defaults."""
-
-    goal_range: float = 0.5
-    distance_threshold: float = 0.01
-    reward_type: str = "dense"  # "dense": −d ; "sparse": −1[d > δ]
-    max_episode_steps: int = 50
-    # Physics: "mjx", "mujoco" (C MuJoCo on host threads, one callback per step)
-    # or "auto" (resolved when the env is built: "mujoco" on CPU, "mjx" otherwise).
-    backend: str = "auto"
-    mujoco_threads: int = 0  # host threads of the "mujoco" backend (0: one per CPU)
-    # False: the scene in which the robot passed through the table (only the cube
-    # touched it), to compare with what was measured on it.
-    table_contacts: bool = True
-    task_name: ClassVar[str] = "panda"
-
-    def __post_init__(self):
-        check_distance_task_config(self.task_name, self)
-        check_backend(self.task_name, self.backend, self.mujoco_threads)
-        if self.goal_range <= 0:
-            raise ValueError(f"{self.task_name}: goal_range must be > 0, got {self.goal_range}")
-
-
-class PandaGradient:
-    """`gradient_task` of the Panda tasks (a mixin: they hold their `PandaSim` as `sim`)."""
-
-    def gradient_task(self):
-        sim = self.sim.differentiable_form()
-        if sim is None or sim is self.sim:
-            return None if sim is None else self
-        twin = copy.copy(self)
-        twin.sim = sim
-        return twin
-
-
-def resolve_backend(backend: str) -> str:
-    """"auto" -> C MuJoCo on a CPU JAX backend (several times faster there),
-    MJX on an accelerator (where it runs thousands of envs in parallel)."""
-    if backend == "auto":
-        return "mujoco" if jax.default_backend() == "cpu" else "mjx"
-    if backend not in BACKENDS:
-        raise ValueError(f"panda: backend must be one of {', '.join(map(repr, BACKENDS))}, got {backend!r}")
-    return backend
-
-
-class PandaSim:
-    """The model of one scene and the control step both tasks use.
-
-    The per-env simulation state kept in `State.sim` is small and the same for
-    both backends: ``qpos``, ``qvel`` and the constraint solver's warm start
-    ``qacc_warmstart``. `backend` "mjx" rebuilds an `mjx.Data` from them on a
-    template each step (everything else in it is recomputed by `mjx.forward`);
-    "mujoco" steps C MuJoCo on the host (`envs.panda.host`). "auto" picks by
-    `jax.default_backend()`.
-    """
-
-    def __init__(self, task: str, xml: str | None = None, substeps: int | None = None,
-                 backend: str = "mjx", threads: int = 0, table_contacts: bool = True):
-        import mujoco
-
-        self.task = task
-        self.backend = resolve_backend(backend)
-        if xml is None and not table_contacts:
-            xml = mjcf(task, table_contacts=False)
-        self.mj_model = (
-            mujoco.MjModel.from_xml_string(xml) if xml is not None else mujoco.MjModel.from_xml_path(xml_path(task))
-        )
-        self.substeps = int(substeps if substeps is not None else round(0.04 / self.mj_model.opt.timestep))
-        self.ee_site = mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_SITE, "ee")
-        self.arm_jnt = np.array(
-            [mujoco.mj_name2id(self.mj_model, mujoco.mjtObj.mjOBJ_JOINT, f"joint{i + 1}") for i in range(7)]
-        )
-        self.arm_qpos = self.mj_model.jnt_qposadr[self.arm_jnt]
-        self.arm_dof = self.mj_model.jnt_dofadr[self.arm_jnt]
-        assert (self.arm_qpos == np.arange(7)).all() and (self.arm_dof == np.arange(7)).all()
-        self.q_low = jnp.asarray([r[0] for r in JOINT_RANGE], jnp.float32)
-        self.q_high = jnp.asarray([r[1] for r in JOINT_RANGE], jnp.float32)
-        # neutral pose and its end-effector position (C MuJoCo, once)
-        d = mujoco.MjData(self.mj_model)
-        d.qpos[:7] = NEUTRAL_Q
-        mujoco.mj_kinematics(self.mj_model, d)
-        self.qpos0 = jnp.asarray(d.qpos, jnp.float32)
-        self.ee_pos0 = jnp.asarray(d.site_xpos[self.ee_site], jnp.float32)
-        self.nq, self.nv = self.mj_model.nq, self.mj_model.nv
-        mm = self.mj_model
-        assert mm.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST and not mm.dof_damping.any()
-        assert (mm.actuator_trnid[:, 0] == self.arm_jnt).all() and (mm.actuator_gear[:, 0] == 1).all()
-        if self.backend == "mujoco":
-            from envs.panda.host import HostPhysics
-
-            self.host = HostPhysics(mm, self.substeps, threads)
-            self._physics = self.host.advance
-            return
-        from mujoco import mjx
-
-        self.mx = mjx.put_model(mm)
-        self.template = mjx.make_data(self.mx)
-        self._kv = jnp.asarray(-mm.actuator_biasprm[:, 2], jnp.float32)  # position actuator: biasprm = (0, -kp, -kv)
-        self._force_hi = jnp.asarray(mm.actuator_forcerange[:, 1] * (1 - 1e-6), jnp.float32)
-        self._joint_force_hi = jnp.asarray(mm.jnt_actfrcrange[self.arm_jnt, 1] * (1 - 1e-6), jnp.float32)
-        self._physics = self._mjx_physics
-
-    def differentiable_form(self) -> PandaSim | None:
-        """This sim where jax.grad goes through its step (MJX whose solver runs one iteration),
-        else a copy whose MJX solver stops after one Newton iteration: MJX runs more as a while
-        loop that stops on its tolerance, which has no reverse-mode derivative, and one iteration
-        is its only fixed trip count. None for C MuJoCo, which runs on the host."""
-        if self.backend != "mjx":
-            return None
-        if self.mx.opt.iterations == 1:
-            return self
-        twin = copy.copy(self)
-        twin.mx = self.mx.replace(opt=self.mx.opt.replace(iterations=1))
-        twin._physics = twin._mjx_physics
-        return twin
-
-    def initial_sim(self, qpos):
-        return {
-            "qpos": jnp.asarray(qpos, jnp.float32),
-            "qvel": jnp.zeros((self.nv,), jnp.float32),
-            "qacc_warmstart": jnp.zeros((self.nv,), jnp.float32),
-        }
-
-    def substep(self, d):
-        """One physics step: MuJoCo's implicitfast, with the servo damping taken
-        implicitly only where the actuator force is not clamped.
-
-        (`mjx.step` with implicitfast also differentiates clamped actuators, which
-        divides the acceleration of a saturated joint by 1 + dt·kv/I, i.e. makes
-        force-limited joints up to ~2x slower than the force allows.) Done as
-        `mjx.forward` + `mjx.euler` on a per-env copy of the model whose arm
-        ``dof_damping`` is kv on unclamped joints and 0 on clamped ones: the Euler
-        integrator integrates ``dof_damping`` implicitly, through M + dt·diag(b),
-        and the damping is not otherwise used after `forward`. This matches C
-        MuJoCo's implicitfast ``mj_step`` (tests/test_panda.py compares them)."""
-        from mujoco import mjx
-
-        d = mjx.forward(self.mx, d)
-        force = d.actuator_force
-        total = d.qfrc_actuator[:7]
-        free = (jnp.abs(force) < self._force_hi) & (jnp.abs(total) < self._joint_force_hi)
-        damping = self.mx.dof_damping.at[:7].set(jnp.where(free, self._kv, 0.0))
-        return mjx.euler(self.mx.replace(dof_damping=damping), d)
-
-    def control_step(self, sim, action):
-        """One 25 Hz control step: returns (new sim, data with fresh kinematics:
-        an `mjx.Data`, or `host.HostKinematics` with the fields the tasks read)."""
-        a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
-        q = sim["qpos"][:7]
-        target = jnp.clip(q + 0.05 * a, self.q_low, self.q_high)
-        return self._physics(sim, target)
-
-    def _mjx_physics(self, sim, target):
-        """`substeps` MJX steps with the joint targets held in ``ctrl``."""
-        from mujoco import mjx
-
-        d = self.template.replace(
-            qpos=sim["qpos"], qvel=sim["qvel"], qacc_warmstart=sim["qacc_warmstart"], ctrl=target
-        )
-        d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: self.substep(dd), d)
-        d = mjx.kinematics(self.mx, d)
-        new = {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart}
-        return new, d
-
-    def ee_pos(self, d):
-        return d.site_xpos[self.ee_site]
-
-    def ee_linvel(self, d):
-        """World-frame linear velocity of the grasp point (needs fresh kinematics)."""
-        p = d.site_xpos[self.ee_site]
-        axis = d.xaxis[self.arm_jnt]
-        anchor = d.xanchor[self.arm_jnt]
-        return jnp.sum(d.qvel[:7, None] * jnp.cross(axis, p - anchor), axis=0)
 
 
 if __name__ == "__main__":

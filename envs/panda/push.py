@@ -19,7 +19,8 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import DistanceGoalTask, GoalSpec, State, make_state
-from envs.panda.model import CUBE_HALF, CUBE_START, PandaGradient, PandaSim, PandaTaskConfig
+from envs.panda.model import CUBE_HALF, CUBE_START
+from envs.panda.sim import PandaGradient, PandaSim, PandaTaskConfig
 
 
 @dataclasses.dataclass(frozen=True)

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import DistanceGoalTask, GoalSpec, State, make_state
-from envs.panda.model import PandaGradient, PandaSim, PandaTaskConfig
+from envs.panda.sim import PandaGradient, PandaSim, PandaTaskConfig
 
 
 @dataclasses.dataclass(frozen=True)

@@ -195,7 +195,7 @@ class VVCEnv(GoalEnv):
         """The pool's batched step: one callback, or one per device of the mesh (`split_over`)."""
         if self.mesh is None:
             return self.pool.jax_step(actions, reset_mask, seeds, step_mask)
-        from envs.hostpool import split_jax_step
+        from envs.host_bridge import split_jax_step
 
         return split_jax_step(self._shard_pools(), self.mesh, actions, reset_mask, seeds, step_mask)
 
