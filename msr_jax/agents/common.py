@@ -188,7 +188,7 @@ def fit_chunk(cfg) -> None:
 
 def check_config(cfg, floats: tuple[str, ...], ints: tuple[str, ...]) -> None:
     """One-line errors for what would fail after compiling: a float that is not finite, an
-    integer beyond int32, an activation the networks do not know."""
+    integer beyond int32, no or a non-positive layer width, an activation the networks do not know."""
     from msr_jax.networks import ACTIVATIONS
 
     owner = type(cfg).__name__
@@ -200,7 +200,7 @@ def check_config(cfg, floats: tuple[str, ...], ints: tuple[str, ...]) -> None:
         value = getattr(cfg, name)
         if not -INT32_MAX <= value <= INT32_MAX:
             raise ValueError(f"{owner}.{name}: must fit in int32 (|x| <= {INT32_MAX:,}), got {value:,}")
-    if any(not 0 < h <= INT32_MAX for h in cfg.hidden):
+    if not cfg.hidden or any(not 0 < h <= INT32_MAX for h in cfg.hidden):
         raise ValueError(f"{owner}.hidden: needs positive layer widths, got {cfg.hidden}")
     if cfg.activation not in ACTIVATIONS:
         raise ValueError(f"{owner}.activation: must be one of {', '.join(ACTIVATIONS)}, got {cfg.activation!r}")

@@ -74,8 +74,6 @@ class PPOConfig:
             raise ValueError(
                 f"PPOConfig.minibatch_size: must divide num_envs*n_steps = {rollout}, got {self.minibatch_size}"
             )
-        if not self.hidden or any(h <= 0 for h in self.hidden):
-            raise ValueError(f"PPOConfig.hidden: needs positive layer widths, got {self.hidden}")
 
     def with_num_envs(self, num_envs: int) -> PPOConfig:
         """This config on `num_envs` envs, with as many minibatches per rollout as before

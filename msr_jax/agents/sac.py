@@ -79,8 +79,6 @@ class SACConfig:
             raise ValueError(
                 f"SACConfig.batch_size: must be <= buffer_size ({self.buffer_size}), got {self.batch_size}"
             )
-        if not self.hidden or any(h <= 0 for h in self.hidden):
-            raise ValueError(f"SACConfig.hidden: needs positive layer widths, got {self.hidden}")
 
     def with_num_envs(self, num_envs: int) -> SACConfig:
         return dataclasses.replace(self, num_envs=num_envs)
