@@ -163,7 +163,7 @@ class Experiment:
 def shaped_run(run: RunConfig, shape: str) -> RunConfig:
     """`run` with the fields it leaves to the machine (None) set to `shape`'s defaults."""
     defaults = devices.device_defaults(shape)
-    fill = {name: getattr(defaults, name) for name in ("worst_case_steps", "eval_batch")
+    fill = {name: getattr(defaults, name) for name in ("worst_case_steps", "eval_batch", "eval_compile")
             if getattr(run, name) is None}
     return dataclasses.replace(run, **fill) if fill else run
 
@@ -183,7 +183,8 @@ def _check_sweep(sweep, msr: MSRConfig, num_seeds: int) -> None:
 RESUMABLE = ("algo.total_steps", "run.progress", "run.time_budget", "run.compile_cache", "run.eval_episodes",
              "run.continuity_goals", "run.eval_every", "run.checkpoint_every", "run.keep_checkpoints",
              "run.target_success", "run.log", "run.devices", "run.kl_direction", "run.final_policy",
-             "run.worst_case_steps", "run.worst_case_restarts", "run.return_attack", "run.eval_batch")
+             "run.worst_case_steps", "run.worst_case_restarts", "run.return_attack", "run.eval_batch",
+             "run.eval_compile")
 
 
 def rounded_steps(exp: Experiment, num_chunks: int, steps_per_chunk: int) -> str:

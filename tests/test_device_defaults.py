@@ -33,7 +33,7 @@ def _code(key: str, shape: str) -> str:
     platform = PLATFORM[shape]
     if key == "shape":
         return "JAX backend cpu" if shape == "cpu" else "any other backend"
-    if key in ("panda_backend", "worst_case_steps", "eval_batch"):
+    if key in ("panda_backend", "worst_case_steps", "eval_batch", "eval_compile"):
         return str(getattr(DEVICE_DEFAULTS[shape], key))
     if key in ("ppo.panda", "sac.panda"):
         fields = (("num_envs", "n_steps", "minibatch_size", "chunk_steps") if key == "ppo.panda" else
@@ -65,7 +65,7 @@ def _code(key: str, shape: str) -> str:
 
 def test_the_devices_table_matches_the_code():
     table = _table()
-    assert {"shape", "panda_backend", "worst_case_steps", "eval_batch", "ppo.panda", "sac.panda",
+    assert {"shape", "panda_backend", "worst_case_steps", "eval_batch", "eval_compile", "ppo.panda", "sac.panda",
             "msr.batch_fraction", "host_call"} <= set(table)
     for key, written in table.items():
         assert written == (_code(key, "cpu"), _code(key, "accelerator")), key
@@ -85,6 +85,7 @@ def test_the_command_line_takes_every_default_of_the_shape_asked_for(shape):
     d = DEVICE_DEFAULTS[shape]
     assert exp.shape == shape and exp.physics == d.panda_backend
     assert (exp.run.worst_case_steps, exp.run.eval_batch) == (d.worst_case_steps, d.eval_batch)
+    assert exp.run.eval_compile == d.eval_compile
     assert exp.algo.num_envs == (512 if shape == "accelerator" else 16)
     # a size given on the command line wins; the rest stays the shape's
     exp, _ = train.parse(["--algo", "ppo", "--task", "push", "--shape", shape, "--eval-batch", "8",
@@ -92,3 +93,31 @@ def test_the_command_line_takes_every_default_of_the_shape_asked_for(shape):
     assert (exp.run.eval_batch, exp.algo.num_envs, exp.run.worst_case_steps) == (8, 8, d.worst_case_steps)
     assert exp.physics == d.panda_backend
     assert train.parse(["--algo", "ppo", "--task", "push", "--shape", shape, "--backend", "mjx"])[0].physics == "mjx"
+
+
+@pytest.mark.parametrize("when", ["with-chunk", "after-chunk"])
+def test_the_evaluation_compiles_beside_the_chunk_or_after_it(when, tmp_path, monkeypatch):
+    """--eval-compile after-chunk (the accelerator's) starts the evaluation's compilation once the
+    chunk's has finished, while training runs; with-chunk (the CPU's) starts both together."""
+    from msr_jax.eval.evaluator import Evaluator
+    from msr_jax.runner import background
+
+    events, result, start = [], background.Compiling.result, Evaluator.compile_in_background
+
+    def chunk_done(self):
+        out = result(self)
+        events.append("chunk compiled")
+        return out
+
+    def eval_starts(self, params):
+        events.append("evaluation compiles")
+        return start(self, params)
+
+    monkeypatch.setattr(background.Compiling, "result", chunk_done)
+    monkeypatch.setattr(Evaluator, "compile_in_background", eval_starts)
+    out = train.main(["--task", "point", "--total-steps", "2000", "--algo.chunk-steps", "1000", "--eval-episodes",
+                      "4", "--continuity-goals", "0", "--no-progress", "--log", "none", "--eval-compile", when,
+                      "--run-dir", str(tmp_path / "r")])
+    assert out["summary"]["steps"] == 2000
+    first = "evaluation compiles" if when == "with-chunk" else "chunk compiled"
+    assert events[0] == first and sorted(events) == ["chunk compiled", "evaluation compiles"]

@@ -37,14 +37,19 @@ class DeviceDefaults:
     panda_backend: str  # physics of reach/push where --backend is auto
     worst_case_steps: int  # the final evaluation's worst-case search (0: off)
     eval_batch: int  # episodes per compiled evaluation rollout
+    eval_compile: str  # "with-chunk" or "after-chunk": when the evaluation's rollout compiles
 
 
 # On a CPU, C MuJoCo steps the arm several times faster than MJX and compiles in seconds, the
 # search's compilation would double a small evaluation, and 1024 episodes fill the cores; an
-# accelerator runs thousands of MJX envs at once and the search costs seconds there.
+# accelerator runs thousands of MJX envs at once and the search costs seconds there. A CPU
+# trains on the cores that compile, so the evaluation compiles beside the chunk; an accelerator
+# trains while the host compiles it (on one H100 the chunk compiled alone in 53 s, beside the
+# evaluation in 80 s: benchmarks/results/compile_time-ppo-reach-nvidia-h100-80gb-hbm3.json).
 DEVICE_DEFAULTS = {
-    "cpu": DeviceDefaults(panda_backend="mujoco", worst_case_steps=0, eval_batch=1024),
-    "accelerator": DeviceDefaults(panda_backend="mjx", worst_case_steps=20, eval_batch=4096),
+    "cpu": DeviceDefaults(panda_backend="mujoco", worst_case_steps=0, eval_batch=1024, eval_compile="with-chunk"),
+    "accelerator": DeviceDefaults(panda_backend="mjx", worst_case_steps=20, eval_batch=4096,
+                                  eval_compile="after-chunk"),
 }
 
 

@@ -27,6 +27,11 @@ def eval_batch(cfg: RunConfig) -> int:
     return device_defaults().eval_batch if cfg.eval_batch is None else cfg.eval_batch
 
 
+def eval_compile(cfg: RunConfig) -> str:
+    """--eval-compile, or this machine's where the config leaves it (None)."""
+    return device_defaults().eval_compile if cfg.eval_compile is None else cfg.eval_compile
+
+
 def return_attack(cfg: RunConfig, env) -> bool:
     """Whether the final evaluation runs the return attack after the worst-case search: --return-attack
     on, or auto where jax.grad goes through the env's episodes as simulated."""

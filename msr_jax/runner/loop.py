@@ -26,7 +26,7 @@ from msr_jax.runner import best, distributed, progress, rundir, signals
 from msr_jax.runner.background import Compiling, call_waited, import_in_background
 from msr_jax.runner.config import RunConfig, Sweep
 from msr_jax.runner.devices import on_one_device, programs
-from msr_jax.runner.evaluation import final_evaluation, final_evaluator
+from msr_jax.runner.evaluation import eval_compile, final_evaluation, final_evaluator
 from msr_jax.runner.jsonable import to_jsonable
 from msr_jax.runner.logger import HEADLINE, check_groups, chunk_row, close_streams, open_streams
 from msr_jax.runner.progress import Reporter
@@ -150,7 +150,9 @@ def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep,
     for note in notes:
         rep.line(note)
     chunk = Compiling(chunk_jit, abstract)
-    final.compile_in_background(agent.params_of(abstract))
+    after_chunk = eval_compile(cfg) == "after-chunk"
+    if not after_chunk:
+        final.compile_in_background(agent.params_of(abstract))
     try:
         signals.phase("compiling")  # as shown: the init runs beside the compilation
         state = call_waited(init, *init_args)
@@ -173,6 +175,8 @@ def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep,
         signals.phase("compiling", hook=False)  # again after a restore: the wait on the chunk's compilation
         compiled = chunk.result()
         signals.check()
+        if after_chunk:  # the host compiles the evaluation while the first chunks train
+            final.compile_in_background(agent.params_of(abstract))
         trained.compile_time_s = chunk.seconds
         t_train = time.perf_counter()
         trained.setup_time_s = t_train - at.t_start
