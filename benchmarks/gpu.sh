@@ -51,6 +51,10 @@
 #   vvc-her    HER and MSR-HER on VVC at one gradient step per env step (utd1, msr_utd1), SEEDS seeds
 #              (default 3) of TOTAL steps (default 1e6), WORKERS simulator processes each (default 2),
 #              deterministic success every EVAL_EVERY chunks of 8,000 steps (default 32)
+#   vvc-seeds  HER on VVC at one gradient step per env step, SEEDS seeds (default 5) three ways: one seed
+#              alone, all of them in one process over one pool (--num-seeds), and one process each at
+#              once; env steps/s of their learning chunks (benchmarks/vvc_seeds.py). The HER twin
+#              itself, 5 seeds each of HER and MSR-HER in one program: ROWS=her,her-msr SEEDS=5 vvc-table
 # MERGE_JSON: earlier vvc_ab JSONs (e.g. the committed one) whose runs are kept, not rerun.
 # KILL=seconds (default 560) cuts the runs still going; TB=minutes (default 6) of training per run,
 # after which a run short of its steps stops, evaluates and says so: shorten both for a shorter call.
@@ -195,6 +199,10 @@ case $step in
   vvc-ab-2) ab msr msr msr_flycraft msr_no_widen sac ;;
   vvc-utd) ab utd ours utd1 ;;
   vvc-ab-utd) ab utd-base utd1 timeout_utd1 relabel_sb3_utd1 flycraft_utd1 utd4 ;;
+  vvc-seeds) logged timeout "${KILL:-540}" python benchmarks/vvc_seeds.py --seeds "${SEEDS:-5}" --updates-per-step 16 \
+               --chunk-steps 8000 --chunks 3 --learning-starts 8000 --out /tmp/vvc-seeds --json "$out/vvc_seeds-$tag.json" \
+               ${dry:+--seeds 2 --layouts pooled --num-envs 4 --chunk-steps 64 --chunks 2 --learning-starts 64 --workers 2 \
+                 --extra "--algo.hidden 16 16 --algo.batch-size 32"} ;;
   vvc-her) TOTAL=${TOTAL:-1000000} WORKERS=${WORKERS:-2} EVAL_EVERY=${EVAL_EVERY:-32} ab her-utd1 utd1 msr_utd1 ;;
   *) echo "unknown step $step"; exit 2 ;;
 esac

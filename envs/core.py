@@ -2,9 +2,9 @@
 
 An agent only ever sees a *batched* `GoalEnv`: `reset(keys[B]) -> State` and
 `step(state, action[B, A], reset_keys=None) -> State`, with its capabilities declared as
-attributes (`vmappable`, `num_envs`, `autoresets`, `close`). Pure-JAX tasks write
+attributes (`num_envs`, `num_seeds`, `host_pool`, `autoresets`, `close`); seeds are always vmapped. Pure-JAX tasks write
 the single-env version (`JaxGoalTask`) and are lifted with `VmapGoalEnv`;
-host-simulated tasks subclass `GoalEnv` directly (one host callback per step).
+host-simulated tasks subclass `GoalEnv` directly (one host callback per step, for every seed).
 Wrappers (`Wrapper`) forward every attribute they do not define to the inner env, and
 every env and wrapper has the one `step` signature, so any of them can be wrapped again.
 
@@ -94,11 +94,13 @@ class GoalEnv:
     spec: GoalSpec
     # Reaching the goal ends the episode; HER recomputes terminations with it.
     terminate_on_success: bool = True
-    # Seeds can be vmapped. False for host-simulated envs: their one ordered callback
-    # per step cannot be vmapped, and their state partly lives outside JAX.
-    vmappable: bool = True
-    # The one batch size the env accepts (a pool of host simulators), or None for any.
+    # The one batch size the env accepts per seed (a pool of host simulators), or None for any.
     num_envs: int | None = None
+    # The seeds the env is built to step at once (its pool's size / num_envs), or None for any.
+    num_seeds: int | None = None
+    # Its simulators run in host processes: their state is not checkpointed, and the seeds
+    # share one device (the pool's callback is one program's).
+    host_pool: bool = False
     # `step_autoreset` restarts ended episodes itself, more cheaply than `AutoResetGoalEnv`.
     autoresets: bool = False
     # The "data" mesh a host-simulated env's calls are split over (`split_over`), or None.
@@ -185,8 +187,9 @@ class Wrapper(GoalEnv):
         return getattr(self.env, name)
 
     terminate_on_success = property(lambda self: self.env.terminate_on_success)
-    vmappable = property(lambda self: self.env.vmappable)
     num_envs = property(lambda self: self.env.num_envs)
+    num_seeds = property(lambda self: self.env.num_seeds)
+    host_pool = property(lambda self: self.env.host_pool)
     autoresets = property(lambda self: self.env.autoresets)
     mesh = property(lambda self: self.env.mesh)
     differentiable = property(lambda self: self.env.differentiable)

@@ -5,6 +5,11 @@ separate transfer and conversion), so inputs travel packed into one uint32 [B, A
 and results come back packed into one uint32 [B, K] array: 32-bit fields are bitcast, bools
 stored as 0/1. Ordered, so XLA never elides, duplicates or reorders it inside `lax.scan`.
 Only the pool's public face is used: its shapes and `step`.
+
+Seeds vmapped over one pool: `jax_step` has its own batching rule, so under `jax.vmap` over S
+seeds (each a batch of B envs) it is still ONE callback, into a pool of S·B envs (seed s's envs
+are the pool's rows s·B to s·B + B - 1). Every seed's simulators step together, and the learner
+of all seeds is one vmapped program.
 """
 
 from __future__ import annotations
@@ -76,16 +81,55 @@ def packed_step(pool, packed_in):
     return packed
 
 
-def jax_step(pool, actions, reset_mask, seeds, step_mask=None) -> dict:
-    """`pool.step` as ONE ordered host callback; usable inside jit / lax.scan. Returns the
-    result dict (plus `restarted`) as JAX arrays. Not vmappable: the simulators are one
-    shared, stateful batch."""
+def _callback(pool, packed_in):
+    """The one ordered host callback of a whole pool: uint32 [pool.num_envs, A + 3] in, packed results out."""
     import jax
     from jax.experimental import io_callback
 
-    packed_in = pack(pool, actions, reset_mask, seeds, step_mask, pool.num_envs)
     shape = jax.ShapeDtypeStruct((pool.num_envs, width(pool)), np.uint32)
-    return unpack(pool, io_callback(lambda x: packed_step(pool, x), shape, packed_in, ordered=True))
+    return io_callback(lambda x: packed_step(pool, x), shape, packed_in, ordered=True)
+
+
+def _seed_batched(pool):
+    """`_callback` of `pool` that a vmap over seeds turns into one callback of all their envs."""
+    import jax
+    from jax.experimental import io_callback
+
+    @jax.custom_batching.custom_vmap
+    def call(packed_in):
+        # Traced with one seed's shapes even under a vmap (whose rule then replaces it), so a batch
+        # that is not the pool's fails only where it runs.
+        B = packed_in.shape[0]
+        if B == pool.num_envs:
+            return _callback(pool, packed_in)
+
+        def refuse(_):
+            raise ValueError(f"host pool: {pool.num_envs} envs, stepped with a batch of {B} outside a vmap over "
+                             f"its {pool.num_envs // B} seeds" if pool.num_envs % B == 0 else
+                             f"host pool: {pool.num_envs} envs, stepped with a batch of {B}")
+
+        shape = jax.ShapeDtypeStruct((B, width(pool)), np.uint32)
+        return io_callback(refuse, shape, packed_in, ordered=True)
+
+    @call.def_vmap
+    def seeds_at_once(num_seeds, in_batched, packed_in):
+        if not in_batched[0]:  # the same inputs for every seed
+            packed_in = jax.numpy.broadcast_to(packed_in, (num_seeds, *packed_in.shape))
+        S, B = packed_in.shape[:2]
+        if S * B != pool.num_envs:
+            raise ValueError(f"host pool: {pool.num_envs} envs, stepped with {S} seeds of {B} envs; build the env "
+                             f"for {S} seeds")
+        return _callback(pool, packed_in.reshape(S * B, -1)).reshape(S, B, -1), True
+
+    return call
+
+
+def jax_step(pool, actions, reset_mask, seeds, step_mask=None) -> dict:
+    """`pool.step` as ONE ordered host callback; usable inside jit / lax.scan. Returns the
+    result dict (plus `restarted`) as JAX arrays. Vmapped over S seeds of B envs, it is one
+    callback into a pool of S·B envs (see the module doc); no other vmap goes through it."""
+    B = int(np.shape(reset_mask)[0])
+    return unpack(pool, _seed_batched(pool)(pack(pool, actions, reset_mask, seeds, step_mask, B)))
 
 
 def split_jax_step(pools: Sequence, mesh, actions, reset_mask, seeds, step_mask=None) -> dict:

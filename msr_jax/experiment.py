@@ -71,11 +71,8 @@ class Experiment:
     def __post_init__(self):
         info = task_info(self.task)
         check_backend(self.task, self.backend)
-        if not info.vmappable and self.run.num_seeds != 1:
-            raise ValueError(f"num_seeds: the {self.task} task runs in a host simulator pool and trains one "
-                             "seed per run")
-        if self.run.return_attack == "on" and (not info.vmappable or self.physics == "mujoco"):
-            where = ("a JSBSim worker pool" if not info.vmappable
+        if self.run.return_attack == "on" and (info.host_pool or self.physics == "mujoco"):
+            where = ("a JSBSim worker pool" if info.host_pool
                      else "C MuJoCo; --backend mjx has a differentiable form")
             raise ValueError(f"--return-attack on: {self.task}'s physics runs on the host ({where}), which jax.grad "
                              "cannot go through")
@@ -281,7 +278,8 @@ def build(exp: Experiment):
     """(agent, env) of an experiment; nothing compiles yet."""
     from envs import make_env
 
-    env = make_env(exp.task, backend=exp.physics, num_envs=exp.algo.num_envs, **exp.env_options())
+    env = make_env(exp.task, backend=exp.physics, num_envs=exp.algo.num_envs, num_seeds=exp.run.num_seeds,
+                   **exp.env_options())
     return make_agent(exp, env), env
 
 
@@ -291,5 +289,5 @@ def make_agent(exp: Experiment, env):
     from msr_jax.agents import make_train
     from msr_jax.runner.devices import data_mesh
 
-    split = env if env.vmappable else env.split_over(data_mesh(exp.algo.num_envs, exp.run.devices))
+    split = env.split_over(data_mesh(exp.algo.num_envs, exp.run.devices)) if env.host_pool else env
     return make_train(exp.algo, split)

@@ -25,7 +25,7 @@ import numpy as np
 import tyro
 
 from envs import make_env
-from envs.registry import TASKS, task_info
+from envs.registry import TASKS
 from msr_jax.agents.common import stack_msr_hparams
 from msr_jax.config_json import from_json, to_json
 from msr_jax.eval.table import PAPER, RowResult, paper_note
@@ -269,7 +269,8 @@ def _experiment(cfg: PlanConfig, run_dir: Path, algo: str, msr: MSRConfig, seed:
 
 
 def _run_plan(cfg: PlanConfig, exp: Experiment, spec: dict, label: str, **extra) -> RunPlan:
-    env = make_env(exp.task, backend=exp.physics, num_envs=exp.algo.num_envs, **exp.env_options())  # no simulator yet
+    env = make_env(exp.task, backend=exp.physics, num_envs=exp.algo.num_envs, num_seeds=exp.run.num_seeds,
+                   **exp.env_options())  # no simulator yet
     spec = {**spec, "task": cfg.task, "backend": cfg.backend, "preset": cfg.preset, "seed": exp.run.seed,
             "num_seeds": exp.run.num_seeds, "eval_episodes": exp.run.eval_episodes,
             "continuity_goals": exp.run.continuity_goals}
@@ -277,10 +278,8 @@ def _run_plan(cfg: PlanConfig, exp: Experiment, spec: dict, label: str, **extra)
 
 
 def _seed_runs(cfg: PlanConfig, base: Path, make: Callable) -> list[tuple[RunPlan, list[int]]]:
-    """One vmapped run of all seeds, or (host-simulated task) one run per seed under seed-<k>/."""
-    if task_info(cfg.task).vmappable:
-        return [(make(base, cfg.run.seed, cfg.run.num_seeds, ""), list(range(cfg.run.num_seeds)))]
-    return [(make(base / f"seed-{s}", s, 1, f", seed {s}"), [0]) for s in cfg.seeds]
+    """One vmapped run of all seeds (a host-simulated task's in one pool)."""
+    return [(make(base, cfg.run.seed, cfg.run.num_seeds, ""), list(range(cfg.run.num_seeds)))]
 
 
 def _twin_run(cfg: PlanConfig, run_dir: Path, key: str) -> RunPlan:
@@ -314,13 +313,12 @@ def layout(spec: dict) -> dict:
 
 def plan_rows(cfg: PlanConfig, out: Path) -> Plan:
     plan = Plan(title=f"The paper's table on `{cfg.task}`", task=cfg.task, paper=PAPER.get(cfg.task, {}))
-    vmappable = task_info(cfg.task).vmappable  # vvc: simulators in host processes, one seed per run
     keys = parse_rows(cfg.rows)
     n = cfg.run.num_seeds
     twin_of = {}  # row -> (run index, its run entries)
     for key in keys:
         twin = TWINS.get(key)
-        if cfg.twins and vmappable and twin in keys:
+        if cfg.twins and twin in keys:
             plan.runs.append(_twin_run(cfg, out / "runs" / f"{key}+{twin}", key))
             ri = len(plan.runs) - 1
             twin_of[key], twin_of[twin] = (ri, list(range(n))), (ri, list(range(n, 2 * n)))
@@ -365,12 +363,12 @@ def _value_label(cfg: PlanConfig, value: float) -> str:
 
 def plan_ablation(cfg: PlanConfig, out: Path) -> Plan:
     param, values, n, name = cfg.param, list(cfg.values), cfg.run.num_seeds, paper_name(cfg.algo, True)
-    spec, vmappable = make_env(cfg.task, backend=cfg.backend).spec, task_info(cfg.task).vmappable
+    spec = make_env(cfg.task, backend=cfg.backend).spec
     changes = [_ablation_value(cfg, v, spec) for v in values]
     keys = [f"{param}={v:g}" for v in values]
     plan = Plan(title=f"MSR ablation of {SYMBOLS[param]} ({param}): {name} on `{cfg.task}`", task=cfg.task)
 
-    if param in MSRConfig.TRACED and vmappable:
+    if param in MSRConfig.TRACED:
         # ONE run of len(values) × seeds: run r = v·seeds + s has value v and seed s.
         exp = _experiment(cfg, out / "runs" / param, cfg.algo, MSRConfig(enabled=True), cfg.run.seed, n)
         exp = exp.with_sweep(dataclasses.replace(exp.algo.msr, **c) for c in changes for _ in range(n))
@@ -390,8 +388,7 @@ def plan_ablation(cfg: PlanConfig, out: Path) -> Plan:
                                  _value_label(cfg, v) + what)
 
             plan.add_row(RowPlan(k, _value_label(cfg, v), []), _seed_runs(cfg, out / "runs" / k, make))
-        how = ("one run per value (N fixes array shapes)" if param == "num_perturbations"
-               else "one run per value and seed (host-simulated task)")
+        how = "one run per value (N fixes array shapes)"
     plan.notes = [
         f"Each row: {name} with {SYMBOLS[param]} set as shown, the other MSR settings at the paper's defaults; "
         f"{how}.",

@@ -165,13 +165,12 @@ def test_a_checkpoint_from_before_digests_restores_and_stays_accepted(tmp_path):
     # tests/data/v1-run: HER on point (8 envs, 1000 env steps a chunk, learning_starts 200,
     # buffer 512 = 64 rows per env, horizon 50) stopped after chunk 1, with no digest.
     from msr_jax import config_json, experiment
-    from msr_jax.agents.common import seed_map
     from msr_jax.runner.config import Sweep
 
     shutil.copytree(ROOT / "tests" / "data" / "v1-run", tmp_path / "v1")
     exp = config_json.load(tmp_path / "v1")
     agent, env = experiment.build(exp)
-    like = jax.eval_shape(seed_map(agent.init, env.vmappable), Sweep().keys(1)(exp.run.seed))
+    like = jax.eval_shape(jax.vmap(agent.init), Sweep().keys(1)(exp.run.seed))
     ckpt = Checkpointer(tmp_path / "v1")
     assert ckpt.verify(1) is None and ckpt.latest_verified() == 1
     state, chunk = ckpt.restore(like)

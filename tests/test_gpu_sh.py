@@ -56,7 +56,7 @@ BRINGS = {"msr-overhead": "msr_overhead-*.json", "msr-precision": "msr_overhead-
           "table": "reproduce-point-fast-*.tgz", "msr-sampler": "default_runs-point-*-msr-sampler.json",
           "vs-brax": "vs_brax-point-*.json", "vvc-ab-1": "vvc_ab-her-*.json", "vvc-ab-2": "vvc_ab-msr-*.json",
           "vvc-utd": "vvc_ab-utd-*.json", "vvc-her": "vvc_ab-her-utd1-*.json", "vvc-ab-utd": "vvc_ab-utd-base-*.json",
-          "panda-speed": "throughput-push-*-table-contacts-cost.json"}
+          "panda-speed": "throughput-push-*-table-contacts-cost.json", "vvc-seeds": "vvc_seeds-*.json"}
 
 
 def test_every_step_has_a_dry_run_here():

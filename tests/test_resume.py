@@ -295,7 +295,8 @@ def test_a_run_written_before_config_json_had_a_version_still_resumes(tmp_path):
                 .with_algo(total_steps=4000, chunk_steps=1000, learning_starts=200, buffer_size=512, batch_size=64,
                            hidden=(16, 16))
                 .with_run(run_dir="/tmp/v1run", eval_episodes=10, continuity_goals=0, time_budget=1e-6,
-                          checkpoint_every=1, progress=False, worst_case_steps=None, eval_batch=None))
+                          checkpoint_every=1, progress=False, worst_case_steps=None, eval_batch=None,
+                              eval_compile=None))
     assert config_json.load(run) == expected  # the fields it predates left to the machine, as it ran then
     first_row = (run / "metrics.csv").read_text().splitlines()[:2]
     out = train.main(["--resume", str(run), "--no-progress", "--time-budget", "60"])

@@ -260,7 +260,11 @@ def env2():
 
 
 def _rollout(env, key, steps):
-    """jitted lax.scan of auto-reset steps: noisy full roll / pull / push, and pure noise."""
+    return _rollout_fn(env, steps)(key)
+
+
+def _rollout_fn(env, steps):
+    """key -> a jitted lax.scan of auto-reset steps: noisy full roll / pull / push, and pure noise."""
     auto = AutoResetGoalEnv(env)
     bias = jnp.array([[1.0, 0, 0], [0, 1.0, 0], [0, -1.0, 0], [0, 0, 0]])[jnp.arange(env.num_envs) % 4]
 
@@ -276,7 +280,7 @@ def _rollout(env, key, steps):
         state = env.reset(jax.random.split(k0, env.num_envs))
         return jax.lax.scan(body, state, jax.random.split(k1, steps))
 
-    return run(key)
+    return run
 
 
 def test_env_interface(env2):
@@ -314,6 +318,24 @@ def test_callback_once_per_step_in_jit_scan_and_same_trajectory_with_1_or_2_work
     init_obs = np.asarray(task.scale_obs(jnp.asarray(START)))
     np.testing.assert_allclose(obs[t, i], init_obs, rtol=1e-6)  # the new episode starts at the trim
     assert not np.allclose(final_obs[t, i], init_obs)
+
+
+def test_seeds_vmapped_over_one_pool_fly_as_their_own_runs():
+    """Two seeds of 2 aircraft vmapped over one pool of 4: one callback a step for both, and each
+    seed's trajectory (episodes ending and restarting) is the one a pool of its own flies from the
+    same key."""
+    keys, steps = jax.random.split(jax.random.key(11), 2), 150
+    with VVCEnv(VVCConfig(num_envs=2, num_workers=2, step_timeout=30.0), num_seeds=2) as env:
+        both = jax.block_until_ready(jax.vmap(_rollout_fn(env, steps))(keys))
+        assert env.pool.num_envs == 4 and env.pool.num_calls == steps + 1
+        with pytest.raises(Exception, match="outside a vmap over its 2 seeds"):  # one seed's batch alone
+            jax.block_until_ready(env.reset(jax.random.split(keys[0], 2)).obs)
+    for s in range(2):
+        with VVCEnv(VVCConfig(num_envs=2, num_workers=1)) as alone:
+            own = jax.block_until_ready(_rollout(alone, keys[s], steps))
+        for a, b in zip(jax.tree.leaves(own), jax.tree.leaves(both)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[s])
+    assert np.asarray(both[1][2]).any()  # episodes ended, and restarted in the shared pool
 
 
 def test_killing_a_worker_mid_run_keeps_stepping_and_flags_its_envs(env2):
@@ -399,18 +421,22 @@ def test_train_py_runs_msr_rows_on_vvc_end_to_end(tmp_path, algo):
     small = ["--total-steps", "256", "--algo.chunk-steps", "128", "--algo.hidden", "16", "16"]
     small += (["--algo.learning-starts", "64", "--algo.batch-size", "32"] if algo == "her" else
               ["--algo.n-steps", "32", "--algo.minibatch-size", "32"])
+    seeds = 2 if algo == "her" else 1  # HER's two seeds share one pool of 2 × 4 aircraft
     run = tmp_path / "run"
     out = train.main(["--algo", algo, "--task", "vvc", "--msr", "--num-envs", "4", *small, "--no-progress",
-                      "--eval-episodes", "4", "--continuity-goals", "0", "--run-dir", str(run)])
+                      "--eval-episodes", "4", "--continuity-goals", "0", "--num-seeds", str(seeds),
+                      "--run-dir", str(run)])
     s = out["summary"]
     assert s["steps"] == 256 and 0.0 <= s["success_rate"] <= 1.0 and s["return_mean"] < 0.0
+    assert len(s["per_seed"]["success_rate"]) == seeds and all(r < 0.0 for r in s["per_seed"]["return_mean"])
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     header = rows[0].split(",")
     # MSR ran: the KL between the clean and the perturbed policy was measured, and is not 0.
     assert len(rows) == 3 and float(dict(zip(header, rows[-1].split(",")))["msr_kl"]) > 0.0
     # ε' = 0.1·δ per goal dimension, as the paper sets it for VVC, reached the loss.
     assert json.loads((run / "config.json").read_text())["experiment"]["algo"]["msr"]["epsilon"] is None
-    np.testing.assert_allclose(np.ravel(out["state"].msr_hp["epsilon"]), 0.1 * np.asarray(task.DELTA), rtol=1e-6)
+    epsilon = np.asarray(out["state"].msr_hp["epsilon"]).reshape(seeds, -1)
+    np.testing.assert_allclose(epsilon, np.broadcast_to(0.1 * np.asarray(task.DELTA), (seeds, 3)), rtol=1e-6)
 
 
 def test_jsbsim_data_is_found_beside_a_package_off_site_packages(tmp_path):

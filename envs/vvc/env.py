@@ -14,6 +14,10 @@ right away in JAX from that known initial state (computed once in this
 process) and marks the env `needs_reset`; the host resets that aircraft at the
 start of the next callback, just before stepping it.
 
+Seeds: built for S seeds (`num_seeds`), the pool flies S × `num_envs` aircraft and the env is
+vmapped over the seeds like a JAX env; each step of all of them is still one callback
+(`envs.host_bridge`), so S seeds' learners are one program that waits on the simulators once.
+
 A worker that dies or hangs is restarted by the pool; its envs come back at the
 initial state. Their episode is cut: the transition is reported as truncated
 (`sim.restarted` True, reward = the dense reward of the pre-step state,
@@ -122,19 +126,23 @@ def _where(mask, a, b):
 
 
 class VVCEnv(GoalEnv):
-    """Batched VVC env of `config.num_envs` aircraft; see the module doc."""
+    """Batched VVC env of `config.num_envs` aircraft per seed, `num_seeds` seeds in one pool; see the
+    module doc."""
 
     obs_dim = 8
     goal_dim = 3
     action_dim = 3
     terminate_on_success = True
-    vmappable = False  # one ordered host callback per step
+    host_pool = True  # the aircraft fly in worker processes: their state is not checkpointed
     autoresets = True  # `step_autoreset` restarts episodes without a second callback
 
-    def __init__(self, config: VVCConfig = VVCConfig(), mesh=None):
+    def __init__(self, config: VVCConfig = VVCConfig(), mesh=None, num_seeds: int = 1):
+        if num_seeds < 1:
+            raise ValueError(f"vvc: num_seeds must be >= 1, got {num_seeds}")
         self.config = config
         self.mesh = mesh  # the "data" mesh the batch is split over (`split_over`), or None
-        self.num_envs = config.num_envs
+        self.num_envs = config.num_envs  # per seed
+        self.num_seeds = num_seeds  # the seeds a vmap steps at once, all in one pool
         self.max_episode_steps = config.max_episode_steps
         self.rules = config.rules
         self.spec = GoalSpec(
@@ -155,13 +163,14 @@ class VVCEnv(GoalEnv):
 
     @property
     def pool(self):
-        """The HostPool, started on first use (at trace time of the first reset/step)."""
+        """The HostPool of every seed's aircraft, started on first use (at trace time of the first
+        reset/step)."""
         if self._pool is None or self._pool.closed:
             from envs.hostpool import HostPool
 
             self._pool = HostPool(
                 F16SimFactory(self.config.sim),
-                self.num_envs,
+                self.num_envs * self.num_seeds,
                 num_workers=self.config.num_workers,
                 step_timeout=self.config.step_timeout,
                 worker_env={"JSBSIM_DEBUG": "0"},
@@ -170,8 +179,9 @@ class VVCEnv(GoalEnv):
 
     def split_over(self, mesh) -> VVCEnv:
         """A twin whose batch is split over `mesh`'s devices: each process flies its own devices'
-        aircraft, in a pool per device (this process's workers shared among them)."""
-        if mesh is None or mesh.size == 1:
+        aircraft, in a pool per device (this process's workers shared among them). Itself where the
+        env holds several seeds: they share one pool, whose callback is one device's program."""
+        if mesh is None or mesh.size == 1 or self.num_seeds > 1:  # several seeds: one pool, one device
             return self
         if self.num_envs % mesh.size:
             raise ValueError(f"vvc: num_envs={self.num_envs} does not split over {mesh.size} devices")

@@ -35,20 +35,6 @@ class Agent(NamedTuple):
     host_mesh: object = None
 
 
-def seed_map(fn, vmappable: bool = True):
-    """`fn` over a leading seed axis: vmapped, or (for host-simulated envs, which
-    train one seed per run) applied to the single seed. The run loop maps an agent's
-    `init` and `train_chunk` with it, the evaluator its programs."""
-    if vmappable:
-        return jax.vmap(fn)
-
-    def one(*args):
-        out = fn(*jax.tree.map(lambda x: x[0], args))
-        return jax.tree.map(lambda x: x[None], out)
-
-    return one
-
-
 def env_axes(ts):
     """`ts` (a TrainState) as a tree of env axes: 0 for `env_state` and
     `stats.running_return`, None (shared by every env) everywhere else."""

@@ -13,9 +13,8 @@ are their own programs. `compile(params)` builds every program ahead of time;
 the run loop (`msr_jax.runner.loop`) does it in a background thread while training runs, so the final
 evaluation only executes.
 
-Everything is vmapped over a leading seed axis where the env allows
-(`GoalEnv.vmappable`), and the batch is the env's own where it has a fixed one
-(`GoalEnv.num_envs`).
+Everything is vmapped over a leading seed axis (a host pool's seeds step in one callback),
+and the batch is the env's own where it has a fixed one (`GoalEnv.num_envs`).
 """
 
 from __future__ import annotations
@@ -31,7 +30,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from msr_jax.agents.common import seed_map
 from msr_jax.eval import attack, metrics
 from msr_jax.eval.metrics import EvalConfig
 from msr_jax.worst_case import offset_box, worst_case_goals
@@ -85,13 +83,13 @@ class Evaluator:
         other.worst_steps, other.gradient_env = 0, None  # the periodic rows track the grid's numbers only
         return other
 
-    # -- the programs (per seed; seed_map adds the seed axis)
+    # -- the programs (per seed; jax.vmap adds the seed axis)
 
     def _program(self, name, fn, *static):
         """The jitted, seed-mapped `fn` with `static` arguments bound, built once per `static`."""
         key = (name, *static)
         if key not in self._programs:
-            self._programs[key] = jax.jit(seed_map(partial(fn, *static) if static else fn, self.env.vmappable))
+            self._programs[key] = jax.jit(jax.vmap(partial(fn, *static) if static else fn))
         return self._programs[key]
 
     def _rollout_one(self, params, keys, goals, given):

@@ -379,7 +379,7 @@ def initial_state(agent, env, cfg, path: Path, state, resume: bool, log):
         log(skipped)
     refuse_shorter(path, agent, start)
     log(f"resumed {path} at chunk {start}/{agent.num_chunks}"
-        + ("" if env.vmappable else "; episodes restart (host simulator state is not checkpointed)"))
+        + ("; episodes restart (host simulator state is not checkpointed)" if env.host_pool else ""))
     return state, start, ckpt
 
 

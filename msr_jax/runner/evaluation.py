@@ -57,7 +57,7 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, chunk_s: list
     episodes = cfg.eval_episodes + cfg.continuity_goals * per_goal
     # Host simulators bound training and evaluation alike, so the training rate predicts the
     # evaluation's time there; a JAX env evaluates far faster than it trains (no gradients).
-    rate = agent.steps_per_chunk * cfg.num_seeds / np.mean(chunk_s) if chunk_s and not env.vmappable else None
+    rate = agent.steps_per_chunk * cfg.num_seeds / np.mean(chunk_s) if chunk_s and env.host_pool else None
     est = "" if rate is None else f", about {episodes * T * cfg.num_seeds / rate / 60:.0f} min at the training rate"
     rep.phase("evaluating", info=f"{cfg.eval_episodes:,} episodes and {cfg.continuity_goals} achievable goals' "
                                  f"grids (up to {episodes:,} episodes of {T} steps per seed{est})")

@@ -62,10 +62,11 @@ def run(agent, env, cfg: RunConfig, *, config: dict | None = None, resume: bool 
     sweep = sweep or Sweep()
     if cfg.run_dir is None:
         raise ValueError("run: needs cfg.run_dir")
-    if not env.vmappable and cfg.num_seeds != 1:
-        raise ValueError("num_seeds: a host-simulated env trains one seed per run")
+    if env.num_seeds not in (None, cfg.num_seeds):
+        raise ValueError(f"num_seeds: the env's host pool is built for {env.num_seeds} seed(s), the run trains "
+                         f"{cfg.num_seeds}")
     check_groups(sweep.groups, cfg.num_seeds)
-    if not env.vmappable and jax.process_count() > 1 and agent.host_mesh is None:
+    if env.host_pool and jax.process_count() > 1 and agent.host_mesh is None:
         raise ValueError("several processes: a host-simulated env needs its simulators split over them; build the "
                          "agent with msr_jax.experiment.make_agent")
     log = print if distributed.is_main() else (lambda *_: None)
