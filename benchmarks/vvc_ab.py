@@ -4,7 +4,8 @@ steps, several runs at once on this machine's cores, merged into one JSON.
     python benchmarks/vvc_ab.py --variants ours timeout flycraft --seeds 3 --jobs 6 --workers 3 \\
         --deadline 420 --out /tmp/ab --json benchmarks/results/vvc_ab-<device>.json
 
-A variant is a name in `VARIANTS` (the extra `train.py` options over `--algo her --task vvc`).
+A variant is a name in `VARIANTS` (the extra `train.py` options over `--base`, by default
+`--algo her --task vvc`; `--base "--algo ppo --task push"` A/Bs GC-PPO's options on Push).
 Runs are started in variant order, seed by seed, `--jobs` at a time, each with `--workers`
 simulator processes (`VVC_WORKERS`); none starts after `--deadline` seconds, and one still going at
 `--kill-after` is stopped and recorded as cut. A run dir that already holds a summary of all its
@@ -61,14 +62,19 @@ VARIANTS = {
     "msr_flycraft": f"--msr {FLYCRAFT}",
     "sac": "--algo sac",
     "sac_timeout": "--algo sac --vvc.timeout terminate",
+    # any task's PPO (over --base "--algo ppo --task ..."): 8x the minibatches per epoch at the
+    # same gradient compute (the paper's PPO makes 80 updates per 8,192 env steps, the fast preset 40
+    # per 65,536 on a CPU and per 131,072 on an accelerator)
+    "ppo": "",
+    "ppo_mb1024": "--algo.minibatch-size 1024",
 }
 SUMMARY_KEYS = ("success_rate", "return_mean", "episode_length", "steps", "wall_time_s", "train_time_s",
                 "compile_time_s", "eval_time_s", "steps_per_second", "train_msr_kl", "train_msr_active",
                 "kl_adjacent_x0.1", "return_gap_x0.1", "adjacent_success_rate_x0.1")
 
 
-def command(variant: str, seed: int, total_steps: int | None, extra: str) -> list[str]:
-    opts = f"{BASE} {VARIANTS[variant]} {extra}".split()
+def command(variant: str, seed: int, total_steps: int | None, extra: str, base: str = BASE) -> list[str]:
+    opts = f"{base} {VARIANTS[variant]} {extra}".split()
     if "--algo" in opts[2:]:  # the variant names its own algorithm
         opts = opts[2:]
     steps = [] if total_steps is None else ["--total-steps", str(total_steps)]
@@ -161,7 +167,8 @@ def resume_command(run_dir: Path, extra: str) -> list[str]:
     return ["train.py", "--resume", str(run_dir), *budget, "--no-progress"]
 
 
-def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after: float, total_steps, extra):
+def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after: float, total_steps, extra,
+           base: str = BASE):
     """Run `plan` [(variant, seed)] `jobs` at a time; the runs with their results, and each run's
     learning curve by run name."""
     t0, queue, live, runs, curves = time.monotonic(), list(plan), [], [], {}
@@ -173,7 +180,7 @@ def launch(plan, out: Path, jobs: int, workers: int, deadline: float, kill_after
             variant, seed = queue.pop(0)
             name = f"{variant}-s{seed}"
             run_dir = out / name
-            cmd = command(variant, seed, total_steps, extra) + ["--run-dir", str(run_dir), "--overwrite"]
+            cmd = command(variant, seed, total_steps, extra, base) + ["--run-dir", str(run_dir), "--overwrite"]
             entry = {"variant": variant, "seed": seed, "command": "python " + shlex.join(cmd[:-3])}
             state = run_state(run_dir)
             if state == "done":
@@ -234,6 +241,7 @@ def main(argv=None):
     p.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 of every variant")
     p.add_argument("--total-steps", type=int, default=None, help="env steps per run (default: the preset's)")
     p.add_argument("--extra", default="", help="train.py options added to every run")
+    p.add_argument("--base", default=BASE, help="the train.py options every variant starts from")
     p.add_argument("--jobs", type=int, default=4, help="runs at once")
     p.add_argument("--workers", type=int, default=4, help="simulator processes per run")
     p.add_argument("--deadline", type=float, default=float("inf"), help="seconds after which no run starts")
@@ -257,12 +265,12 @@ def main(argv=None):
     plan = [(v, s) for s in range(args.seeds) for v in args.variants if (v, s) not in have]
     print(f"{len(plan)} run(s) to go, {len(have)} taken from {', '.join(args.merge) or 'no earlier file'}", flush=True)
     runs, curves = launch(plan, out, args.jobs, args.workers, args.deadline, args.kill_after, args.total_steps,
-                          args.extra)
+                          args.extra, args.base)
     runs = earlier + [{**r, "source": r.get("source", "this call")} for r in runs]
     curves = {**earlier_curves, **curves}
     variants = list(dict.fromkeys([*(r["variant"] for r in earlier), *args.variants]))
     commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
-    result = {"benchmark": "vvc_ab", "base": f"python train.py {BASE}", "total_steps": args.total_steps,
+    result = {"benchmark": "vvc_ab", "base": f"python train.py {args.base}", "total_steps": args.total_steps,
               "extra": args.extra, "jobs": args.jobs, "workers_per_run": args.workers, "commit": commit,
               "machine": machine_info(), "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
               "merged_from": args.merge, "table": summarise(runs, variants), "runs": runs,

@@ -27,6 +27,9 @@ def test_command_puts_the_variant_on_train_py():
     # A variant naming its own algorithm replaces the base's.
     sac = " ".join(vvc_ab.command("sac", 0, None, ""))
     assert "--algo sac" in sac and "--algo her" not in sac and "--task vvc" in sac and "--total-steps" not in sac
+    # Another base: GC-PPO on Push with 8x its minibatches.
+    ppo = " ".join(vvc_ab.command("ppo_mb1024", 1, 4096, "", base="--algo ppo --task push"))
+    assert ppo == "train.py --algo ppo --task push --algo.minibatch-size 1024 --seed 1 --total-steps 4096 --no-progress"
 
 
 def _row(success, ret, steps):
