@@ -136,7 +136,8 @@ def split_jax_step(pools: Sequence, mesh, actions, reset_mask, seeds, step_mask=
     """`jax_step` over a batch split on `mesh`'s "data" axis: the envs of the i-th
     device are one callback into `pools[i]`, run by the process that owns that device, so
     each process flies its own devices' envs (`pools[i]` is None for another process's).
-    The pools are alike (same factory), each of batch / mesh size envs."""
+    The pools are alike (same factory), each of batch / mesh size envs. One seed's batch: the
+    run's vmap over its one seed goes around the callbacks."""
     import jax
     from jax.experimental import io_callback
     from jax.sharding import PartitionSpec as P
@@ -151,8 +152,20 @@ def split_jax_step(pools: Sequence, mesh, actions, reset_mask, seeds, step_mask=
                              pack(like, actions, reset_mask, seeds, step_mask, B), ordered=True)
         return unpack(like, packed)
 
+    @jax.custom_batching.custom_vmap
+    def call(actions, reset_mask, seeds, step_mask):
+        split = P("data")
+        return jax.shard_map(one_device, mesh=mesh, in_specs=(split,) * 4, out_specs=split)(
+            actions, reset_mask, seeds, step_mask)
+
+    @call.def_vmap
+    def one_seed(num_seeds, in_batched, *args):
+        # a split batch is one seed's (the pools hold its envs): the run's vmap over its one seed
+        if num_seeds != 1:
+            raise ValueError(f"host pool: a batch split over devices holds one seed's envs, vmapped over {num_seeds}")
+        out = call(*(x[0] if batched else x for x, batched in zip(args, in_batched)))
+        return jax.tree.map(lambda x: x[None], out), jax.tree.map(lambda _: True, out)
+
     B = actions.shape[0]
     step_mask = jax.numpy.ones((B,), bool) if step_mask is None else step_mask
-    split = P("data")
-    return jax.shard_map(one_device, mesh=mesh, in_specs=(split,) * 4, out_specs=split)(
-        actions, reset_mask, seeds, step_mask)
+    return call(actions, reset_mask, seeds, step_mask)
