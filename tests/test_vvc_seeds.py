@@ -1,36 +1,31 @@
-"""benchmarks/vvc_seeds.py at a tiny size: VVC's seeds pooled in one process against one process each."""
+"""benchmarks/vvc_seeds.py's layouts, commands and arithmetic (`gpu.sh vvc-seeds`'s dry run in
+tests/test_gpu_sh.py trains its pooled layout end to end)."""
 
-import json
 import sys
+from argparse import Namespace
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import vvc_seeds  # noqa: E402
 
 
-@pytest.mark.slow
-def test_pooled_and_separate_seeds_train_and_their_rates_add_up(tmp_path):
-    from msr_jax.eval.plots import read_csv_columns
+def test_each_layout_puts_its_seeds_in_its_processes():
+    assert vvc_seeds.processes("alone", 3) == [(0, 1)]
+    assert vvc_seeds.processes("pooled", 3) == [(0, 3)]
+    assert vvc_seeds.processes("separate", 3) == [(0, 1), (1, 1), (2, 1)]
+    args = Namespace(chunk_steps=64, chunks=3, num_envs=4, updates_per_step=16, learning_starts=64, extra="--x 1")
+    line = " ".join(vvc_seeds.command(2, 1, args, Path("/r")))
+    for part in ("--algo her --task vvc", "--seed 2", "--num-seeds 1", "--num-envs 4", "--algo.updates-per-step 16",
+                 "--total-steps 192", "--algo.learning-starts 64", "--x 1", "--run-dir /r"):
+        assert part in line
 
-    out, js = tmp_path / "vs", tmp_path / "vs.json"
-    vvc_seeds.main(["--seeds", "2", "--layouts", "pooled", "separate", "--num-envs", "4", "--chunk-steps", "64",
-                    "--chunks", "2", "--learning-starts", "64", "--workers", "2",
-                    "--extra", "--algo.hidden 16 16 --algo.batch-size 32", "--out", str(out), "--json", str(js)])
-    data = json.loads(js.read_text())
-    pooled, separate = data["rows"]
-    assert (pooled["layout"], pooled["processes"], pooled["seeds_per_process"]) == ("pooled", 1, 2)
-    assert (separate["layout"], separate["processes"], separate["seeds_per_process"]) == ("separate", 2, 1)
-    # the pooled process trained both seeds, each separate one its own
-    seeds = {d.name: len(json.loads((d / "summary.json").read_text())["per_seed"]["success_rate"])
-             for d in out.iterdir() if d.is_dir()}
-    assert seeds == {"pooled-s0": 2, "separate-s0": 1, "separate-s1": 1}
-    for row, dirs in ((pooled, ["pooled-s0"]), (separate, ["separate-s0", "separate-s1"])):
-        # chunk 1 is each process's only learning chunk: its env steps/s, summed over the processes
-        own = [float(read_csv_columns(out / d / "timing.csv")["steps_per_second"][1]) for d in dirs]
-        assert row["chunk_env_steps_per_s"] == [[r] for r in own]
-        assert row["env_steps_per_s"] == pytest.approx(sum(own))
-    assert data["ratios"]["pooled/separate"] == pytest.approx(pooled["env_steps_per_s"] / separate["env_steps_per_s"])
-    assert data["machine"]["platform"] and np.isfinite(data["ratios"]["separate/pooled"])
+
+def test_the_rate_is_the_learning_chunks_and_ratios_divide_the_layouts(tmp_path):
+    (tmp_path / "timing.csv").write_text("chunk,wall_time_s,chunk_s,eval_s,steps_per_second\n"
+                                         "0,10,9,0,50\n1,20,10,0,100\n2,30,10,0,120\n3,40,10,0,110\n")
+    # chunks of 100 env steps, learning from step 200: chunks 2 and 3
+    assert vvc_seeds.learning_rates(tmp_path, 200, 100) == [120.0, 110.0]
+    rows = [{"layout": "pooled", "env_steps_per_s": 60.0}, {"layout": "separate", "env_steps_per_s": 80.0}]
+    assert vvc_seeds.ratios(rows) == {"pooled/separate": pytest.approx(0.75), "separate/pooled": pytest.approx(4 / 3)}
