@@ -140,10 +140,9 @@ def _run(agent, env, cfg: RunConfig, config, sweep: Sweep, lock, log, at: Chunks
 
 def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep, at: Chunks,
                rep: Reporter) -> Trained:
-    """The chunks, each followed by the finiteness check, the CSV rows, the progress, a checkpoint
-    when due, and the signal, time-budget and target checks. The chunk and `final` compile in
-    background threads from the start, beside the init."""
-    from msr_jax.runner.checkpoint import initial_state, restore_best  # orbax is heavy: load it only to train
+    """The chunks, each followed by the finiteness check, the CSV rows, the progress, a checkpoint when due,
+    and the signal, time-budget and target checks; the chunk and `final` compile in background threads."""
+    from msr_jax.runner.checkpoint import restore_best  # orbax is heavy: load it only to train
 
     init_args = (keys(cfg.seed),) if sweep.msr_hp is None else (keys(cfg.seed), sweep.msr_hp)
     rep.phase("compiling", info="the training chunk and the evaluation, beside the init")
@@ -154,15 +153,7 @@ def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep,
     after_chunk = eval_compile(cfg) == "after-chunk"
     if not after_chunk:
         final.compile_in_background(agent.params_of(abstract))
-    try:
-        signals.phase("compiling")  # as shown: the init runs beside the compilation
-        state = call_waited(init, *init_args)
-        signals.check()
-        state, start, ckpt = initial_state(agent, env, cfg, at.checkpoints, state, at.resume, rep.line)
-    except BaseException:
-        if not signals.received():
-            chunk.wait()  # a process must not exit inside a compilation (a signal's exit is os._exit)
-        raise
+    state, start, ckpt = _initial(agent, env, cfg, init, init_args, chunk, at, rep)
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
     periodic = final.resized(min(cfg.eval_episodes, 100), min(cfg.continuity_goals, 20)) if cfg.eval_every else None
     timing, streams = rundir.CsvLog(at.path / "timing.csv", start, rep.line), open_streams(
@@ -195,14 +186,7 @@ def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep,
                 times = {"chunk_s": t1 - t0, "eval_s": time.perf_counter() - t1,
                          "steps_per_second": agent.steps_per_chunk * cfg.num_seeds / (t1 - t0)}
                 row = _record(streams, timing, metrics, ev, periodic is not None, i, times, at.t_start)
-                trained.chunk_s.append(times["chunk_s"])
-                active = np.asarray(metrics.get("msr_active", 0.0), np.float64)
-                trained.msr_active_max = np.maximum(trained.msr_active_max, active)
-                trained.last, trained.done = metrics, i + 1
-                total = agent.num_chunks * agent.steps_per_chunk
-                rep.chunk(i, agent.num_chunks, trained.done * agent.steps_per_chunk, total, row["steps_per_second"],
-                          row["return_mean"], row["success_rate"],
-                          (agent.num_chunks - trained.done) * float(np.mean(trained.chunk_s)))
+                _count(agent, trained, metrics, row, i, times["chunk_s"], rep)
                 signalled, trained.out_of_time, trained.reached_target = _stop_asked(
                     agent, cfg, trained.done, row, time.perf_counter() - t_train)
                 if (trained.done % cfg.checkpoint_every == 0 or trained.done == agent.num_chunks or signalled
@@ -225,6 +209,30 @@ def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep,
         ckpt.close()
     trained.traces = chunk_fn.traces
     return trained
+
+
+def _initial(agent, env, cfg: RunConfig, init, init_args, chunk: Compiling, at: Chunks, rep: Reporter):
+    """(state, first chunk, checkpointer): the init beside the chunk's compilation, or the checkpoint resumed."""
+    from msr_jax.runner.checkpoint import initial_state
+    try:
+        signals.phase("compiling")  # as shown: the init runs beside the compilation
+        state = call_waited(init, *init_args)
+        signals.check()
+        return initial_state(agent, env, cfg, at.checkpoints, state, at.resume, rep.line)
+    except BaseException:
+        if not signals.received():
+            chunk.wait()  # a process must not exit inside a compilation (a signal's exit is os._exit)
+        raise
+
+
+def _count(agent, trained: Trained, metrics: dict, row: dict, i: int, chunk_s: float, rep: Reporter) -> None:
+    """Chunk i done: its time, metrics and MSR activity on `trained`, and its progress line."""
+    trained.chunk_s.append(chunk_s)
+    trained.msr_active_max = np.maximum(trained.msr_active_max, np.asarray(metrics.get("msr_active", 0.0), np.float64))
+    trained.last, trained.done = metrics, i + 1
+    n, steps = agent.num_chunks, agent.steps_per_chunk
+    rep.chunk(i, n, trained.done * steps, n * steps, row["steps_per_second"], row["return_mean"], row["success_rate"],
+              (n - trained.done) * float(np.mean(trained.chunk_s)))
 
 
 def _record(streams, timing, metrics: dict, ev: dict | None, periodic: bool, i: int, times: dict,
