@@ -198,31 +198,82 @@ def _pairs(m):
     return out
 
 
-ROBOT_TABLE = {frozenset((g, "tabletop")) for g in ("link6", "hand", "fingers")}
 CUBE_PAIRS = {frozenset(p) for p in (("fingers", "object"), ("table", "object"), ("floor", "object"))}
 
 
 def test_collision_pairs_and_friction():
     reach_m = mujoco.MjModel.from_xml_path(panda.xml_path("reach"))
-    assert _pairs(reach_m) == ROBOT_TABLE
+    assert _pairs(reach_m) == set()  # the robot meets the table through springs, not contacts
     m = mujoco.MjModel.from_xml_path(panda.xml_path("push"))
-    assert _pairs(m) == CUBE_PAIRS | ROBOT_TABLE
+    assert _pairs(m) == CUBE_PAIRS
     fr = lambda a, b: max(m.geom(a).friction[0], m.geom(b).friction[0])  # noqa: E731  (MuJoCo: max)
     condim = lambda a, b: max(m.geom(a).condim[0], m.geom(b).condim[0])  # noqa: E731  (MuJoCo: max)
     assert fr("fingers", "object") == pytest.approx(0.5) and condim("fingers", "object") == 3
     assert fr("table", "object") == pytest.approx(0.25) and condim("table", "object") == 3
-    # the robot against the table top: a half-space, frictionless (one constraint row a contact)
-    assert m.geom("tabletop").type[0] == mujoco.mjtGeom.mjGEOM_PLANE and m.geom("tabletop").pos[2] == 0.0
-    for g in ("link6", "hand", "fingers"):
-        assert condim(g, "tabletop") == 1
     assert m.body("object").mass[0] == pytest.approx(1.0)
     np.testing.assert_allclose(m.geom("object").size, (0.02, 0.02, 0.02))
     assert m.jnt_type[m.joint("object").id] == mujoco.mjtJoint.mjJNT_FREE
-    # the scene kept for comparison: only the cube touches anything
+    # the scene kept for comparison: only the cube touches anything, and nothing pushes the arm
     old = {t: mujoco.MjModel.from_xml_string(model.mjcf(t, table_contacts=False)) for t in ("reach", "push")}
     assert _pairs(old["reach"]) == set() and _pairs(old["push"]) == CUBE_PAIRS
-    assert old["reach"].opt.iterations == 1 and old["push"].opt.iterations == m.opt.iterations == 10
-    assert (reach_m.opt.iterations, reach_m.opt.ls_iterations) == model.SOLVER_REACH[:2]
+    assert old["reach"].ntendon == old["push"].ntendon == 0 and reach_m.ntendon == m.ntendon == 6
+    assert reach_m.opt.iterations == old["reach"].opt.iterations == 1
+    assert old["push"].opt.iterations == m.opt.iterations == 10
+
+
+def _spring_forces(m, q):
+    """[n, spring] tension (N) of the table top's springs at joint angles q[n, 7] (C MuJoCo's tendons)."""
+    d = mujoco.MjData(m)
+    out = np.empty((len(q), m.ntendon))
+    for k, qk in enumerate(q):
+        d.qpos[:7] = qk
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_tendon(m, d)
+        out[k] = m.tendon_stiffness * np.maximum(m.tendon_lengthspring[:, 0] - d.ten_length, 0.0)
+    return out
+
+
+def test_the_table_tops_springs_push_where_a_capsule_is_below_it():
+    """Each capsule of link 6, the hand and the fingers is pushed up by TABLE_STIFFNESS times
+    its depth below z = 0 (its lowest point, from its geom by C MuJoCo's kinematics), to within
+    the anchor's curvature: 100 m down, it makes the top a sphere, ρ²/200 m low at ρ m from the
+    table's centre (2.1 mm at its corners)."""
+    m = mujoco.MjModel.from_xml_path(panda.xml_path("reach"))
+    q = np.random.default_rng(2).uniform(LO, HI, (3_000, 7))
+    geoms = [m.geom(n).id for n in model.TABLE_GEOMS]
+    low = _lowest_points(m, q)[:, geoms]  # [n, 3]
+    force = _spring_forces(m, q).reshape(len(q), 3, 2).max(-1)  # the deeper end of each capsule
+    expected = model.TABLE_STIFFNESS * np.maximum(-low, 0.0)
+    assert (expected > 0).sum() > 300 and (expected == 0).mean() > 0.5  # both kinds sampled
+    d, rho = mujoco.MjData(m), np.empty_like(low)
+    for k, qk in enumerate(q):
+        d.qpos[:7] = qk
+        mujoco.mj_kinematics(m, d)
+        rho[k] = np.linalg.norm(d.geom_xpos[geoms, :2] - model.TABLE_POS[:2], axis=-1) + 0.1  # + the half length
+    sag = rho**2 / (2 * model.TABLE_ANCHOR_DEPTH)
+    assert (np.abs(force - expected) <= model.TABLE_STIFFNESS * sag + 1e-6).all()
+
+
+def test_mjx_computes_the_springs_as_c_mujoco_does(reach):
+    """MJX's own spring law (envs.panda.springs) against C MuJoCo's tendon passive force, at
+    joint angles where some capsules are below the table top and others not."""
+    from mujoco import mjx
+
+    sim = reach.task.sim
+    m, d = sim.mj_model, mujoco.MjData(sim.mj_model)
+    q = np.random.default_rng(3).uniform(LO, HI, (256, 7)).astype(np.float32)
+    qfrc = jax.jit(jax.vmap(lambda qk: sim.springs.qfrc(
+        mjx.fwd_position(sim.mx, sim.template.replace(qpos=qk)), sim.arm_jnt, sim.nv)))(jnp.asarray(q))
+    ref = np.empty((len(q), m.nv))
+    for k, qk in enumerate(q):
+        d.qpos[:7] = qk
+        mujoco.mj_fwdPosition(m, d)
+        mujoco.mj_fwdVelocity(m, d)
+        ref[k] = d.qfrc_passive
+    pressed = np.abs(ref).max(1) > 1.0
+    assert 10 < pressed.sum() < len(q) - 10
+    # float32 kinematics 100 m from the anchor: ~1e-5 m of tendon length, 0.4 N at 4e4 N/m
+    np.testing.assert_allclose(np.asarray(qfrc), ref, atol=1.0, rtol=1e-4)
 
 
 def _lowest_points(m, q):
@@ -570,9 +621,11 @@ _DOWN = np.array([
 ], np.float32)
 DOWN = np.concatenate([_DOWN, _DOWN * np.array([-1, 1, -1, 1, -1, 1, -1], np.float32)])
 OFF_EDGE = (7, 15)
-# MuJoCo's soft contacts (default solref 0.02 s, solimp 0.9-0.95) give way under the
-# servos' full force: measured up to 4.4 mm (C MuJoCo) and 5.3 mm (MJX) into the table.
-PENETRATION_TOL = 8e-3
+# The table top's springs (model.TABLE_STIFFNESS, 4e4 N/m) give way under the servos' full
+# force: measured up to 14.8 mm (C MuJoCo) and 14.9 mm (MJX) into the table, the grasp point
+# at -6.9 mm at the lowest.
+PENETRATION_TOL = 16e-3
+WRIST = (5, 13)  # the wrist bent onto the table: where a stiffer spring rings (from 5e4 N/m)
 
 
 def _table_depth(m, qpos):
@@ -641,34 +694,17 @@ def test_the_arm_rests_on_the_table_top(task, backend, pressed):
     over = _over_table(ee[..., :2])
     # the hand is held over the table most of the time (it slides on the top, which is frictionless
     # for the robot), and never below the top: past the table's edge neither, a half-space
-    assert over.mean() > 0.7 and ee[..., 2].min() > -PENETRATION_TOL
+    assert over.mean() > 0.7 and ee[..., 2].min() > -0.01
     assert not over[-1, OFF_EDGE].any()
+    # the pressed wrist comes to rest: its grasp point's height over the last 10 steps
+    print(f"{task} {backend}: wrist's spread {np.ptp(ee[-10:, WRIST, 2], axis=0) * 1e3} mm")
+    assert np.ptp(ee[-10:, WRIST, 2], axis=0).max() < 5e-3
     assert np.isfinite(out["qvel"]).all() and np.abs(out["obs"][..., 3:6]).max() < 5.0
 
 
-def test_reachs_few_solver_iterations_follow_the_converged_path():
-    """Reach's solver (SOLVER_REACH: 3 Newton iterations, 2 line-search steps) presses the arm onto
-    the table along the path of 30 iterations and 50 line-search steps, where 2 iterations stray."""
-    def ee_path(iterations, ls):
-        xml = re.sub(r'iterations="\d+" ls_iterations="\d+"', f'iterations="{iterations}" ls_iterations="{ls}"',
-                     model.mjcf("reach"), count=1)
-        m = mujoco.MjModel.from_xml_string(xml)
-        q, d = _held_through_the_scene(m, steps=25), mujoco.MjData(m)
-        out = np.empty(q.shape[:2] + (3,))
-        for idx in np.ndindex(*q.shape[:2]):
-            d.qpos[:] = q[idx]
-            mujoco.mj_kinematics(m, d)
-            out[idx] = d.site_xpos[m.site("ee").id]
-        return out
-
-    converged = ee_path(30, 50)
-    assert np.abs(ee_path(*model.SOLVER_REACH[:2]) - converged).max() < 1e-4
-    assert np.abs(ee_path(2, 2) - converged).max() > 1e-3
-
-
 def test_both_backends_rest_the_arm_alike(pressed):
-    """Reach (no cube): the ee paths of the two backends pressed on the table. MJX's
-    capsule–box contacts are not C MuJoCo's; measured apart by up to 4.1 mm."""
+    """Reach (no cube): the ee paths of the two backends pressed on the table, by the same springs
+    in float32 (MJX) and float64 (C MuJoCo); measured apart by up to 2.3 mm."""
     a, b = (pressed["reach", k][1]["obs"][..., :3] for k in ("mjx", "mujoco"))
     gap = np.abs(a - b).max()
     print(f"reach pressed on the table: ee max |mjx - mujoco| {gap * 1e3:.1f} mm")

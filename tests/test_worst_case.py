@@ -300,16 +300,18 @@ def test_each_physics_declares_the_form_the_return_attack_differentiates():
     through; a scene already at one iteration is its own; host physics has none; point is its own."""
     from envs import make_env
 
-    reach = make_env("reach", backend="mjx")
-    assert reach.task.sim.mx.opt.iterations > 1 and not reach.differentiable
+    push = make_env("push", backend="mjx")
+    assert push.task.sim.mx.opt.iterations > 1 and not push.differentiable
     with pytest.raises(ValueError, match="Reverse-mode differentiation does not work for lax.while_loop"):
-        _one_step_surrogate(reach)
-    twin = reach.gradient_env()
-    assert twin is not reach and twin.task.sim.mx.opt.iterations == 1
-    assert reach.task.sim.mx.opt.iterations > 1  # the env itself keeps its physics
+        _one_step_surrogate(push)
+    twin = push.gradient_env()
+    assert twin is not push and twin.task.sim.mx.opt.iterations == 1
+    assert push.task.sim.mx.opt.iterations > 1  # the env itself keeps its physics
     assert _one_step_surrogate(twin).shape == (2, 3)
-    free = make_env("reach", backend="mjx", table_contacts=False)
-    assert free.differentiable and free.gradient_env() is free
+    # Reach's solver has only its joint limits (the table top pushes through springs): one iteration
+    for reach in (make_env("reach", backend="mjx"), make_env("reach", backend="mjx", table_contacts=False)):
+        assert reach.differentiable and reach.gradient_env() is reach
+        assert _one_step_surrogate(reach).shape == (2, 3)
     assert make_env("reach", backend="mujoco").gradient_env() is None
     point = make_env("point")
     assert point.differentiable and point.gradient_env() is point

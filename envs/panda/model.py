@@ -51,9 +51,6 @@ CUBE_MASS = 1.0
 CUBE_START = (0.0, 0.0, 0.02)
 FRICTION_FINGER = 0.5
 FRICTION_CUBE_TABLE = 0.25
-# PyBullet multiplies frictions: its default 0.5 for the links and the table gives
-# link–table 0.25 (fingers 1.0: finger–table 0.5); MuJoCo takes the max.
-FRICTION_LINK = 0.25
 
 # --- simulation choices (docs/panda-model.md, "Backends, control, time stepping") ---
 TIMESTEP = 0.008  # s
@@ -61,17 +58,12 @@ SUBSTEPS = 5  # × TIMESTEP = 0.04 s = one 25 Hz control step
 INTEGRATOR = "implicitfast"
 SOLREF_LIMIT = (2 * TIMESTEP, 1.0)  # joint-limit constraint: stiff (MuJoCo's minimum, 2 timesteps)
 # Newton solver (iterations, line-search iterations, tolerance) of Push. A stiff
-# servo-driven finger against a 1 kg cube needs ~10 iterations to converge (with 4
-# the cube could be launched; 10 matched 30 in scripted pushes). Free of contacts,
-# one Newton step solves the joint limits and the solver stops there (tolerance); a
-# scene with no contacts at all (Reach without table contacts) is given that one step.
+# servo-driven finger against a 1 kg cube needs ~10 iterations to converge (with 4 the cube
+# could be launched; 10 matched 30 in scripted pushes). Reach has no contact in the solver
+# (the table pushes the arm back through springs, TABLE_STIFFNESS): one Newton step solves
+# its joint limits and the tolerance stops it there.
 SOLVER = (10, 8, 1e-6)
 SOLVER_NO_CONTACTS = (1, 4, 1e-6)
-# Reach's arm against the table top alone: its frictionless contacts on a half-space converge in
-# three Newton steps: the held actions that press the arm onto the table follow the path of 30
-# iterations (50 line-search steps) to 0.0 mm with 3 and 2 (2 iterations: 5 mm off, 1: unstable;
-# tests/test_panda.py). MJX runs every line-search step of every row, so both count.
-SOLVER_REACH = (3, 2, 1e-6)
 # Armature (reflected rotor inertia) per joint, kg·m²: evens out the joint-space
 # inertia over configurations so one set of servo gains is stable everywhere.
 ARMATURE = (0.3, 0.3, 0.3, 0.3, 0.1, 0.1, 0.1)
@@ -128,26 +120,43 @@ def _body_frame(a, d, alpha):
 
 # Collision bits. Two geoms collide where one's contype shares a bit with the
 # other's conaffinity: bit CUBE is set in the contype of what touches the cube
-# (fingers, table, floor) and in the cube's conaffinity; bit TABLE in the contype
-# of the robot geoms that can reach the table and in the table top's conaffinity.
-# So MuJoCo (and MJX, whose cost grows with every pair) checks exactly
-# fingers–cube, cube–table, cube–floor and TABLE_GEOMS–table top; no self-collision
-# (PyBullet's default, which panda-gym keeps). Links 1-5 and 7 stay above the table top
-# while these stay on it (tests/test_panda.py samples it), so they need no contact;
-# the robot has none with the floor, 40 cm down beside or behind the table, far
-# from every goal.
-# The robot meets the table top as a half-space (a plane at z = 0) with frictionless
-# contacts (condim 1): MJX computes every candidate contact at every step, touching or
-# not, and a capsule against a box goes through its general convex collision, where
-# against a plane it is a closed form; one constraint row a contact instead of four.
-# At batch 1024 on 2 CPU cores that took MJX Reach with the contacts from 0.42x the speed
-# without them to 0.79x (XLA's FLOPs per step 2.34x -> 1.26x), Push from 0.71x to 0.94x
-# (1.59x -> 1.10x): benchmarks/results/throughput-*-table-contacts-cost.json. Beyond
-# the table's edge the arm now stops at the top's height too, where panda-gym's
-# falls past it: no goal lies there. The cube keeps the table box (it can be pushed
-# off the edge) and its friction.
-CUBE_BIT, TABLE_BIT = 2, 4
+# (fingers, table, floor) and in the cube's conaffinity. So MuJoCo (and MJX, whose cost
+# grows with every pair) checks exactly fingers–cube, cube–table and cube–floor; no
+# self-collision (PyBullet's default, which panda-gym keeps).
+CUBE_BIT = 2
+# The robot and the table top: a one-sided spring at each end of the capsules of link 6, the
+# hand and the fingers (TABLE_GEOMS), not a contact. Each end's capsule surface below z = 0
+# is pushed up with TABLE_STIFFNESS N/m per metre of depth. MJX runs every contact and
+# every solver row at every step, touching or not, and the trip count of its solver loop is
+# the batch's slowest env's: as contacts (frictionless, on a plane) they ran Reach at 0.54x
+# the speed without them on one H100; a spring is a few fused multiply-adds, outside the
+# solver. The lowest point of a capsule is always at one of its ends, so its two ends'
+# springs hold the whole capsule. In the MJCF each spring is a spatial tendon from a world
+# site TABLE_ANCHOR_DEPTH m below the table to the end, with a dead-band spring length (C
+# MuJoCo computes it as a passive force); measured along the tendon, the top is a sphere of
+# radius 100 m, 2.1 mm low at the table's corners. envs.panda.springs computes the same law
+# on MJX, where the tendons would cost 1.3x the FLOPs of a forward step. Undamped (a
+# tendon's damping would act everywhere): with held actions the servos press the hand up to
+# 15 mm into the top at 4e4 N/m and the grasp point stays above -7 mm; from 5e4 N/m the
+# wrist rings on the table (tests/test_panda.py). Links 1-5 and 7 stay above the table top while these do (sampled
+# there); the robot has no floor contact, 40 cm down beside or behind the table, far from
+# every goal. Beyond the table's edge the arm stops at the top's height too, where
+# panda-gym's falls past it: no goal lies there. The cube keeps the table box and its
+# friction.
 TABLE_GEOMS = ("link6", "hand", "fingers")
+TABLE_STIFFNESS = 4e4
+TABLE_ANCHOR_DEPTH = 100.0
+TABLE_SPRING = "table_spring"  # name prefix of the springs' tendons
+
+
+def _capsule_ends(name: str):
+    """[(end point in its body's frame, radius)] of robot capsule `name` (a TABLE_GEOM)."""
+    if name == "hand":
+        return [((0.0, y, 0.033), 0.033) for y in (-0.075, 0.075)]
+    if name == "fingers":
+        return [((0.0, 0.0, z), 0.015) for z in (0.0734, 0.097)]
+    p0, p1, r = _LINK_VIS[[n for n, *_ in _LINKS].index(name)]
+    return [(p0, r), (p1, r)]
 
 
 def _col(contype: int, conaffinity: int = 0) -> str:
@@ -155,26 +164,20 @@ def _col(contype: int, conaffinity: int = 0) -> str:
 
 
 def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
-    """`table_contacts` False: the scene without robot–table contacts (the arm passed
+    """`table_contacts` False: the scene without the table top's springs (the arm passed
     through the table), kept to compare against."""
     if task not in TASKS:
         raise ValueError(f"panda: task must be one of {TASKS}, got {task!r}")
     push = task == "push"
     cube = CUBE_BIT if push else 0
-    table_bit = TABLE_BIT if table_contacts else 0
     env_col = _col(cube)
     table_col = _col(cube)
 
-    def robot_col(name):
-        col = _col((cube if name == "fingers" else 0) | (table_bit if name in TABLE_GEOMS else 0))
-        return col + (' condim="1"' if table_contacts and name in TABLE_GEOMS else "")
-
-    link_fr = f'friction="{FRICTION_LINK} 0.005 0.0001"'
     L = []
     a = L.append
     a(f'<mujoco model="panda_{task}">')
     a('  <compiler angle="radian" autolimits="true" fusestatic="true"/>')
-    it, ls_it, tol = SOLVER if push else SOLVER_REACH if table_contacts else SOLVER_NO_CONTACTS
+    it, ls_it, tol = SOLVER if push else SOLVER_NO_CONTACTS
     a(
         f'  <option timestep="{TIMESTEP}" integrator="{INTEGRATOR}" gravity="0 0 -9.81" '
         f'iterations="{it}" ls_iterations="{ls_it}" tolerance="{tol}"/>'
@@ -187,9 +190,9 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
       f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
     a(f'    <geom name="table" type="box" pos="{_f(TABLE_POS)}" size="{_f(TABLE_HALF)}" {table_col} '
       f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.6 0.5 0.4 1"/>')
-    if table_contacts:  # the table top, for the robot: a half-space (see TABLE_BIT)
-        a(f'    <geom name="tabletop" type="plane" pos="{_f((TABLE_POS[0], TABLE_POS[1], 0.0))}" '
-          f'size="{_f((TABLE_HALF[0], TABLE_HALF[1], 0.1))}" {_col(0, TABLE_BIT)} condim="1" rgba="0 0 0 0"/>')
+    if table_contacts:  # the springs' anchor, below the table's centre (see TABLE_GEOMS)
+        a(f'    <site name="{TABLE_SPRING}_anchor" pos="{_f((TABLE_POS[0], TABLE_POS[1], -TABLE_ANCHOR_DEPTH))}" '
+          'size="0.01" rgba="0 0 0 0"/>')
     a(f'    <body name="link0" pos="{_f(BASE_POS)}">')
     a('      <geom name="link0_vis" type="cylinder" size="0.06 0.07" pos="0 0 0.07"/>')
     indent = "      "
@@ -207,8 +210,9 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
             f'actuatorfrcrange="{-FORCE_LIMIT[i]} {FORCE_LIMIT[i]}"/>'
         )
         p0, p1, r = vis
-        col = f" {robot_col(name)} {link_fr}" if name in TABLE_GEOMS else ""
-        a(f'{indent}<geom name="{name}" type="capsule" fromto="{_f(p0)} {_f(p1)}" size="{r}"{col}/>')
+        a(f'{indent}<geom name="{name}" type="capsule" fromto="{_f(p0)} {_f(p1)}" size="{r}"/>')
+        if table_contacts and name in TABLE_GEOMS:
+            _spring_sites(a, indent, name)
     # hand: flange (+0.107 z) rotated -pi/4 about z
     hq = (math.cos(HAND_YAW / 2), 0.0, 0.0, math.sin(HAND_YAW / 2))
     a(f'{indent}<body name="hand" pos="0 0 {FLANGE_D}" quat="{_f(hq)}" gravcomp="1">')
@@ -216,14 +220,16 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
     a(f'{h}<inertial pos="{_f(_HAND_COM)}" mass="{_HAND_MASS}" '
       f'diaginertia="{_f(_box_inertia(_HAND_MASS, _HAND_BOX))}"/>')
     fr = f'friction="{FRICTION_FINGER} 0.005 0.0001"'
-    # hand: touches the table, not the cube (with the fingers closed and above the
-    # table top it reaches the 4 cm cube only tilted); the two closed fingers (pads
+    # hand: rests on the table, does not touch the cube (with the fingers closed and above
+    # the table top it reaches the 4 cm cube only tilted); the two closed fingers (pads
     # meeting at y = 0, 0.0584-0.112 m along the hand z) are one capsule (±1.5 cm),
     # tip at the grasp point + 7 mm.
-    a(f'{h}<geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033" '
-      f'{robot_col("hand")} {link_fr}/>')
+    a(f'{h}<geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033"/>')
     a(f'{h}<geom name="fingers" type="capsule" fromto="0 0 0.0734 0 0 0.097" size="0.015" '
-      f'{robot_col("fingers")} {fr}/>')
+      f'{_col(cube)} {fr}/>')
+    if table_contacts:
+        for name in ("hand", "fingers"):
+            _spring_sites(a, h, name)
     a(f'{h}<site name="ee" pos="0 0 {GRASP_D}" size="0.005" rgba="1 0 0 1"/>')
     a(f"{indent}</body>")
     for _ in range(7):
@@ -239,6 +245,8 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
         )
         a("    </body>")
     a("  </worldbody>")
+    if table_contacts:
+        _springs(a)
     a("  <actuator>")
     for i in range(7):
         lo, hi = JOINT_RANGE[i]
@@ -250,6 +258,24 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
     a("  </actuator>")
     a("</mujoco>")
     return "\n".join(L) + "\n"
+
+
+def _spring_sites(a, indent: str, name: str) -> None:
+    for n, (p, _) in enumerate(_capsule_ends(name)):
+        a(f'{indent}<site name="{TABLE_SPRING}_{name}{n}" pos="{_f(p)}" size="0.005" rgba="0 0 0 0"/>')
+
+
+def _springs(a) -> None:
+    """The table top's springs (see TABLE_GEOMS): a tendon from the anchor to each capsule end,
+    stretched by the end's radius beyond the anchor's depth where the capsule touches z = 0."""
+    a("  <tendon>")
+    for name in TABLE_GEOMS:
+        for n, (_, r) in enumerate(_capsule_ends(name)):
+            a(f'    <spatial name="{TABLE_SPRING}_{name}{n}" stiffness="{TABLE_STIFFNESS:g}" '
+              f'springlength="{_f(TABLE_ANCHOR_DEPTH + r)} {_f(2 * TABLE_ANCHOR_DEPTH)}" rgba="0 0 0 0">')
+            a(f'      <site site="{TABLE_SPRING}_anchor"/><site site="{TABLE_SPRING}_{name}{n}"/>')
+            a("    </spatial>")
+    a("  </tendon>")
 
 
 def neutral_inertia() -> np.ndarray:
@@ -274,7 +300,7 @@ def servo_gains(omega: float = SERVO_OMEGA, zeta: float = SERVO_ZETA):
 
 def mjcf(task: str, omega: float = SERVO_OMEGA, zeta: float = SERVO_ZETA, table_contacts: bool = True) -> str:
     """The MJCF text of the "reach" or "push" scene (`table_contacts` False: without
-    the robot–table contacts)."""
+    the table top's springs, the arm passing through the table)."""
     kp, kv = servo_gains(omega, zeta)
     return _mjcf(task, kp, kv, table_contacts)
 

@@ -29,8 +29,8 @@ class PandaTaskConfig:
     # or "auto" (resolved when the env is built: "mujoco" on CPU, "mjx" otherwise).
     backend: str = "auto"
     mujoco_threads: int = 0  # host threads of the "mujoco" backend (0: one per CPU)
-    # False: the scene in which the robot passed through the table (only the cube
-    # touched it), to compare with what was measured on it.
+    # False: the scene in which the robot passed through the table (no springs; only the
+    # cube touched it), to compare with what was measured on it.
     table_contacts: bool = True
     task_name: ClassVar[str] = "panda"
 
@@ -115,7 +115,13 @@ class PandaSim:
             return
         from mujoco import mjx
 
-        self.mx = mjx.put_model(mm)
+        from envs.panda.springs import TableSprings, mjx_spec
+
+        spec = mujoco.MjSpec.from_string(xml) if xml is not None else mujoco.MjSpec.from_file(xml_path(task))
+        plain = mjx_spec(spec).compile()
+        assert (plain.nq, plain.nv, plain.nsite, plain.nsensor) == (mm.nq, mm.nv, mm.nsite, 0)
+        self.springs = TableSprings.of(mm, self.arm_jnt)
+        self.mx = mjx.put_model(plain)
         self.template = mjx.make_data(self.mx)
         self._kv = jnp.asarray(-mm.actuator_biasprm[:, 2], jnp.float32)  # position actuator: biasprm = (0, -kp, -kv)
         self._force_hi = jnp.asarray(mm.actuator_forcerange[:, 1] * (1 - 1e-6), jnp.float32)
@@ -150,19 +156,29 @@ class PandaSim:
         (`mjx.step` with implicitfast also differentiates clamped actuators, which
         divides the acceleration of a saturated joint by 1 + dt·kv/I, i.e. makes
         force-limited joints up to ~2x slower than the force allows.) Done as
-        `mjx.forward` + `mjx.euler` on a per-env copy of the model whose arm
+        `forward` + `mjx.euler` on a per-env copy of the model whose arm
         ``dof_damping`` is kv on unclamped joints and 0 on clamped ones: the Euler
         integrator integrates ``dof_damping`` implicitly, through M + dt·diag(b),
         and the damping is not otherwise used after `forward`. This matches C
         MuJoCo's implicitfast ``mj_step`` (tests/test_panda.py compares them)."""
         from mujoco import mjx
 
-        d = mjx.forward(self.mx, d)
+        d = self.forward(d)
         force = d.actuator_force
         total = d.qfrc_actuator[:7]
         free = (jnp.abs(force) < self._force_hi) & (jnp.abs(total) < self._joint_force_hi)
         damping = self.mx.dof_damping.at[:7].set(jnp.where(free, self._kv, 0.0))
         return mjx.euler(self.mx.replace(dof_damping=damping), d)
+
+    def forward(self, d):
+        """`mjx.forward` (the scene has no sensors) with the table's springs
+        (`envs.panda.springs`) added after the position stage, as C MuJoCo adds its tendons'."""
+        from mujoco import mjx
+
+        d = mjx.fwd_position(self.mx, d)
+        d = d.replace(qfrc_applied=self.springs.qfrc(d, self.arm_jnt, self.nv))
+        d = mjx.fwd_acceleration(self.mx, mjx.fwd_actuation(self.mx, mjx.fwd_velocity(self.mx, d)))
+        return mjx.solve(self.mx, d)
 
     def control_step(self, sim, action):
         """One 25 Hz control step: returns (new sim, data with fresh kinematics:
