@@ -216,64 +216,10 @@ def test_collision_pairs_and_friction():
     # the scene kept for comparison: only the cube touches anything, and nothing pushes the arm
     old = {t: mujoco.MjModel.from_xml_string(model.mjcf(t, table_contacts=False)) for t in ("reach", "push")}
     assert _pairs(old["reach"]) == set() and _pairs(old["push"]) == CUBE_PAIRS
-    assert old["reach"].ntendon == old["push"].ntendon == 0 and reach_m.ntendon == m.ntendon == 6
+    springs = lambda mm: [mm.site(i).name for i in range(mm.nsite) if mm.site(i).name.startswith("table_spring")]  # noqa: E731
+    assert springs(old["reach"]) == springs(old["push"]) == [] and len(springs(reach_m)) == len(springs(m)) == 6
     assert reach_m.opt.iterations == old["reach"].opt.iterations == 1
     assert old["push"].opt.iterations == m.opt.iterations == 10
-
-
-def _spring_forces(m, q):
-    """[n, spring] tension (N) of the table top's springs at joint angles q[n, 7] (C MuJoCo's tendons)."""
-    d = mujoco.MjData(m)
-    out = np.empty((len(q), m.ntendon))
-    for k, qk in enumerate(q):
-        d.qpos[:7] = qk
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_tendon(m, d)
-        out[k] = m.tendon_stiffness * np.maximum(m.tendon_lengthspring[:, 0] - d.ten_length, 0.0)
-    return out
-
-
-def test_the_table_tops_springs_push_where_a_capsule_is_below_it():
-    """Each capsule of link 6, the hand and the fingers is pushed up by TABLE_STIFFNESS times
-    its depth below z = 0 (its lowest point, from its geom by C MuJoCo's kinematics), to within
-    the anchor's curvature: 100 m down, it makes the top a sphere, ρ²/200 m low at ρ m from the
-    table's centre (2.1 mm at its corners)."""
-    m = mujoco.MjModel.from_xml_path(panda.xml_path("reach"))
-    q = np.random.default_rng(2).uniform(LO, HI, (3_000, 7))
-    geoms = [m.geom(n).id for n in model.TABLE_GEOMS]
-    low = _lowest_points(m, q)[:, geoms]  # [n, 3]
-    force = _spring_forces(m, q).reshape(len(q), 3, 2).max(-1)  # the deeper end of each capsule
-    expected = model.TABLE_STIFFNESS * np.maximum(-low, 0.0)
-    assert (expected > 0).sum() > 300 and (expected == 0).mean() > 0.5  # both kinds sampled
-    d, rho = mujoco.MjData(m), np.empty_like(low)
-    for k, qk in enumerate(q):
-        d.qpos[:7] = qk
-        mujoco.mj_kinematics(m, d)
-        rho[k] = np.linalg.norm(d.geom_xpos[geoms, :2] - model.TABLE_POS[:2], axis=-1) + 0.1  # + the half length
-    sag = rho**2 / (2 * model.TABLE_ANCHOR_DEPTH)
-    assert (np.abs(force - expected) <= model.TABLE_STIFFNESS * sag + 1e-6).all()
-
-
-def test_mjx_computes_the_springs_as_c_mujoco_does(reach):
-    """MJX's own spring law (envs.panda.springs) against C MuJoCo's tendon passive force, at
-    joint angles where some capsules are below the table top and others not."""
-    from mujoco import mjx
-
-    sim = reach.task.sim
-    m, d = sim.mj_model, mujoco.MjData(sim.mj_model)
-    q = np.random.default_rng(3).uniform(LO, HI, (256, 7)).astype(np.float32)
-    qfrc = jax.jit(jax.vmap(lambda qk: sim.springs.qfrc(
-        mjx.fwd_position(sim.mx, sim.template.replace(qpos=qk)), sim.arm_jnt, sim.nv)))(jnp.asarray(q))
-    ref = np.empty((len(q), m.nv))
-    for k, qk in enumerate(q):
-        d.qpos[:7] = qk
-        mujoco.mj_fwdPosition(m, d)
-        mujoco.mj_fwdVelocity(m, d)
-        ref[k] = d.qfrc_passive
-    pressed = np.abs(ref).max(1) > 1.0
-    assert 10 < pressed.sum() < len(q) - 10
-    # float32 kinematics 100 m from the anchor: ~1e-5 m of tendon length, 0.4 N at 4e4 N/m
-    np.testing.assert_allclose(np.asarray(qfrc), ref, atol=1.0, rtol=1e-4)
 
 
 def _lowest_points(m, q):
@@ -303,6 +249,73 @@ def test_links_without_table_contacts_stay_above_the_table_top():
     above = low[allowed]
     assert above[:, others[:4]].min() > 0.02 and above[:, others[4]].min() > 0.003 and above[:, others[5]].min() > 0.01
     assert low[:, touching].min() < -0.3  # the sample does reach far below the table top
+
+
+def _arm_jacobians(m, d, sites):
+    """[site, 3, 7] ∂p/∂q on the arm's joints, by C MuJoCo's mj_jacSite."""
+    mujoco.mj_comPos(m, d)  # mj_jac reads the dofs' motion axes
+    out = np.empty((len(sites), 3, 7))
+    jacp = np.empty((3, m.nv))
+    for k, s in enumerate(sites):
+        mujoco.mj_jacSite(m, d, jacp, None, s)
+        out[k] = jacp[:, :7]
+    return out
+
+
+def test_the_table_tops_springs_push_where_a_capsule_is_below_it():
+    """The springs' law (envs.panda.springs) against C MuJoCo's geometry: at random joint angles
+    and speeds, each capsule of link 6, the hand and the fingers is pushed up by TABLE_STIFFNESS
+    times the depth of its lowest point (from its geom) plus TABLE_DAMPING times that point's
+    downward speed, never pulled, through the transpose of mj_jacSite's Jacobian."""
+    from envs.panda.springs import TableSprings
+
+    m = mujoco.MjModel.from_xml_path(panda.xml_path("reach"))
+    d = mujoco.MjData(m)
+    arm_jnt = np.arange(7)
+    springs = TableSprings.of(m, arm_jnt)
+    geoms = [m.geom(n).id for n in model.TABLE_GEOMS]
+    rng = np.random.default_rng(2)
+    q, v = rng.uniform(LO, HI, (3_000, 7)), rng.normal(0.0, 0.3, (3_000, 7))
+    low = _lowest_points(m, q)[:, geoms]  # [n, 3]
+    assert (low < 0).sum() > 300 and (low >= 0).all(1).mean() > 0.5  # both kinds sampled
+    pushed = 0
+    for k in range(len(q)):
+        d.qpos[:7], d.qvel[:7] = q[k], v[k]
+        mujoco.mj_kinematics(m, d)
+        got = springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis[arm_jnt], d.xanchor[arm_jnt])
+        jac = _arm_jacobians(m, d, springs.site)  # [6, 3, 7]
+        depth = springs.radius - d.site_xpos[springs.site, 2]
+        force = np.where(depth > 0, np.maximum(model.TABLE_STIFFNESS * depth - model.TABLE_DAMPING * jac[:, 2] @ v[k], 0), 0)
+        np.testing.assert_allclose(got, jac[:, 2].T @ force, rtol=1e-9, atol=1e-9)
+        # the deepest end of each capsule is its lowest point: the spring sites are the capsules' ends
+        np.testing.assert_allclose(np.maximum(depth.reshape(3, 2).max(1), 0), np.maximum(-low[k], 0), atol=1e-9)
+        pushed += (force > 0).any()
+    assert pushed > 100
+
+
+def test_mjx_applies_the_springs_as_the_c_backend_does(reach):
+    """MJX's forward with the springs (PandaSim.forward) against C MuJoCo's mj_forward with the
+    springs' force applied from its own kinematics, at joint angles and speeds where some
+    capsules are below the table top: the same accelerations, to float32 rounding."""
+    sim = reach.task.sim
+    m, d = sim.mj_model, mujoco.MjData(sim.mj_model)
+    rng = np.random.default_rng(3)
+    q = rng.uniform(LO, HI, (256, 7)).astype(np.float32)
+    v = rng.normal(0.0, 0.3, (256, 7)).astype(np.float32)
+    qacc = jax.jit(jax.vmap(lambda qk, vk: sim.forward(sim.template.replace(qpos=qk, qvel=vk)).qacc))(
+        jnp.asarray(q), jnp.asarray(v))
+    ref, pressed = np.empty((len(q), m.nv)), 0
+    for k in range(len(q)):
+        d.qpos[:7], d.qvel[:7] = q[k], v[k]
+        d.qfrc_applied[:] = 0.0
+        mujoco.mj_kinematics(m, d)
+        d.qfrc_applied[:7] = sim.springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis[sim.arm_jnt], d.xanchor[sim.arm_jnt])
+        pressed += np.abs(d.qfrc_applied).max() > 1.0
+        mujoco.mj_forward(m, d)
+        ref[k] = d.qacc
+    assert 10 < pressed < len(q) - 10
+    scale = np.abs(ref).max(1, keepdims=True)
+    assert (np.abs(np.asarray(qacc) - ref) <= 1e-3 * scale + 1e-3).all()
 
 
 # --- pure functions and declarations -------------------------------------------
@@ -622,9 +635,8 @@ _DOWN = np.array([
 DOWN = np.concatenate([_DOWN, _DOWN * np.array([-1, 1, -1, 1, -1, 1, -1], np.float32)])
 OFF_EDGE = (7, 15)
 # The table top's springs (model.TABLE_STIFFNESS, 4e4 N/m) give way under the servos' full
-# force: measured up to 14.8 mm (C MuJoCo) and 14.9 mm (MJX) into the table, the grasp point
-# at -6.9 mm at the lowest.
-PENETRATION_TOL = 16e-3
+# force: measured up to 11.8 mm into the table on both backends.
+PENETRATION_TOL = 14e-3
 WRIST = (5, 13)  # the wrist bent onto the table: where a stiffer spring rings (from 5e4 N/m)
 
 
@@ -704,7 +716,7 @@ def test_the_arm_rests_on_the_table_top(task, backend, pressed):
 
 def test_both_backends_rest_the_arm_alike(pressed):
     """Reach (no cube): the ee paths of the two backends pressed on the table, by the same springs
-    in float32 (MJX) and float64 (C MuJoCo); measured apart by up to 2.3 mm."""
+    in float32 (MJX) and float64 (C MuJoCo), sliding on it; measured apart by up to 5.4 mm."""
     a, b = (pressed["reach", k][1]["obs"][..., :3] for k in ("mjx", "mujoco"))
     gap = np.abs(a - b).max()
     print(f"reach pressed on the table: ee max |mjx - mujoco| {gap * 1e3:.1f} mm")

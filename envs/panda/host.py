@@ -7,7 +7,9 @@ deterministic as the MJX one: the callback loads the given states into a
 `mujoco.batch.Batch`, runs ``mj_step`` ``substeps`` times with the joint
 targets held in ``ctrl`` (as the MJX path holds them), and returns the new
 states plus the position-stage kinematics the tasks read (``site_xpos``,
-``xaxis``, ``xanchor``), current at the new state. Nothing persists between
+``xaxis``, ``xanchor``), current at the new state. Where the scene has the table top's
+springs (`envs.panda.springs`), it steps one ``mj_step`` at a time and applies them
+before each from the kinematics at its state, as the MJX path does inside its forward. Nothing persists between
 calls but scratch memory: every input the step reads is written on each call.
 
 Why `mujoco.batch` rather than `mujoco.rollout`: rollout returns neither the
@@ -98,6 +100,7 @@ class _Sims:
         self.time = b.bind("time")
         self.outputs = (b.bind("qpos"), b.bind("qvel"), b.bind("qacc_warmstart"),
                         b.bind("site_xpos"), b.bind("xaxis"), b.bind("xanchor"))
+        self.qfrc_applied = b.bind("qfrc_applied")
         self.stage = mujoco.mjtStage.mjSTAGE_POS.value
 
 
@@ -111,11 +114,12 @@ def host_call_for(platform: str) -> str:
 class HostPhysics:
     """`advance(sim, ctrl)`: one control step of `substeps` C MuJoCo steps."""
 
-    def __init__(self, mj_model, substeps: int, threads: int = 0):
+    def __init__(self, mj_model, substeps: int, threads: int = 0, springs=None, arm_jnt=None):
         if threads < 0:
             raise ValueError(f"panda: mujoco_threads must be >= 0 (0: one per CPU), got {threads}")
         self.model = mj_model
         self.substeps = int(substeps)
+        self.springs, self.arm_jnt = springs, arm_jnt  # the table top's (envs.panda.springs), or None
         self.threads = threads or os.cpu_count() or 1
         m = mj_model
         self.layout = _Layout(m.nq, m.nv, m.nu, m.nsite, m.njnt)
@@ -151,13 +155,24 @@ class HostPhysics:
             for view, value in zip(sims.inputs, self.layout.split_in(flat)):
                 view[...] = value
             sims.time[...] = 0.0  # unused by the physics; keeps every call's rows alike
-            sims.batch.step(nstep=self.substeps, stage=sims.stage)
+            self._advance(sims)
             c = 0
             for view in sims.outputs:
                 w = int(np.prod(view.shape[1:]))
                 out[:, c : c + w] = view.reshape(n, w)
                 c += w
         return result
+
+    def _advance(self, sims: _Sims) -> None:
+        """`substeps` mj_steps, the table top's springs applied before each from its kinematics."""
+        if self.springs is None:
+            sims.batch.step(nstep=self.substeps, stage=sims.stage)
+            return
+        _, qvel, _, site, axis, anchor = sims.outputs
+        sims.batch.forward(stage=sims.stage)
+        for _ in range(self.substeps):
+            sims.qfrc_applied[:, :7] = self.springs.qfrc(np, site, qvel, axis[:, self.arm_jnt], anchor[:, self.arm_jnt])
+            sims.batch.step(nstep=1, stage=sims.stage)
 
     def advance(self, sim: dict, ctrl: jax.Array):
         """One env's (vmappable) control step: returns (new sim, `HostKinematics`)."""

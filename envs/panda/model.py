@@ -125,28 +125,25 @@ def _body_frame(a, d, alpha):
 # self-collision (PyBullet's default, which panda-gym keeps).
 CUBE_BIT = 2
 # The robot and the table top: a one-sided spring at each end of the capsules of link 6, the
-# hand and the fingers (TABLE_GEOMS), not a contact. Each end's capsule surface below z = 0
-# is pushed up with TABLE_STIFFNESS N/m per metre of depth. MJX runs every contact and
-# every solver row at every step, touching or not, and the trip count of its solver loop is
-# the batch's slowest env's: as contacts (frictionless, on a plane) they ran Reach at 0.54x
-# the speed without them on one H100; a spring is a few fused multiply-adds, outside the
-# solver. The lowest point of a capsule is always at one of its ends, so its two ends'
-# springs hold the whole capsule. In the MJCF each spring is a spatial tendon from a world
-# site TABLE_ANCHOR_DEPTH m below the table to the end, with a dead-band spring length (C
-# MuJoCo computes it as a passive force); measured along the tendon, the top is a sphere of
-# radius 100 m, 2.1 mm low at the table's corners. envs.panda.springs computes the same law
-# on MJX, where the tendons would cost 1.3x the FLOPs of a forward step. Undamped (a
-# tendon's damping would act everywhere): with held actions the servos press the hand up to
-# 15 mm into the top at 4e4 N/m and the grasp point stays above -7 mm; from 5e4 N/m the
-# wrist rings on the table (tests/test_panda.py). Links 1-5 and 7 stay above the table top while these do (sampled
-# there); the robot has no floor contact, 40 cm down beside or behind the table, far from
-# every goal. Beyond the table's edge the arm stops at the top's height too, where
-# panda-gym's falls past it: no goal lies there. The cube keeps the table box and its
-# friction.
+# hand and the fingers (TABLE_GEOMS), not a contact. Each end is a site, sized as its capsule's
+# radius; where its sphere is below z = 0 the top pushes it up with TABLE_STIFFNESS N/m of
+# depth and TABLE_DAMPING N·s/m of downward speed, never pulling (envs.panda.springs: the
+# law, added to both backends' steps). MJX runs every contact and every solver row at every
+# step, touching or not, and the trip count of its solver loop is the batch's slowest env's:
+# as contacts (frictionless, on a plane) they ran Reach at 0.54x the speed without them on one
+# H100; a spring is a few fused multiply-adds outside the solver. The lowest point of a capsule
+# is always one of its ends, so its two ends' springs hold the whole capsule. The constants:
+# held actions press the arm onto the table with the servos' full force; undamped, the arm
+# bounced off the table for ten steps, and from 5e4 N/m the pressed wrist rang; damped, it stops
+# where it lands. With damping from 1000 N·s/m the explicit step rings the wrist instead
+# (tests/test_panda.py). Links 1-5 and 7 stay above the table top while these do (sampled
+# there); the robot has no floor contact, 40 cm down beside or behind the table, far from every
+# goal. Beyond the table's edge the arm stops at the top's height too, where panda-gym's falls
+# past it: no goal lies there. The cube keeps the table box and its friction.
 TABLE_GEOMS = ("link6", "hand", "fingers")
 TABLE_STIFFNESS = 4e4
-TABLE_ANCHOR_DEPTH = 100.0
-TABLE_SPRING = "table_spring"  # name prefix of the springs' tendons
+TABLE_DAMPING = 400.0
+TABLE_SPRING = "table_spring"  # name prefix of the springs' sites
 
 
 def _capsule_ends(name: str):
@@ -190,9 +187,6 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
       f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>')
     a(f'    <geom name="table" type="box" pos="{_f(TABLE_POS)}" size="{_f(TABLE_HALF)}" {table_col} '
       f'friction="{FRICTION_CUBE_TABLE} 0.005 0.0001" rgba="0.6 0.5 0.4 1"/>')
-    if table_contacts:  # the springs' anchor, below the table's centre (see TABLE_GEOMS)
-        a(f'    <site name="{TABLE_SPRING}_anchor" pos="{_f((TABLE_POS[0], TABLE_POS[1], -TABLE_ANCHOR_DEPTH))}" '
-          'size="0.01" rgba="0 0 0 0"/>')
     a(f'    <body name="link0" pos="{_f(BASE_POS)}">')
     a('      <geom name="link0_vis" type="cylinder" size="0.06 0.07" pos="0 0 0.07"/>')
     indent = "      "
@@ -245,8 +239,6 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
         )
         a("    </body>")
     a("  </worldbody>")
-    if table_contacts:
-        _springs(a)
     a("  <actuator>")
     for i in range(7):
         lo, hi = JOINT_RANGE[i]
@@ -261,21 +253,9 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
 
 
 def _spring_sites(a, indent: str, name: str) -> None:
-    for n, (p, _) in enumerate(_capsule_ends(name)):
-        a(f'{indent}<site name="{TABLE_SPRING}_{name}{n}" pos="{_f(p)}" size="0.005" rgba="0 0 0 0"/>')
-
-
-def _springs(a) -> None:
-    """The table top's springs (see TABLE_GEOMS): a tendon from the anchor to each capsule end,
-    stretched by the end's radius beyond the anchor's depth where the capsule touches z = 0."""
-    a("  <tendon>")
-    for name in TABLE_GEOMS:
-        for n, (_, r) in enumerate(_capsule_ends(name)):
-            a(f'    <spatial name="{TABLE_SPRING}_{name}{n}" stiffness="{TABLE_STIFFNESS:g}" '
-              f'springlength="{_f(TABLE_ANCHOR_DEPTH + r)} {_f(2 * TABLE_ANCHOR_DEPTH)}" rgba="0 0 0 0">')
-            a(f'      <site site="{TABLE_SPRING}_anchor"/><site site="{TABLE_SPRING}_{name}{n}"/>')
-            a("    </spatial>")
-    a("  </tendon>")
+    """The sites of capsule `name`'s ends, each the size of its radius (see TABLE_GEOMS)."""
+    for n, (p, r) in enumerate(_capsule_ends(name)):
+        a(f'{indent}<site name="{TABLE_SPRING}_{name}{n}" pos="{_f(p)}" size="{_f(r)}" rgba="0 0 0 0"/>')
 
 
 def neutral_inertia() -> np.ndarray:

@@ -15,6 +15,7 @@ import numpy as np
 
 from envs.core import check_backend, check_distance_task_config
 from envs.panda.model import JOINT_RANGE, NEUTRAL_Q, mjcf, xml_path
+from envs.panda.springs import TableSprings
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,21 +108,17 @@ class PandaSim:
         mm = self.mj_model
         assert mm.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST and not mm.dof_damping.any()
         assert (mm.actuator_trnid[:, 0] == self.arm_jnt).all() and (mm.actuator_gear[:, 0] == 1).all()
+        self.springs = TableSprings.of(mm, self.arm_jnt)
         if self.backend == "mujoco":
             from envs.panda.host import HostPhysics
 
-            self.host = HostPhysics(mm, self.substeps, threads)
+            self.host = HostPhysics(mm, self.substeps, threads, self.springs, self.arm_jnt)
             self._physics = self.host.advance
             return
         from mujoco import mjx
 
-        from envs.panda.springs import TableSprings, mjx_spec
-
-        spec = mujoco.MjSpec.from_string(xml) if xml is not None else mujoco.MjSpec.from_file(xml_path(task))
-        plain = mjx_spec(spec).compile()
-        assert (plain.nq, plain.nv, plain.nsite, plain.nsensor) == (mm.nq, mm.nv, mm.nsite, 0)
-        self.springs = TableSprings.of(mm, self.arm_jnt)
-        self.mx = mjx.put_model(plain)
+        assert mm.nsensor == 0  # `forward` leaves out mjx.forward's sensor stages
+        self.mx = mjx.put_model(mm)
         self.template = mjx.make_data(self.mx)
         self._kv = jnp.asarray(-mm.actuator_biasprm[:, 2], jnp.float32)  # position actuator: biasprm = (0, -kp, -kv)
         self._force_hi = jnp.asarray(mm.actuator_forcerange[:, 1] * (1 - 1e-6), jnp.float32)
@@ -171,12 +168,15 @@ class PandaSim:
         return mjx.euler(self.mx.replace(dof_damping=damping), d)
 
     def forward(self, d):
-        """`mjx.forward` (the scene has no sensors) with the table's springs
-        (`envs.panda.springs`) added after the position stage, as C MuJoCo adds its tendons'."""
+        """`mjx.forward` (the scene has no sensors) with the table top's springs
+        (`envs.panda.springs`) applied after the position stage, from its kinematics, as the C
+        MuJoCo backend applies them before each ``mj_step``."""
         from mujoco import mjx
 
         d = mjx.fwd_position(self.mx, d)
-        d = d.replace(qfrc_applied=self.springs.qfrc(d, self.arm_jnt, self.nv))
+        if self.springs is not None:
+            arm = self.springs.qfrc(jnp, d.site_xpos, d.qvel, d.xaxis[self.arm_jnt], d.xanchor[self.arm_jnt])
+            d = d.replace(qfrc_applied=d.qfrc_applied.at[:7].set(arm))
         d = mjx.fwd_acceleration(self.mx, mjx.fwd_actuation(self.mx, mjx.fwd_velocity(self.mx, d)))
         return mjx.solve(self.mx, d)
 

@@ -1,75 +1,55 @@
-"""The table top's springs on MJX: the law C MuJoCo computes from the scene's tendons
-(`envs.panda.model.TABLE_GEOMS`), computed here in a few vector operations instead.
+"""The table top's springs (`envs.panda.model.TABLE_GEOMS`): the force law both backends add to
+the arm before each physics step, one law for NumPy (C MuJoCo, float64) and JAX (MJX).
 
-Each spring is a spatial tendon from a world anchor far below the table to a site at one
-end of a robot capsule, with a dead-band spring: force ``k · max(low − ℓ, 0)`` along the
-tendon, ℓ the anchor–site distance. C MuJoCo adds it to the passive force; on MJX a
-spatial tendon's length, Jacobian and velocity cost 1.3x the FLOPs of the forward step
-they sit in (2 CPU cores), so `PandaSim` builds its MJX model without these tendons
-(`mjx_spec`) and adds the same generalised force (`TableSprings.qfrc`) as ``qfrc_applied``
-after the position stage, whose kinematics (sites, joint axes and anchors) it reads.
+An end of a capsule of link 6, the hand or the fingers is a site whose size is the capsule's
+radius. Where its sphere reaches below the table top (z = 0) by `depth`, the top pushes it up
+with ``max(k · depth + c · (its downward speed), 0)`` N: a spring with one-sided damping, as
+contact forces are (the damping never pulls). A capsule's lowest point is always at one of its
+ends, so its two ends hold all of it. The generalised force is ``Σ_s f_s (∂z_s/∂q)``, where
+the column j of ∂p_s/∂q is ``axis_j × (p_s − anchor_j)`` on the joints that move s.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-from envs.panda.model import TABLE_SPRING
-
-
-def is_spring(name: str) -> bool:
-    return name.startswith(TABLE_SPRING)
+from envs.panda.model import TABLE_DAMPING, TABLE_SPRING, TABLE_STIFFNESS
 
 
 @dataclasses.dataclass(frozen=True)
 class TableSprings:
-    """The springs of a scene: per spring its end site, the anchor's world position, the
-    stiffness and the dead band's lower length; `chain` [spring, arm joint] marks the arm
-    joints that move the site (the arm's dofs are 0..6, hinges)."""
+    """The springs of a scene (`of`), and their generalised force (`qfrc`)."""
 
-    site: np.ndarray  # [S] site ids (the same in the model without the tendons)
-    anchor: np.ndarray  # [S, 3]
-    stiffness: np.ndarray  # [S]
-    low: np.ndarray  # [S]
-    chain: np.ndarray  # [S, 7] float 0/1
+    site: np.ndarray  # [S] site ids
+    radius: np.ndarray  # [S]
+    chain: np.ndarray  # [S, 7] 1.0 where arm joint j moves site s (the arm's dofs are 0..6, hinges)
+    stiffness: float = TABLE_STIFFNESS
+    damping: float = TABLE_DAMPING
 
     @classmethod
-    def of(cls, m, arm_jnt: np.ndarray) -> TableSprings:
+    def of(cls, m, arm_jnt: np.ndarray) -> TableSprings | None:
+        """The springs of MuJoCo model `m` (its sites named TABLE_SPRING...), None if it has none."""
         import mujoco
 
-        ids = [t for t in range(m.ntendon) if is_spring(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_TENDON, t))]
-        site, anchor, chain = [], [], []
-        for t in ids:
-            adr, num = m.tendon_adr[t], m.tendon_num[t]
-            objs = m.wrap_objid[adr : adr + num]
-            if num != 2 or (m.wrap_type[adr : adr + num] != mujoco.mjtWrap.mjWRAP_SITE).any():
-                raise ValueError(f"panda: table spring {t} must be a tendon between two sites")
-            a, s = objs if m.site_bodyid[objs[0]] == 0 else objs[::-1]
-            if m.site_bodyid[a] != 0:
-                raise ValueError(f"panda: table spring {t} must start at a world site")
-            site.append(s)
-            anchor.append(m.site_pos[a])
-            chain.append([_moves(m, j, m.site_bodyid[s]) for j in arm_jnt])
-        return cls(np.asarray(site, np.int32), np.asarray(anchor, np.float32).reshape(-1, 3),
-                   m.tendon_stiffness[ids].astype(np.float32), m.tendon_lengthspring[ids, 0].astype(np.float32),
-                   np.asarray(chain, np.float32).reshape(-1, len(arm_jnt)))
+        site = [s for s in range(m.nsite) if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, s).startswith(TABLE_SPRING)]
+        if not site:
+            return None
+        chain = [[_moves(m, j, m.site_bodyid[s]) for j in arm_jnt] for s in site]
+        return cls(np.asarray(site, np.int32), m.site_size[site, 0].copy(), np.asarray(chain))
 
-    def qfrc(self, d, arm_jnt: np.ndarray, nv: int) -> jax.Array:
-        """[nv] generalised force of the springs at the kinematics of `d` (an `mjx.Data` after
-        its position stage): Σ_s f_s J_s^T u_s, J_s's column j = axis_j × (p_s − anchor_j)."""
-        p = d.site_xpos[self.site]  # [S, 3]
-        rel = p - self.anchor
-        length = jnp.linalg.norm(rel, axis=-1)
-        force = self.stiffness * jnp.maximum(self.low - length, 0.0)  # [S]
-        u = rel / length[:, None]
-        axis, joint = d.xaxis[arm_jnt], d.xanchor[arm_jnt]  # [7, 3]
-        arm = jnp.cross(axis[None], p[:, None] - joint[None])  # [S, 7, 3]: dp_s / dq_j
-        qfrc = jnp.einsum("s,sj,sjk,sk->j", force, self.chain, arm, u)
-        return jnp.zeros((nv,), qfrc.dtype).at[: len(arm_jnt)].set(qfrc)
+    def qfrc(self, xp, site_xpos, qvel, xaxis, xanchor):
+        """[..., 7] the springs' generalised force on the arm, from the kinematics of one scene
+        or a batch (leading axes): ``site_xpos`` [..., nsite, 3], ``qvel`` [..., nv], ``xaxis``
+        and ``xanchor`` [..., 7, 3] of the arm joints. `xp`: numpy or jax.numpy."""
+        p = site_xpos[..., self.site, :]  # [..., S, 3]
+        arm = xp.cross(xaxis[..., None, :, :], p[..., :, None, :] - xanchor[..., None, :, :])  # [..., S, 7, 3]
+        dz = arm[..., 2] * self.chain.astype(p.dtype)  # [..., S, 7]: ∂z_s/∂q_j
+        down = -xp.einsum("...sj,...j->...s", dz, qvel[..., :7])
+        depth = self.radius.astype(p.dtype) - p[..., 2]
+        force = xp.where(depth > 0, xp.maximum(self.stiffness * depth + self.damping * down, 0.0), 0.0)
+        return xp.einsum("...s,...sj->...j", force, dz)
 
 
 def _moves(m, jnt: int, body: int) -> float:
@@ -80,11 +60,3 @@ def _moves(m, jnt: int, body: int) -> float:
             return 1.0
         b = m.body_parentid[b]
     return 0.0
-
-
-def mjx_spec(spec):
-    """`spec` (an `mujoco.MjSpec`) without the springs' tendons; its other ids are unchanged."""
-    for tendon in list(spec.tendons):
-        if is_spring(tendon.name):
-            spec.delete(tendon)
-    return spec

@@ -7,7 +7,6 @@
   <worldbody>
     <geom name="floor" type="plane" pos="0 0 -0.4" size="3 3 0.1" contype="0" conaffinity="0" friction="0.25 0.005 0.0001" rgba="0.5 0.5 0.5 1"/>
     <geom name="table" type="box" pos="-0.3 0 -0.2" size="0.55 0.35 0.2" contype="0" conaffinity="0" friction="0.25 0.005 0.0001" rgba="0.6 0.5 0.4 1"/>
-    <site name="table_spring_anchor" pos="-0.3 0 -100" size="0.01" rgba="0 0 0 0"/>
     <body name="link0" pos="-0.6 0 0">
       <geom name="link0_vis" type="cylinder" size="0.06 0.07" pos="0 0 0.07"/>
       <body name="link1" pos="0 0 0.333" quat="1 0 0 0" gravcomp="1">
@@ -34,8 +33,8 @@
                   <inertial pos="0.04 0 0" mass="1.3" diaginertia="0.002394166667 0.004214166667 0.004441666667"/>
                   <joint name="joint6" type="hinge" axis="0 0 1" range="-0.0175 3.7525" armature="0.1" solreflimit="0.016 1" actuatorgravcomp="true" actuatorfrcrange="-120.0 120.0"/>
                   <geom name="link6" type="capsule" fromto="0 0 0 0.088 0 0" size="0.05"/>
-                  <site name="table_spring_link60" pos="0 0 0" size="0.005" rgba="0 0 0 0"/>
-                  <site name="table_spring_link61" pos="0.088 0 0" size="0.005" rgba="0 0 0 0"/>
+                  <site name="table_spring_link60" pos="0 0 0" size="0.05" rgba="0 0 0 0"/>
+                  <site name="table_spring_link61" pos="0.088 0 0" size="0.05" rgba="0 0 0 0"/>
                   <body name="link7" pos="0.088 0 0" quat="0.7071067812 0.7071067812 0 0" gravcomp="1">
                     <inertial pos="0 0 0.08" mass="0.2" diaginertia="0.000333333333 0.000333333333 0.000333333333"/>
                     <joint name="joint7" type="hinge" axis="0 0 1" range="-2.8973 2.8973" armature="0.1" solreflimit="0.016 1" actuatorgravcomp="true" actuatorfrcrange="-120.0 120.0"/>
@@ -44,10 +43,10 @@
                       <inertial pos="0 0 0.0476039604" mass="1.01" diaginertia="0.004730166667 0.001321416667 0.00401475"/>
                       <geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033"/>
                       <geom name="fingers" type="capsule" fromto="0 0 0.0734 0 0 0.097" size="0.015" contype="0" conaffinity="0" friction="0.5 0.005 0.0001"/>
-                      <site name="table_spring_hand0" pos="0 -0.075 0.033" size="0.005" rgba="0 0 0 0"/>
-                      <site name="table_spring_hand1" pos="0 0.075 0.033" size="0.005" rgba="0 0 0 0"/>
-                      <site name="table_spring_fingers0" pos="0 0 0.0734" size="0.005" rgba="0 0 0 0"/>
-                      <site name="table_spring_fingers1" pos="0 0 0.097" size="0.005" rgba="0 0 0 0"/>
+                      <site name="table_spring_hand0" pos="0 -0.075 0.033" size="0.033" rgba="0 0 0 0"/>
+                      <site name="table_spring_hand1" pos="0 0.075 0.033" size="0.033" rgba="0 0 0 0"/>
+                      <site name="table_spring_fingers0" pos="0 0 0.0734" size="0.015" rgba="0 0 0 0"/>
+                      <site name="table_spring_fingers1" pos="0 0 0.097" size="0.015" rgba="0 0 0 0"/>
                       <site name="ee" pos="0 0 0.105" size="0.005" rgba="1 0 0 1"/>
                     </body>
                   </body>
@@ -59,26 +58,6 @@
       </body>
     </body>
   </worldbody>
-  <tendon>
-    <spatial name="table_spring_link60" stiffness="40000" springlength="100.05 200" rgba="0 0 0 0">
-      <site site="table_spring_anchor"/><site site="table_spring_link60"/>
-    </spatial>
-    <spatial name="table_spring_link61" stiffness="40000" springlength="100.05 200" rgba="0 0 0 0">
-      <site site="table_spring_anchor"/><site site="table_spring_link61"/>
-    </spatial>
-    <spatial name="table_spring_hand0" stiffness="40000" springlength="100.033 200" rgba="0 0 0 0">
-      <site site="table_spring_anchor"/><site site="table_spring_hand0"/>
-    </spatial>
-    <spatial name="table_spring_hand1" stiffness="40000" springlength="100.033 200" rgba="0 0 0 0">
-      <site site="table_spring_anchor"/><site site="table_spring_hand1"/>
-    </spatial>
-    <spatial name="table_spring_fingers0" stiffness="40000" springlength="100.015 200" rgba="0 0 0 0">
-      <site site="table_spring_anchor"/><site site="table_spring_fingers0"/>
-    </spatial>
-    <spatial name="table_spring_fingers1" stiffness="40000" springlength="100.015 200" rgba="0 0 0 0">
-      <site site="table_spring_anchor"/><site site="table_spring_fingers1"/>
-    </spatial>
-  </tendon>
   <actuator>
     <position name="actuator1" joint="joint1" kp="10360.2" kv="296.005" ctrlrange="-2.8973 2.8973" forcelimited="true" forcerange="-87.0 87.0"/>
     <position name="actuator2" joint="joint2" kp="11964.8" kv="341.851" ctrlrange="-1.7628 1.7628" forcelimited="true" forcerange="-87.0 87.0"/>
