@@ -110,6 +110,11 @@ class GoalEnv:
     # loop having no reverse-mode derivative; never a host simulator). `gradient_env` gives the
     # env the evaluation's return attack differentiates.
     differentiable: bool = False
+    # The return attack runs without being asked (--return-attack auto): where the episodes are
+    # pure JAX (point). Through MJX it takes minutes (Reach's, differentiable as simulated: 134 s
+    # of the final evaluation on one H100, the rest of it 9 s), so there it waits for
+    # --return-attack on.
+    attack_by_default: bool = False
 
     def reset(self, keys: jax.Array) -> State:
         raise NotImplementedError
@@ -193,6 +198,7 @@ class Wrapper(GoalEnv):
     autoresets = property(lambda self: self.env.autoresets)
     mesh = property(lambda self: self.env.mesh)
     differentiable = property(lambda self: self.env.differentiable)
+    attack_by_default = property(lambda self: self.env.attack_by_default)
 
     def gradient_env(self) -> GoalEnv | None:
         return self.env.gradient_env()  # the inner env's: the attack steps episodes without a wrapper
@@ -331,6 +337,7 @@ class VmapGoalEnv(GoalEnv):
         self.task = task
         self.terminate_on_success = task.terminate_on_success
         self.differentiable = task.gradient_task() is task
+        self.attack_by_default = self.differentiable and task.physics == "jax"
         self._reset = jax.vmap(task.reset_one)
         self._step = jax.vmap(lambda s, a: task.with_time_limit(task.step_one(s, a)))
 

@@ -309,12 +309,13 @@ def test_each_physics_declares_the_form_the_return_attack_differentiates():
     assert push.task.sim.mx.opt.iterations > 1  # the env itself keeps its physics
     assert _one_step_surrogate(twin).shape == (2, 3)
     # Reach's solver has only its joint limits (the table top pushes through springs): one iteration
+    # (differentiating its episodes takes minutes, so --return-attack auto leaves it out)
     for reach in (make_env("reach", backend="mjx"), make_env("reach", backend="mjx", table_contacts=False)):
-        assert reach.differentiable and reach.gradient_env() is reach
+        assert reach.differentiable and reach.gradient_env() is reach and not reach.attack_by_default
         assert _one_step_surrogate(reach).shape == (2, 3)
     assert make_env("reach", backend="mujoco").gradient_env() is None
     point = make_env("point")
-    assert point.differentiable and point.gradient_env() is point
+    assert point.differentiable and point.gradient_env() is point and point.attack_by_default
 
 
 @pytest.mark.parametrize("argv, match", [

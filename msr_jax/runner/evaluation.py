@@ -34,8 +34,8 @@ def eval_compile(cfg: RunConfig) -> str:
 
 def return_attack(cfg: RunConfig, env) -> bool:
     """Whether the final evaluation runs the return attack after the worst-case search: --return-attack
-    on, or auto where jax.grad goes through the env's episodes as simulated."""
-    return cfg.return_attack == "on" or (cfg.return_attack == "auto" and env.differentiable)
+    on, or auto where the env runs it by default (`GoalEnv.attack_by_default`: pure JAX episodes)."""
+    return cfg.return_attack == "on" or (cfg.return_attack == "auto" and env.attack_by_default)
 
 
 def final_evaluator(agent, env, cfg: RunConfig) -> Evaluator:
