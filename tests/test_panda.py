@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 
 import jax
 import jax.numpy as jnp
@@ -285,7 +284,8 @@ def test_the_table_tops_springs_push_where_a_capsule_is_below_it():
         got = springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis[arm_jnt], d.xanchor[arm_jnt])
         jac = _arm_jacobians(m, d, springs.site)  # [6, 3, 7]
         depth = springs.radius - d.site_xpos[springs.site, 2]
-        force = np.where(depth > 0, np.maximum(model.TABLE_STIFFNESS * depth - model.TABLE_DAMPING * jac[:, 2] @ v[k], 0), 0)
+        push = model.TABLE_STIFFNESS * depth - model.TABLE_DAMPING * jac[:, 2] @ v[k]
+        force = np.where(depth > 0, np.maximum(push, 0), 0)
         np.testing.assert_allclose(got, jac[:, 2].T @ force, rtol=1e-9, atol=1e-9)
         # the deepest end of each capsule is its lowest point: the spring sites are the capsules' ends
         np.testing.assert_allclose(np.maximum(depth.reshape(3, 2).max(1), 0), np.maximum(-low[k], 0), atol=1e-9)

@@ -250,8 +250,39 @@ def test_deterministic_across_calls_and_thread_counts(trajectories):
     qvel = rng.normal(0, 0.3, (T * B, sim.nv)).astype(np.float32)
     ctrl = (qpos[:, :7] + rng.uniform(-0.05, 0.05, (T * B, 7))).astype(np.float32)
     packed = np.concatenate([qpos, qvel, np.zeros_like(qvel), ctrl], axis=1)
-    results = [HostPhysics(sim.mj_model, sim.substeps, threads).host_step(packed) for threads in (1, 2)]
+    results = [HostPhysics(sim.mj_model, sim.substeps, threads, sim.springs, sim.arm_jnt).host_step(packed)
+               for threads in (1, 2)]
     np.testing.assert_array_equal(results[0], results[1])
     halves = np.concatenate([sim.host.host_step(packed[: T * B // 2]), sim.host.host_step(packed[T * B // 2 :])])
     np.testing.assert_array_equal(halves, results[0])
     assert np.isfinite(results[0]).all()
+
+
+def test_the_host_step_applies_the_springs_before_each_mj_step():
+    """The C MuJoCo batch with the table top's springs against one MjData per scene stepped by
+    hand: before each mj_step the springs' law from the kinematics at its state as qfrc_applied
+    (the same float64 operations, so the same bits). Joint angles drawn uniformly put many
+    scenes' arms below the table top, some above it."""
+    import mujoco
+
+    sim = panda.make("reach", backend="mujoco").sim
+    m, L = sim.mj_model, sim.host.layout
+    rng = np.random.default_rng(4)
+    n = 24
+    lo, hi = np.array(model.JOINT_RANGE).T
+    qpos = rng.uniform(lo, hi, (n, 7)).astype(np.float32)
+    qvel = rng.normal(0, 0.3, (n, 7)).astype(np.float32)
+    ctrl = np.clip(qpos + rng.uniform(-0.05, 0.05, (n, 7)), lo, hi).astype(np.float32)
+    got = sim.host.host_step(np.concatenate([qpos, qvel, np.zeros_like(qvel), ctrl], axis=1))
+    d, pressed = mujoco.MjData(m), 0
+    for k in range(n):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:], d.qvel[:], d.ctrl[:] = qpos[k], qvel[k], ctrl[k]
+        for _ in range(sim.substeps):
+            mujoco.mj_kinematics(m, d)
+            d.qfrc_applied[:7] = sim.springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis[sim.arm_jnt], d.xanchor[sim.arm_jnt])
+            pressed += np.abs(d.qfrc_applied).max() > 0
+            mujoco.mj_step(m, d)
+        np.testing.assert_array_equal(got[k, : L.nq], d.qpos.astype(np.float32))
+        np.testing.assert_array_equal(got[k, L.nq : L.nq + L.nv], d.qvel.astype(np.float32))
+    assert 0 < pressed < n * sim.substeps

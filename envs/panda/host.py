@@ -164,14 +164,20 @@ class HostPhysics:
         return result
 
     def _advance(self, sims: _Sims) -> None:
-        """`substeps` mj_steps, the table top's springs applied before each from its kinematics."""
+        """`substeps` mj_steps, the table top's springs applied before each from the kinematics at
+        its state (each step then computes the position stage at its new state), on the scenes
+        where one is below the table top (elsewhere their force is zero)."""
         if self.springs is None:
             sims.batch.step(nstep=self.substeps, stage=sims.stage)
             return
         _, qvel, _, site, axis, anchor = sims.outputs
         sims.batch.forward(stage=sims.stage)
         for _ in range(self.substeps):
-            sims.qfrc_applied[:, :7] = self.springs.qfrc(np, site, qvel, axis[:, self.arm_jnt], anchor[:, self.arm_jnt])
+            pressed = self.springs.pressed(site)
+            sims.qfrc_applied[:, :7] = 0.0
+            if pressed.any():
+                sims.qfrc_applied[pressed, :7] = self.springs.qfrc(
+                    np, site[pressed], qvel[pressed], axis[pressed][:, self.arm_jnt], anchor[pressed][:, self.arm_jnt])
             sims.batch.step(nstep=1, stage=sims.stage)
 
     def advance(self, sim: dict, ctrl: jax.Array):

@@ -39,6 +39,10 @@ class TableSprings:
         chain = [[_moves(m, j, m.site_bodyid[s]) for j in arm_jnt] for s in site]
         return cls(np.asarray(site, np.int32), m.site_size[site, 0].copy(), np.asarray(chain))
 
+    def pressed(self, site_xpos):
+        """[...] whether any spring of a scene is below the table top (its force is zero elsewhere)."""
+        return (site_xpos[..., self.site, 2] < self.radius).any(-1)
+
     def qfrc(self, xp, site_xpos, qvel, xaxis, xanchor):
         """[..., 7] the springs' generalised force on the arm, from the kinematics of one scene
         or a batch (leading axes): ``site_xpos`` [..., nsite, 3], ``qvel`` [..., nv], ``xaxis``
