@@ -9,8 +9,9 @@ targets held in ``ctrl`` (as the MJX path holds them), and returns the new
 states plus the position-stage kinematics the tasks read (``site_xpos``,
 ``xaxis``, ``xanchor``), current at the new state. Where the scene has the table top's
 springs (`envs.panda.springs`), it steps one ``mj_step`` at a time and applies them
-before each from the kinematics at its state, as the MJX path does inside its forward. Nothing persists between
-calls but scratch memory: every input the step reads is written on each call.
+before each from the kinematics at its state, as the MJX path does inside its forward.
+Nothing persists between calls but scratch memory: every input the step reads is written
+on each call.
 
 Why `mujoco.batch` rather than `mujoco.rollout`: rollout returns neither the
 constraint solver's warm start after the last substep nor kinematics at the
