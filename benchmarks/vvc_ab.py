@@ -67,6 +67,9 @@ VARIANTS = {
     # per 65,536 on a CPU and per 131,072 on an accelerator)
     "ppo": "",
     "ppo_mb1024": "--algo.minibatch-size 1024",
+    # the policy's initial noise at std 0.5 instead of 1 (deterministic Push success at 21M steps on
+    # one H100 was 60.5 % where the stochastic policy's in training was 37 %)
+    "ppo_std05": "--algo.log-std-init -0.693",
 }
 SUMMARY_KEYS = ("success_rate", "return_mean", "episode_length", "steps", "wall_time_s", "train_time_s",
                 "compile_time_s", "eval_time_s", "steps_per_second", "train_msr_kl", "train_msr_active",
