@@ -281,7 +281,7 @@ def test_the_table_tops_springs_push_where_a_capsule_is_below_it():
     for k in range(len(q)):
         d.qpos[:7], d.qvel[:7] = q[k], v[k]
         mujoco.mj_kinematics(m, d)
-        got = springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis[arm_jnt], d.xanchor[arm_jnt])
+        got = springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis, d.xanchor)
         jac = _arm_jacobians(m, d, springs.site)  # [6, 3, 7]
         depth = springs.radius - d.site_xpos[springs.site, 2]
         push = model.TABLE_STIFFNESS * depth - model.TABLE_DAMPING * jac[:, 2] @ v[k]
@@ -309,7 +309,7 @@ def test_mjx_applies_the_springs_as_the_c_backend_does(reach):
         d.qpos[:7], d.qvel[:7] = q[k], v[k]
         d.qfrc_applied[:] = 0.0
         mujoco.mj_kinematics(m, d)
-        d.qfrc_applied[:7] = sim.springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis[sim.arm_jnt], d.xanchor[sim.arm_jnt])
+        d.qfrc_applied[:7] = sim.springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis, d.xanchor)
         pressed += np.abs(d.qfrc_applied).max() > 1.0
         mujoco.mj_forward(m, d)
         ref[k] = d.qacc

@@ -250,8 +250,7 @@ def test_deterministic_across_calls_and_thread_counts(trajectories):
     qvel = rng.normal(0, 0.3, (T * B, sim.nv)).astype(np.float32)
     ctrl = (qpos[:, :7] + rng.uniform(-0.05, 0.05, (T * B, 7))).astype(np.float32)
     packed = np.concatenate([qpos, qvel, np.zeros_like(qvel), ctrl], axis=1)
-    results = [HostPhysics(sim.mj_model, sim.substeps, threads, sim.springs, sim.arm_jnt).host_step(packed)
-               for threads in (1, 2)]
+    results = [HostPhysics(sim.mj_model, sim.substeps, threads, sim.springs).host_step(packed) for threads in (1, 2)]
     np.testing.assert_array_equal(results[0], results[1])
     halves = np.concatenate([sim.host.host_step(packed[: T * B // 2]), sim.host.host_step(packed[T * B // 2 :])])
     np.testing.assert_array_equal(halves, results[0])
@@ -280,7 +279,7 @@ def test_the_host_step_applies_the_springs_before_each_mj_step():
         d.qpos[:], d.qvel[:], d.ctrl[:] = qpos[k], qvel[k], ctrl[k]
         for _ in range(sim.substeps):
             mujoco.mj_kinematics(m, d)
-            d.qfrc_applied[:7] = sim.springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis[sim.arm_jnt], d.xanchor[sim.arm_jnt])
+            d.qfrc_applied[:7] = sim.springs.qfrc(np, d.site_xpos, d.qvel, d.xaxis, d.xanchor)
             pressed += np.abs(d.qfrc_applied).max() > 0
             mujoco.mj_step(m, d)
         np.testing.assert_array_equal(got[k, : L.nq], d.qpos.astype(np.float32))

@@ -115,12 +115,12 @@ def host_call_for(platform: str) -> str:
 class HostPhysics:
     """`advance(sim, ctrl)`: one control step of `substeps` C MuJoCo steps."""
 
-    def __init__(self, mj_model, substeps: int, threads: int = 0, springs=None, arm_jnt=None):
+    def __init__(self, mj_model, substeps: int, threads: int = 0, springs=None):
         if threads < 0:
             raise ValueError(f"panda: mujoco_threads must be >= 0 (0: one per CPU), got {threads}")
         self.model = mj_model
         self.substeps = int(substeps)
-        self.springs, self.arm_jnt = springs, arm_jnt  # the table top's (envs.panda.springs), or None
+        self.springs = springs  # the table top's (envs.panda.springs.TableSprings), or None
         self.threads = threads or os.cpu_count() or 1
         m = mj_model
         self.layout = _Layout(m.nq, m.nv, m.nu, m.nsite, m.njnt)
@@ -177,8 +177,8 @@ class HostPhysics:
             pressed = self.springs.pressed(site)
             sims.qfrc_applied[:, :7] = 0.0
             if pressed.any():
-                sims.qfrc_applied[pressed, :7] = self.springs.qfrc(
-                    np, site[pressed], qvel[pressed], axis[pressed][:, self.arm_jnt], anchor[pressed][:, self.arm_jnt])
+                sims.qfrc_applied[pressed, :7] = self.springs.qfrc(np, site[pressed], qvel[pressed], axis[pressed],
+                                                                   anchor[pressed])
             sims.batch.step(nstep=1, stage=sims.stage)
 
     def advance(self, sim: dict, ctrl: jax.Array):

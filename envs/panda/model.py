@@ -146,13 +146,20 @@ TABLE_DAMPING = 400.0
 TABLE_SPRING = "table_spring"  # name prefix of the springs' sites
 
 
+# The hand's capsules (hand frame), as _LINK_VIS's: the hand, and the two closed fingers as one
+# (pads meeting at y = 0, 0.0584-0.112 m along the hand z; ±1.5 cm, tip at the grasp point + 7 mm).
+_HAND_VIS = {"hand": ((0.0, -0.075, 0.033), (0.0, 0.075, 0.033), 0.033),
+             "fingers": ((0.0, 0.0, 0.0734), (0.0, 0.0, 0.097), 0.015)}
+
+
+def _capsule(name: str):
+    """(end, end, radius) of robot capsule `name`, in its body's frame."""
+    return _HAND_VIS[name] if name in _HAND_VIS else _LINK_VIS[[n for n, *_ in _LINKS].index(name)]
+
+
 def _capsule_ends(name: str):
     """[(end point in its body's frame, radius)] of robot capsule `name` (a TABLE_GEOM)."""
-    if name == "hand":
-        return [((0.0, y, 0.033), 0.033) for y in (-0.075, 0.075)]
-    if name == "fingers":
-        return [((0.0, 0.0, z), 0.015) for z in (0.0734, 0.097)]
-    p0, p1, r = _LINK_VIS[[n for n, *_ in _LINKS].index(name)]
+    p0, p1, r = _capsule(name)
     return [(p0, r), (p1, r)]
 
 
@@ -215,12 +222,10 @@ def _mjcf(task: str, kp, kv, table_contacts: bool = True) -> str:
       f'diaginertia="{_f(_box_inertia(_HAND_MASS, _HAND_BOX))}"/>')
     fr = f'friction="{FRICTION_FINGER} 0.005 0.0001"'
     # hand: rests on the table, does not touch the cube (with the fingers closed and above
-    # the table top it reaches the 4 cm cube only tilted); the two closed fingers (pads
-    # meeting at y = 0, 0.0584-0.112 m along the hand z) are one capsule (±1.5 cm),
-    # tip at the grasp point + 7 mm.
-    a(f'{h}<geom name="hand" type="capsule" fromto="0 -0.075 0.033 0 0.075 0.033" size="0.033"/>')
-    a(f'{h}<geom name="fingers" type="capsule" fromto="0 0 0.0734 0 0 0.097" size="0.015" '
-      f'{_col(cube)} {fr}/>')
+    # the table top it reaches the 4 cm cube only tilted)
+    for name, col in (("hand", ""), ("fingers", f" {_col(cube)} {fr}")):
+        p0, p1, r = _capsule(name)
+        a(f'{h}<geom name="{name}" type="capsule" fromto="{_f(p0)} {_f(p1)}" size="{_f(r)}"{col}/>')
     if table_contacts:
         for name in ("hand", "fingers"):
             _spring_sites(a, h, name)

@@ -112,7 +112,7 @@ class PandaSim:
         if self.backend == "mujoco":
             from envs.panda.host import HostPhysics
 
-            self.host = HostPhysics(mm, self.substeps, threads, self.springs, self.arm_jnt)
+            self.host = HostPhysics(mm, self.substeps, threads, self.springs)
             self._physics = self.host.advance
             return
         from mujoco import mjx
@@ -175,7 +175,7 @@ class PandaSim:
 
         d = mjx.fwd_position(self.mx, d)
         if self.springs is not None:
-            arm = self.springs.qfrc(jnp, d.site_xpos, d.qvel, d.xaxis[self.arm_jnt], d.xanchor[self.arm_jnt])
+            arm = self.springs.qfrc(jnp, d.site_xpos, d.qvel, d.xaxis, d.xanchor)
             d = d.replace(qfrc_applied=d.qfrc_applied.at[:7].set(arm))
         d = mjx.fwd_acceleration(self.mx, mjx.fwd_actuation(self.mx, mjx.fwd_velocity(self.mx, d)))
         return mjx.solve(self.mx, d)

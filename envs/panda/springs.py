@@ -24,7 +24,8 @@ class TableSprings:
 
     site: np.ndarray  # [S] site ids
     radius: np.ndarray  # [S]
-    chain: np.ndarray  # [S, 7] 1.0 where arm joint j moves site s (the arm's dofs are 0..6, hinges)
+    joint: np.ndarray  # [7] the arm's joint ids (its dofs are 0..6, hinges)
+    chain: np.ndarray  # [S, 7] 1.0 where arm joint j moves site s
     stiffness: float = TABLE_STIFFNESS
     damping: float = TABLE_DAMPING
 
@@ -37,7 +38,7 @@ class TableSprings:
         if not site:
             return None
         chain = [[_moves(m, j, m.site_bodyid[s]) for j in arm_jnt] for s in site]
-        return cls(np.asarray(site, np.int32), m.site_size[site, 0].copy(), np.asarray(chain))
+        return cls(np.asarray(site, np.int32), m.site_size[site, 0].copy(), np.asarray(arm_jnt), np.asarray(chain))
 
     def pressed(self, site_xpos):
         """[...] whether any spring of a scene is below the table top (its force is zero elsewhere)."""
@@ -46,9 +47,10 @@ class TableSprings:
     def qfrc(self, xp, site_xpos, qvel, xaxis, xanchor):
         """[..., 7] the springs' generalised force on the arm, from the kinematics of one scene
         or a batch (leading axes): ``site_xpos`` [..., nsite, 3], ``qvel`` [..., nv], ``xaxis``
-        and ``xanchor`` [..., 7, 3] of the arm joints. `xp`: numpy or jax.numpy."""
+        and ``xanchor`` [..., njnt, 3]. `xp`: numpy or jax.numpy."""
         p = site_xpos[..., self.site, :]  # [..., S, 3]
-        arm = xp.cross(xaxis[..., None, :, :], p[..., :, None, :] - xanchor[..., None, :, :])  # [..., S, 7, 3]
+        axis, anchor = xaxis[..., self.joint, :], xanchor[..., self.joint, :]  # [..., 7, 3]
+        arm = xp.cross(axis[..., None, :, :], p[..., :, None, :] - anchor[..., None, :, :])  # [..., S, 7, 3]
         dz = arm[..., 2] * self.chain.astype(p.dtype)  # [..., S, 7]: ∂z_s/∂q_j
         down = -xp.einsum("...sj,...j->...s", dz, qvel[..., :7])
         depth = self.radius.astype(p.dtype) - p[..., 2]
