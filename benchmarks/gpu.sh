@@ -12,7 +12,8 @@
 #   mujoco-threads  C MuJoCo Reach at batch 1024 on 1-16 host threads beside bare mujoco.rollout
 #   cpu-scaling   the VVC simulator pool on 1-16 of the host's cores (cpu_scaling.py)
 #   compile-time  the PPO and HER Reach chunks' trace, lower and XLA compile, XLA's defaults against
-#                 --xla_gpu_autotune_level=0, with XLA's compile timers logged (compile_time.py)
+#                 --xla_gpu_autotune_level=0 (FLAGS='|<set>|<set>': other XLA flag sets, '|'-separated,
+#                 the empty one XLA's defaults), with XLA's compile timers logged (compile_time.py)
 #   default-runs  `python train.py --algo ppo|her|her --msr --task reach` as typed, first run, start to
 #                 summary (default_runs.py); RUNS='...' gives other runs (each the rest of a `--algo`
 #                 command line) and TAG a suffix of the file name
@@ -129,11 +130,11 @@ panda_speed() {
     ${dry:+--task point --total-steps 8192 --shape accelerator}
 }
 compile_time() {  # XLA's compile timers in the children's logs, archived
-  local task=${dry:+point} small=${dry:+--shape accelerator --chunks 1}
+  local task=${dry:+point} small=${dry:+--shape accelerator --chunks 1} flags=${FLAGS:-|--xla_gpu_autotune_level=0}
   TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1 \
-    bench compile_time --algo ppo --task "${task:-reach}" --chunks 2 --flags "|--xla_gpu_autotune_level=0" \
-    --logs /tmp/compile_time-logs $small
-  bench compile_time --algo her --task "${task:-reach}" --chunks 1 --flags "|--xla_gpu_autotune_level=0" $small
+    bench compile_time --algo ppo --task "${task:-reach}" --chunks 2 --flags "$flags" \
+    --logs /tmp/compile_time-logs ${TAG:+--tag "$TAG"} $small
+  bench compile_time --algo her --task "${task:-reach}" --chunks 1 --flags "$flags" ${TAG:+--tag "$TAG"} $small
   tar czf "$out/compile_time-logs-$tag.tgz" -C /tmp compile_time-logs
 }
 default_runs() {

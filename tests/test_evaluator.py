@@ -97,15 +97,26 @@ def test_without_goals_it_is_evaluate_policy():
         np.testing.assert_array_equal(ref[k], got[k], err_msg=k)
 
 
-def test_a_resized_evaluator_shares_the_compiled_rollout():
-    env, agent, params = _agent("point", seeds=1)
-    keys = jax.random.split(jax.random.PRNGKey(5), 1)
-    big = Evaluator(env, agent.act, agent.policy_dist, EvalConfig(num_episodes=64, num_goals=4, batch=64))
-    big.compile(params)
-    small = big.resized(32, 2)
+def test_compiled_ahead_a_call_only_executes_and_gives_the_same_numbers():
+    """`compile` builds every program a call runs (two multipliers, the worst-case search): the
+    call then traces none of them, and its numbers are a call's without it, bit for bit."""
+    env, agent, params = _agent("point", seeds=2)
+    keys = jax.random.split(jax.random.PRNGKey(5), 2)
+    config = EvalConfig(num_episodes=48, num_goals=5, multipliers=(1.0, 2.0), batch=32, worst_steps=2)
+    ahead = Evaluator(env, agent.act, agent.policy_dist, config)
+    ahead.compile(params)
+    planned = [program.jitted for program, _ in ahead._planned(params)]
+    assert len(planned) == 3 + 2 * 5  # rollout, keys, episode summary; per multiplier grid, kl, summary, worst, its summary
+    got = jax.device_get(ahead(params, keys))
+    assert [jitted._cache_size() for jitted in planned] == [0] * len(planned)
+    want = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, config)(params, keys))
+    for a, b in zip(jax.tree.leaves(want), jax.tree.leaves(got), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # resized (the periodic evaluation): the rollout's executable is shared, the other sizes compile at their call
+    small = ahead.resized(32, 2)
     out, _ = small(params, keys)
-    assert small._compiled["rollout"] is big._compiled["rollout"]
-    assert float(out["num_achievable"][0]) <= 2 and set(small.timings) == {"episodes_s", "achievable_s",
+    assert small._compiled[("rollout",)] is ahead._compiled[("rollout",)] and planned[0]._cache_size() == 0
+    assert float(out["num_achievable_x1"][0]) <= 2 and set(small.timings) == {"episodes_s", "achievable_s",
                                                                              "continuity_s"}
 
 

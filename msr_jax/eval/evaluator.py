@@ -9,9 +9,9 @@ is large), run at small batches inside `while_loop` and `lax.map`. Here ONE
 compiled rollout of a fixed batch of episodes serves all of them; a short host
 loop feeds it keys and goals and stops the achievable-goal search as soon as
 every seed has its goals. The small pieces (the per-cell KL, the summaries)
-are their own programs. `compile(params)` builds every program ahead of time;
-the run loop (`msr_jax.runner.loop`) does it in a background thread while training runs, so the final
-evaluation only executes.
+are their own programs. `compile(params)` builds every program ahead of time, at the
+shapes a call of this size gives them (`_planned`); the run loop (`msr_jax.runner.loop`) does it
+in a background thread while training runs, so the final evaluation only executes.
 
 Everything is vmapped over a leading seed axis (a host pool's seeds step in one callback),
 and the batch is the env's own where it has a fixed one (`GoalEnv.num_envs`).
@@ -86,11 +86,21 @@ class Evaluator:
     # -- the programs (per seed; jax.vmap adds the seed axis)
 
     def _program(self, name, fn, *static):
-        """The jitted, seed-mapped `fn` with `static` arguments bound, built once per `static`."""
+        """The seed-mapped `fn` with `static` arguments bound, jitted once per `static`; a call
+        runs the executable compiled ahead of time for its arguments' shapes where there is one."""
         key = (name, *static)
         if key not in self._programs:
             self._programs[key] = jax.jit(jax.vmap(partial(fn, *static) if static else fn))
-        return self._programs[key]
+        jitted = self._programs[key]
+
+        def call(*args):
+            compiled = self._compiled.get(key)
+            if compiled is not None and compiled[0] == _signature(args):
+                return compiled[1](*args)
+            return jitted(*args)
+
+        call.key, call.jitted = key, jitted
+        return call
 
     def _rollout_one(self, params, keys, goals, given):
         """Episodes from `env.reset(keys)`, on `goals` where `given` (else the reset's own)."""
@@ -171,8 +181,7 @@ class Evaluator:
         parts = []
         for lo in range(0, N, B):
             idx = np.minimum(np.arange(lo, lo + B), N - 1)
-            args = (params, keys[:, idx], goals[:, idx], given[:, idx])
-            parts.append(self._call("rollout", self._rollout, args))
+            parts.append(self._rollout(params, keys[:, idx], goals[:, idx], given[:, idx]))
             self._calls += 1
             if self.on_call is not None:
                 self.on_call(self._calls, None)
@@ -181,10 +190,6 @@ class Evaluator:
             axis = 2 if k in ("obs", "alive") else 1  # [S, T, B, ...] or [S, B, ...]
             ep[k] = jax.lax.slice_in_dim(jnp.concatenate([p[k] for p in parts], axis=axis), 0, N, axis=axis)
         return ep
-
-    def _call(self, name, fn, args):
-        compiled = self._compiled.get(name)
-        return compiled(*args) if compiled is not None else fn(*args)
 
     def _achievable(self, params, cand, placeholders):
         """Host search of the first `num_goals` successful candidates of every seed, in
@@ -287,30 +292,68 @@ class Evaluator:
 
     # -- ahead-of-time compilation
 
-    def _shapes(self, params):
-        """The rollout's argument shapes for seed-stacked `params` (arrays or shapes)."""
-        S = jax.tree.leaves(params)[0].shape[0]
-        B, G = self.batch, self.env.goal_dim
-        key = jax.random.split(jax.random.PRNGKey(0), S)
-        keys = jax.eval_shape(lambda k: jax.vmap(lambda x: jax.random.split(x, B))(k), key)
-        return (jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params), keys,
-                jax.ShapeDtypeStruct((S, B, G), jnp.float32), jax.ShapeDtypeStruct((S, B), bool))
+    def _planned(self, params) -> list:
+        """[(program, its arguments' shapes)] of every program a call runs, for seed-stacked `params`
+        (arrays or shapes), in the order it runs them; the return attack's programs are left to
+        the call (its batch is the number of goals some seed found)."""
+        params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
+        S, B, G, n = jax.tree.leaves(params)[0].shape[0], self.batch, self.env.goal_dim, self.num_goals
+        keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), S))  # as the run loop makes them
+        batch_keys = jax.eval_shape(lambda k: jax.vmap(lambda x: jax.random.split(x, B))(k), keys)
+        rollout_args = (params, batch_keys, _shape((S, B, G), jnp.float32), _shape((S, B), bool))
+        sizes = f"keys-{self.num_episodes}-{self.num_goals}-{self.max_tries}"
+        keys_program = self._program(sizes, self._keys_one)
+        ep = jax.eval_shape(self._rollout.jitted, *rollout_args)
+        plan = [(self._rollout, rollout_args), (keys_program, (keys,)),
+                (self._program("episode_summary", metrics.episode_summary), (_episodes_of(ep, self.num_episodes),))]
+        if n == 0:
+            return plan
+        base = _episodes_of(ep, n)
+        obs, alive, goals = base["obs"], base["alive"], _shape((S, n, G), jnp.float32)
+        chunks = -(-n // max(1, min(self.goal_batch, n)))
+        for m in self.multipliers:
+            grid_program = self._program("grid", self._grid_one, m)
+            grid = jax.eval_shape(grid_program.jitted, goals)
+            kl_program = self._program("kl", self._kl_one, chunks)
+            kl = jax.eval_shape(kl_program.jitted, params, obs, alive, goals, grid)
+            cells, valid = _shape(kl.shape, jnp.float32), _shape((S, n), bool)
+            plan += [(grid_program, (goals,)), (kl_program, (params, obs, alive, goals, grid)),
+                     (self._program("summary", self._summary_one, m), (kl, cells, cells, valid))]
+            if self.worst_steps:
+                worst_program = self._program("worst", self._worst_one, m)
+                _, worst_kl = jax.eval_shape(worst_program.jitted, params, obs, alive, goals)
+                per_goal = _shape((S, n), jnp.float32)
+                plan += [(worst_program, (params, obs, alive, goals)),
+                         (self._program("worst_summary", metrics.worst_summary), (worst_kl, per_goal, per_goal, valid))]
+        return plan
 
     def compile(self, params) -> None:
-        """Compile the rollout (the one large program) for `params`' shapes; later calls
-        only execute it."""
-        self._compiled["rollout"] = self._rollout.lower(*self._shapes(params)).compile()
+        """Compile every program of a call for `params`' shapes (`_planned`); later calls only
+        execute them."""
+        for program, args in self._planned(params):
+            self._compile_one(program, args)
+
+    def _compile_one(self, program, args) -> None:
+        signature = _signature(args)
+        if self._compiled.get(program.key, (None,))[0] != signature:  # a program run per multiplier compiles once
+            self._compiled[program.key] = (signature, program.jitted.lower(*args).compile())
 
     def compile_in_background(self, params) -> threading.Thread:
         """`compile` in a daemon thread (XLA compiles on the host while the accelerator
-        trains); a failure there only means the first call compiles."""
-        shapes = self._shapes(params)  # now: the arrays may be donated to the next chunk
+        trains); a program that fails to compile there compiles at its first call instead."""
+        # The shapes now (the arrays may be donated to the next chunk); the plan's traces in the thread.
+        params = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), params)
 
         def work():
             try:
-                self._compiled["rollout"] = self._rollout.lower(*shapes).compile()
+                plan = self._planned(params)
             except Exception:  # noqa: BLE001 - the foreground call compiles instead
-                self._compiled.pop("rollout", None)
+                return
+            for program, args in plan:
+                try:
+                    self._compile_one(program, args)
+                except Exception:  # noqa: BLE001 - the foreground call compiles instead
+                    pass
 
         self._thread = threading.Thread(target=work, name="evaluator-compile", daemon=True)
         self._thread.start()
@@ -327,6 +370,24 @@ WORST = ("kl_worst", "return_gap_worst", "worst_adjacent_success_rate")
 
 def _typed(keys) -> bool:
     return jnp.issubdtype(keys.dtype, jax.dtypes.prng_key)
+
+
+def _shape(shape, dtype) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(tuple(shape), dtype)
+
+
+def _signature(args) -> tuple:
+    """What an executable compiled ahead of time needs its arguments to match: their tree and
+    each leaf's shape and dtype."""
+    leaves, tree = jax.tree.flatten(args)
+    return tree, tuple((tuple(x.shape), jnp.dtype(x.dtype)) for x in leaves)
+
+
+def _episodes_of(ep: dict, n: int) -> dict:
+    """The shapes `_episodes` gives for `n` episodes, from a rollout's `ep` (`[S, T, B, ...]` for
+    obs and alive, `[S, B, ...]` for the rest)."""
+    return {k: _shape(v.shape[:2] + (n,) + v.shape[3:] if k in ("obs", "alive") else v.shape[:1] + (n,) + v.shape[2:],
+                      v.dtype) for k, v in ep.items()}
 
 
 def _pad(x, n: int, value, axis: int = 1):

@@ -64,7 +64,7 @@ class RunConfig:
     """Episodes per compiled rollout of the evaluation (default by the shape: 1024 on a CPU, 4096
     on an accelerator); the results do not depend on it."""
     eval_compile: Optional[Literal["with-chunk", "after-chunk"]] = None
-    """When the final evaluation's rollout compiles: with-chunk, beside the training chunk's
+    """When the final evaluation's programs compile: with-chunk, beside the training chunk's
     compilation (a CPU's cores do both at once); after-chunk, once the chunk has compiled, while the
     first chunks train (an accelerator trains while the host compiles, and the chunk's compilation
     no longer shares the host's cores). Default by the shape (docs/devices.md)."""

@@ -107,11 +107,12 @@ def _run(agent, env, cfg: RunConfig, config, sweep: Sweep, lock, log, at: Chunks
             try:
                 trained = train_loop(agent, env, cfg, final, keys, sweep, at, rep)
             finally:
+                t_eval = time.perf_counter()  # the evaluation's time counts the wait on its compilation
                 if not signals.received():  # after a signal, nothing waits on a compilation
                     final.wait()
                     plotting.join()
+            waited = time.perf_counter() - t_eval
             signals.check()
-            t_eval = time.perf_counter()
             params = on_one_device(agent.params_of(trained.state))
             if trained.best is not None:
                 params = best.chosen(trained.best, params)
@@ -119,7 +120,7 @@ def _run(agent, env, cfg: RunConfig, config, sweep: Sweep, lock, log, at: Chunks
                                               keys(cfg.seed + 10_000), rep)
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - at.t_start, before=before)
-            summary.update(eval_timings=dict(final.timings), worst_case_steps=final.worst_steps,
+            summary.update(eval_timings={"compile_wait_s": waited, **final.timings}, worst_case_steps=final.worst_steps,
                            return_attack=final.gradient_env is not None,
                            host_faults=env.fault_counts())  # each fault was said when it happened
             if sweep.groups:
