@@ -37,6 +37,10 @@ from msr_jax.worst_case import offset_box, worst_case_goals
 # Episodes per rollout call where the caller gives none (the run loop gives its shape's,
 # msr_jax.runner.devices.DEVICE_DEFAULTS).
 DEFAULT_BATCH = 1024
+# The programs compiled ahead compile without XLA:GPU's autotuning: it runs candidate kernels on
+# the device, which a background compilation shares with the training chunks (slowing both), and
+# the evaluation runs seconds, not minutes. A no-op on other backends.
+COMPILER_OPTIONS = {"xla_gpu_autotune_level": 0}
 
 
 class Evaluator:
@@ -336,7 +340,7 @@ class Evaluator:
     def _compile_one(self, program, args) -> None:
         signature = _signature(args)
         if self._compiled.get(program.key, (None,))[0] != signature:  # a program run per multiplier compiles once
-            self._compiled[program.key] = (signature, program.jitted.lower(*args).compile())
+            self._compiled[program.key] = (signature, program.jitted.lower(*args).compile(COMPILER_OPTIONS))
 
     def compile_in_background(self, params) -> threading.Thread:
         """`compile` in a daemon thread (XLA compiles on the host while the accelerator
