@@ -49,8 +49,10 @@ ACCELERATOR = {
 # (seed 0; msr_continuity-reach-cpu-2core.json); at the CPU shape's own 400k steps, where HER's has
 # grown to 1.62, 0.32x (3 seeds, msr_continuity-reach-cpu-2core-400k.json).
 FAST_MSR = {("sac", "panda"): dict(batch_fraction=0.125)}
-# Env steps per seed of the accelerator shape, per (algo, task).
-ACCELERATOR_STEPS = {("ppo", "reach"): 10_000_000, ("ppo", "push"): 20_000_000, ("sac", "reach"): 1_500_000,
+# Env steps per seed of the accelerator shape, per (algo, task). GC-PPO on Push, one H100 seed:
+# 55 % deterministic success at 21M steps, 79 % at 41M in 216 s of training (the paper 66.90 %;
+# benchmarks/results/ppo-push-nvidia-h100-80gb-hbm3-40m/).
+ACCELERATOR_STEPS = {("ppo", "reach"): 10_000_000, ("ppo", "push"): 40_000_000, ("sac", "reach"): 1_500_000,
                      ("her", "reach"): 1_500_000, ("sac", "push"): 10_000_000, ("her", "push"): 10_000_000}
 
 

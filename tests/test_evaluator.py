@@ -106,7 +106,8 @@ def test_compiled_ahead_a_call_only_executes_and_gives_the_same_numbers():
     ahead = Evaluator(env, agent.act, agent.policy_dist, config)
     ahead.compile(params)
     planned = [program.jitted for program, _ in ahead._planned(params)]
-    assert len(planned) == 3 + 2 * 5  # rollout, keys, episode summary; per multiplier grid, kl, summary, worst, its summary
+    # rollout, keys, episode summary; per multiplier the grid, its KL and summary, the search and its summary
+    assert len(planned) == 3 + 2 * 5
     got = jax.device_get(ahead(params, keys))
     assert [jitted._cache_size() for jitted in planned] == [0] * len(planned)
     want = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, config)(params, keys))

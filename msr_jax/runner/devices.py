@@ -43,8 +43,11 @@ class DeviceDefaults:
 # search's compilation would double a small evaluation, and 1024 episodes fill the cores; an
 # accelerator runs thousands of MJX envs at once and the search costs seconds there. A CPU
 # trains on the cores that compile, so the evaluation compiles beside the chunk; an accelerator
-# trains while the host compiles it (on one H100 the chunk compiled alone in 53 s, beside the
-# evaluation in 80 s: benchmarks/results/compile_time-ppo-reach-nvidia-h100-80gb-hbm3.json).
+# trains while the host compiles it. On one H100 the two orders tie on Reach's cold runs (PPO
+# 54.5 / 53.9 s and 70.7 / 73.1 s, HER 73.8 / 69.2 s beside / after; default_runs-reach-nvidia-
+# h100-80gb-hbm3-eval-noautotune*.json): beside, the chunk's compilation takes 10-16 s longer;
+# after, the first chunks run at about half speed and the evaluation waits 8-14 s, a cost that
+# does not grow with the run.
 DEVICE_DEFAULTS = {
     "cpu": DeviceDefaults(panda_backend="mujoco", worst_case_steps=0, eval_batch=1024, eval_compile="with-chunk"),
     "accelerator": DeviceDefaults(panda_backend="mjx", worst_case_steps=20, eval_batch=4096,
