@@ -3,8 +3,9 @@ under XLA flag sets and config changes.
 
     python benchmarks/compile_time.py --algo ppo --task reach --flags "|--xla_gpu_autotune_level=0"
     python benchmarks/compile_time.py --algo ppo --task reach --set num_envs=8192 n_steps=16 --tag 8192x16
+    python benchmarks/compile_time.py --algo ppo --task reach --flags "" --seed-axis map vmap
 
-Each flag set runs in a fresh process (XLA_FLAGS is read once, at start): it builds the
+Each flag set (and `--seed-axis` way of adding the seed axis) runs in a fresh process (XLA_FLAGS is read once, at start): it builds the
 run's agent from the preset of this machine (with `--set`'s changes to the algo config),
 traces and lowers its chunk, compiles it ahead of time (the persistent cache off), then
 times `--chunks` chunks. Writes benchmarks/results/compile_time-<algo>-<task>-<device>[-<tag>].json.
@@ -43,11 +44,13 @@ def parse_set(items) -> dict:
 
 
 def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: dict | None = None,
-            shape: str = "auto") -> dict:
-    """In this process: (trace+lower and compile seconds, steps/s of the chunks after it)."""
+            shape: str = "auto", seed_axis: str = "map") -> dict:
+    """In this process: (trace+lower and compile seconds, steps/s of the chunks after it); the
+    seed axis as runs add it (`seed_axis` "map": `seed_map`) or by `jax.vmap` ("vmap")."""
     import jax
 
     import envs
+    from msr_jax.agents.common import seed_map
     from msr_jax.experiment import Experiment, build
     from msr_jax.runner import compile_cache
     from msr_jax.runner.devices import TraceCounter, device_tag, machine_info
@@ -56,8 +59,9 @@ def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: d
     compile_cache.enable(False)
     exp = Experiment.from_preset(algo, task, "fast", backend=backend, shape=shape).with_algo(**(changes or {}))
     agent, env = build(exp)
-    state = jax.jit(jax.vmap(agent.init))(jax.random.split(jax.random.PRNGKey(0), 1))
-    chunk = jax.jit(TraceCounter(jax.vmap(agent.train_chunk)), donate_argnums=0)
+    mapped = seed_map if seed_axis == "map" else jax.vmap
+    state = jax.jit(mapped(agent.init))(jax.random.split(jax.random.PRNGKey(0), 1))
+    chunk = jax.jit(TraceCounter(mapped(agent.train_chunk)), donate_argnums=0)
     t0 = time.perf_counter()
     lowered = chunk.lower(state)
     lower_s = time.perf_counter() - t0
@@ -89,23 +93,28 @@ def main(argv=None):
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="changes to the preset's algo config")
     p.add_argument("--shape", default="auto", choices=["auto", "cpu", "accelerator"],
                    help="the fast preset's shape (default: this machine's)")
+    p.add_argument("--seed-axis", nargs="+", default=["map"], choices=["map", "vmap"],
+                   help="how the one seed's axis is added: map (seed_map, as runs do) or vmap; a row for each")
     p.add_argument("--tag", default=None, help="suffix of the result file's name")
     p.add_argument("--logs", default=None, help="a dir for each child's stderr (XLA's log lines, with TF_CPP_VMODULE)")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        print(json.dumps(measure(args.algo, args.task, args.chunks, args.backend, parse_set(args.set), args.shape)))
+        print(json.dumps(measure(args.algo, args.task, args.chunks, args.backend, parse_set(args.set), args.shape,
+                                 args.seed_axis[0])))
         return
     parse_set(args.set)  # bad input fails here, not in each child
     rows, machine = [], None
-    for flags in args.flags.split("|"):
+    for flags, seed_axis in [(f, a) for f in args.flags.split("|") for a in args.seed_axis]:
         env = {**os.environ, "XLA_FLAGS": " ".join(x for x in (os.environ.get("XLA_FLAGS", ""), flags) if x)}
         cmd = [sys.executable, __file__, "--child", "--algo", args.algo, "--task", args.task,
-               "--chunks", str(args.chunks), "--backend", args.backend, "--shape", args.shape, "--set", *args.set]
+               "--chunks", str(args.chunks), "--backend", args.backend, "--shape", args.shape,
+               "--seed-axis", seed_axis, "--set", *args.set]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-        row = {"flags": flags, "process_s": time.perf_counter() - t0, "returncode": proc.returncode}
+        row = {"flags": flags, "seed_axis": seed_axis, "process_s": time.perf_counter() - t0,
+               "returncode": proc.returncode}
         if args.logs:
             log = Path(args.logs) / f"compile_time-{args.algo}-{args.task}-{len(rows)}.log"
             log.parent.mkdir(parents=True, exist_ok=True)

@@ -35,6 +35,21 @@ class Agent(NamedTuple):
     host_mesh: object = None
 
 
+def seed_map(fn: Callable) -> Callable:
+    """`jax.vmap(fn)` over the leading seed axis of every argument; with one seed, `fn` on the
+    arguments without it, its outputs given the axis back: the same program, traced without
+    vmap's batching pass over every loop inside (half the tracing time of an MJX chunk)."""
+    batched = jax.vmap(fn)
+
+    def mapped(*args):
+        if {x.shape[0] for x in jax.tree.leaves(args)} != {1}:
+            return batched(*args)
+        out = fn(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: jnp.asarray(x)[None], out)
+
+    return mapped
+
+
 def env_axes(ts):
     """`ts` (a TrainState) as a tree of env axes: 0 for `env_state` and
     `stats.running_return`, None (shared by every env) everywhere else."""

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from msr_jax.agents.common import seed_map
 from msr_jax.eval import attack, metrics
 from msr_jax.eval.metrics import EvalConfig
 from msr_jax.worst_case import offset_box, worst_case_goals
@@ -94,7 +95,7 @@ class Evaluator:
         runs the executable compiled ahead of time for its arguments' shapes where there is one."""
         key = (name, *static)
         if key not in self._programs:
-            self._programs[key] = jax.jit(jax.vmap(partial(fn, *static) if static else fn))
+            self._programs[key] = jax.jit(seed_map(partial(fn, *static) if static else fn))
         jitted = self._programs[key]
 
         def call(*args):

@@ -24,6 +24,7 @@ import re
 import jax
 import numpy as np
 
+from msr_jax.agents.common import seed_map
 from msr_jax.runner import distributed
 
 SHAPES = ("auto", "cpu", "accelerator")
@@ -195,8 +196,8 @@ def programs(agent, env, cfg, init_args):
         agent.host_mesh if env.host_pool else data_mesh(agent.num_envs, cfg.devices))
     used = mesh.size if mesh is not None else data.size if data is not None else 1
     notes = [n for n in [fewer_than_asked(cfg.devices, used, cfg.num_seeds, agent.num_envs)] if n is not None]
-    chunk_fn = TraceCounter(on_mesh(jax.vmap(agent.train_chunk), mesh))
-    init_fn = on_mesh(jax.vmap(agent.init), mesh)
+    chunk_fn = TraceCounter(on_mesh(seed_map(agent.train_chunk), mesh))
+    init_fn = on_mesh(seed_map(agent.init), mesh)
     abstract = jax.eval_shape(init_fn, *init_args)
     if data is None:
         return jax.jit(init_fn), chunk_fn, jax.jit(chunk_fn, donate_argnums=0), abstract, notes
