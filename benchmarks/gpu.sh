@@ -13,7 +13,8 @@
 #   cpu-scaling   the VVC simulator pool on 1-16 of the host's cores (cpu_scaling.py)
 #   compile-time  the PPO and HER Reach chunks' trace, lower and XLA compile, XLA's defaults against
 #                 --xla_gpu_autotune_level=0 (FLAGS='|<set>|<set>': other XLA flag sets, '|'-separated,
-#                 the empty one XLA's defaults), with XLA's compile timers logged (compile_time.py)
+#                 the empty one XLA's defaults, FLAGS= those alone; SEED_AXIS='map vmap': the chunk also under
+#                 jax.vmap), with XLA's compile timers logged (compile_time.py)
 #   default-runs  `python train.py --algo ppo|her|her --msr --task reach` as typed, first run, start to
 #                 summary (default_runs.py); RUNS='...' gives other runs (each the rest of a `--algo`
 #                 command line) and TAG a suffix of the file name
@@ -130,11 +131,13 @@ panda_speed() {
     ${dry:+--task point --total-steps 8192 --shape accelerator}
 }
 compile_time() {  # XLA's compile timers in the children's logs, archived
-  local task=${dry:+point} small=${dry:+--shape accelerator --chunks 1} flags=${FLAGS:-|--xla_gpu_autotune_level=0}
+  local task=${dry:+point} small=${dry:+--shape accelerator --chunks 1} flags=${FLAGS-|--xla_gpu_autotune_level=0}
+  local axis=(--seed-axis ${SEED_AXIS:-map})
   TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1 \
-    bench compile_time --algo ppo --task "${task:-reach}" --chunks 2 --flags "$flags" \
+    bench compile_time --algo ppo --task "${task:-reach}" --chunks 2 --flags "$flags" "${axis[@]}" \
     --logs /tmp/compile_time-logs ${TAG:+--tag "$TAG"} $small
-  bench compile_time --algo her --task "${task:-reach}" --chunks 1 --flags "$flags" ${TAG:+--tag "$TAG"} $small
+  bench compile_time --algo her --task "${task:-reach}" --chunks 1 --flags "$flags" "${axis[@]}" ${TAG:+--tag "$TAG"} \
+    $small
   tar czf "$out/compile_time-logs-$tag.tgz" -C /tmp compile_time-logs
 }
 default_runs() {
