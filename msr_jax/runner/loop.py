@@ -143,14 +143,13 @@ def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep,
                rep: Reporter) -> Trained:
     """The chunks, each followed by the finiteness check, the CSV rows, the progress, a checkpoint when due,
     and the signal, time-budget and target checks; the chunk and `final` compile in background threads."""
-    from msr_jax.runner.checkpoint import restore_best  # orbax is heavy: load it only to train
-
     init_args = (keys(cfg.seed),) if sweep.msr_hp is None else (keys(cfg.seed), sweep.msr_hp)
     rep.phase("compiling", info="the training chunk and the evaluation, beside the init")
     init, chunk_fn, chunk_jit, abstract, notes = programs(agent, env, cfg, init_args)
     for note in notes:
         rep.line(note)
     chunk = Compiling(chunk_jit, abstract)
+    from msr_jax.runner.checkpoint import restore_best  # orbax is heavy (2-7 s): loaded while the chunk compiles
     after_chunk = eval_compile(cfg) == "after-chunk"
     if not after_chunk:
         final.compile_in_background(agent.params_of(abstract))
