@@ -5,10 +5,11 @@ under XLA flag sets and config changes.
     python benchmarks/compile_time.py --algo ppo --task reach --set num_envs=8192 n_steps=16 --tag 8192x16
     python benchmarks/compile_time.py --algo ppo --task reach --flags "" --seed-axis map vmap
 
-Each flag set (and `--seed-axis` way of adding the seed axis) runs in a fresh process (XLA_FLAGS is read once, at start): it builds the
-run's agent from the preset of this machine (with `--set`'s changes to the algo config),
-traces and lowers its chunk, compiles it ahead of time (the persistent cache off), then
-times `--chunks` chunks. Writes benchmarks/results/compile_time-<algo>-<task>-<device>[-<tag>].json.
+Each flag set, and each way `--seed-axis` adds the seed axis, runs in a fresh process (XLA_FLAGS
+is read once, at start): it builds the run's agent from the preset of this machine (with `--set`'s
+changes to the algo config), traces and lowers its chunk, compiles it ahead of time (the persistent
+cache off), then times `--chunks` chunks. Writes
+benchmarks/results/compile_time-<algo>-<task>-<device>[-<tag>].json.
 """
 
 from __future__ import annotations
