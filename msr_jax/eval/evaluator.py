@@ -88,7 +88,7 @@ class Evaluator:
         other.worst_steps, other.gradient_env = 0, None  # the periodic rows track the grid's numbers only
         return other
 
-    # -- the programs (per seed; jax.vmap adds the seed axis)
+    # -- the programs (per seed; seed_map adds the seed axis)
 
     def _program(self, name, fn, *static):
         """The seed-mapped `fn` with `static` arguments bound, jitted once per `static`; a call
