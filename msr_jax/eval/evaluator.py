@@ -38,9 +38,10 @@ from msr_jax.worst_case import offset_box, worst_case_goals
 # Episodes per rollout call where the caller gives none (the run loop gives its shape's,
 # msr_jax.runner.devices.DEVICE_DEFAULTS).
 DEFAULT_BATCH = 1024
-# The programs compiled ahead compile without XLA:GPU's autotuning: it runs candidate kernels on
-# the device, which a background compilation shares with the training chunks (slowing both), and
-# the evaluation runs seconds, not minutes. A no-op on other backends.
+# The programs compiled ahead compile without XLA:GPU's autotuning, which runs candidate kernels on
+# the device the training chunks use: on one H100 the evaluation ran as fast without it (3.0-4.1 s
+# against 3.7-4.5 s) and its background compilation took less long (default_runs-reach-nvidia-
+# h100-80gb-hbm3-eval-*.json). A no-op on other backends.
 COMPILER_OPTIONS = {"xla_gpu_autotune_level": 0}
 
 
@@ -135,6 +136,14 @@ class Evaluator:
         return (jax.random.split(k_eval, self.num_episodes), cand.reshape((rounds * n,) + cand.shape[2:]),
                 jax.random.split(k_buf, n))
 
+    def _keys_program(self):
+        """`_keys_one` for this evaluator's sizes (a resized one has its own)."""
+        return self._program(f"keys-{self.num_episodes}-{self.num_goals}-{self.max_tries}", self._keys_one)
+
+    def _kl_chunks(self, n: int) -> int:
+        """How many chunks of `goal_batch` goals `_kl_one` takes `n` goals in."""
+        return -(-n // max(1, min(self.goal_batch, n)))
+
     def _grid_one(self, multiplier, goals):
         return jax.vmap(lambda g: metrics.adjacent_grid(g, self.env.spec, multiplier, self.size, self.dims)[0])(goals)
 
@@ -192,7 +201,7 @@ class Evaluator:
                 self.on_call(self._calls, None)
         ep = {}
         for k in parts[0]:
-            axis = 2 if k in ("obs", "alive") else 1  # [S, T, B, ...] or [S, B, ...]
+            axis = 2 if k in TRAJECTORY else 1  # [S, T, B, ...] or [S, B, ...]
             ep[k] = jax.lax.slice_in_dim(jnp.concatenate([p[k] for p in parts], axis=axis), 0, N, axis=axis)
         return ep
 
@@ -227,8 +236,7 @@ class Evaluator:
     def __call__(self, params, keys):
         self._calls = 0
         t0 = time.perf_counter()
-        sizes = f"keys-{self.num_episodes}-{self.num_goals}-{self.max_tries}"
-        ep_keys, cand, placeholders = self._program(sizes, self._keys_one)(keys)
+        ep_keys, cand, placeholders = self._keys_program()(keys)
         out = dict(self._program("episode_summary", metrics.episode_summary)(self._episodes(params, ep_keys)))
         self.timings = {"episodes_s": time.perf_counter() - t0}
         if self.num_goals == 0:
@@ -252,7 +260,7 @@ class Evaluator:
         mask = jnp.arange(n)[None, :] < jnp.asarray(count)[:, None]
         valid = mask & _pad(base["success"], n, False)
         obs, alive = _pad(base["obs"], n, 0.0, axis=2), _pad(base["alive"], n, False, axis=2)
-        chunks = -(-n // max(1, min(self.goal_batch, n)))
+        chunks = self._kl_chunks(n)
         grids = {}
         for m in self.multipliers:
             grid = self._program("grid", self._grid_one, m)(goals)  # [S, n, C, G]
@@ -306,8 +314,7 @@ class Evaluator:
         keys = jax.eval_shape(lambda: jax.random.split(jax.random.PRNGKey(0), S))  # as the run loop makes them
         batch_keys = jax.eval_shape(lambda k: jax.vmap(lambda x: jax.random.split(x, B))(k), keys)
         rollout_args = (params, batch_keys, _shape((S, B, G), jnp.float32), _shape((S, B), bool))
-        sizes = f"keys-{self.num_episodes}-{self.num_goals}-{self.max_tries}"
-        keys_program = self._program(sizes, self._keys_one)
+        keys_program = self._keys_program()
         ep = jax.eval_shape(self._rollout.jitted, *rollout_args)
         plan = [(self._rollout, rollout_args), (keys_program, (keys,)),
                 (self._program("episode_summary", metrics.episode_summary), (_episodes_of(ep, self.num_episodes),))]
@@ -315,7 +322,7 @@ class Evaluator:
             return plan
         base = _episodes_of(ep, n)
         obs, alive, goals = base["obs"], base["alive"], _shape((S, n, G), jnp.float32)
-        chunks = -(-n // max(1, min(self.goal_batch, n)))
+        chunks = self._kl_chunks(n)
         for m in self.multipliers:
             grid_program = self._program("grid", self._grid_one, m)
             grid = jax.eval_shape(grid_program.jitted, goals)
@@ -371,6 +378,7 @@ class Evaluator:
 
 
 WORST = ("kl_worst", "return_gap_worst", "worst_adjacent_success_rate")
+TRAJECTORY = ("obs", "alive")  # a rollout's per-step outputs, [S, T, B, ...]; the rest are [S, B, ...]
 
 
 def _typed(keys) -> bool:
@@ -391,7 +399,7 @@ def _signature(args) -> tuple:
 def _episodes_of(ep: dict, n: int) -> dict:
     """The shapes `_episodes` gives for `n` episodes, from a rollout's `ep` (`[S, T, B, ...]` for
     obs and alive, `[S, B, ...]` for the rest)."""
-    return {k: _shape(v.shape[:2] + (n,) + v.shape[3:] if k in ("obs", "alive") else v.shape[:1] + (n,) + v.shape[2:],
+    return {k: _shape(v.shape[:2] + (n,) + v.shape[3:] if k in TRAJECTORY else v.shape[:1] + (n,) + v.shape[2:],
                       v.dtype) for k, v in ep.items()}
 
 
