@@ -4,12 +4,15 @@ under XLA flag sets and config changes.
     python benchmarks/compile_time.py --algo ppo --task reach --flags "|--xla_gpu_autotune_level=0"
     python benchmarks/compile_time.py --algo ppo --task reach --set num_envs=8192 n_steps=16 --tag 8192x16
     python benchmarks/compile_time.py --algo ppo --task reach --flags "" --seed-axis map vmap
+    python benchmarks/compile_time.py --algo ppo --task reach --flags "" --eval-workers 1 16
 
 Each flag set, and each way `--seed-axis` adds the seed axis, runs in a fresh process (XLA_FLAGS
 is read once, at start): it builds the run's agent from the preset of this machine (with `--set`'s
 changes to the algo config), traces and lowers its chunk, compiles it ahead of time (the persistent
-cache off), then times `--chunks` chunks. Writes
-benchmarks/results/compile_time-<algo>-<task>-<device>[-<tag>].json.
+cache off), then times `--chunks` chunks. `--eval-workers W ...` instead compiles the run's final
+evaluation (`Evaluator.compile`: every program it runs, XLA compiling W of them at once), a row
+for each W. Writes
+benchmarks/results/compile_time-[eval-]<algo>-<task>-<device>[-<tag>].json.
 """
 
 from __future__ import annotations
@@ -83,6 +86,35 @@ def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: d
                             + tuple(sorted(changes or {}))}}
 
 
+def measure_eval(algo: str, task: str, workers: int, backend: str = "auto", changes: dict | None = None,
+                 shape: str = "auto") -> dict:
+    """In this process: the seconds `Evaluator.compile` of the run's final evaluation takes with
+    XLA compiling `workers` programs at once, and how many programs it compiled."""
+    import jax
+
+    import envs
+    from msr_jax.agents.common import seed_map
+    from msr_jax.experiment import Experiment, build
+    from msr_jax.runner import compile_cache
+    from msr_jax.runner.devices import device_tag, machine_info
+    from msr_jax.runner.evaluation import final_evaluator
+
+    envs.setup()
+    compile_cache.enable(False)
+    exp = Experiment.from_preset(algo, task, "fast", backend=backend, shape=shape).with_algo(**(changes or {}))
+    agent, env = build(exp)
+    state = jax.eval_shape(seed_map(agent.init), jax.random.split(jax.random.PRNGKey(0), 1))
+    final = final_evaluator(agent, env, exp.run)
+    t0 = time.perf_counter()
+    final.compile(agent.params_of(state), workers)
+    seconds = time.perf_counter() - t0
+    env.close()
+    return {"eval_compile_s": seconds, "eval_workers": workers, "eval_programs": len(final._compiled),
+            "programs": {"/".join(map(str, k)): v for k, v in final.compile_seconds.items()},
+            "worst_case_steps": final.worst_steps, "eval_batch": final.batch, "shape": exp.shape,
+            "machine": {**machine_info(), "tag": device_tag()}}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algo", default="ppo")
@@ -96,26 +128,34 @@ def main(argv=None):
                    help="the fast preset's shape (default: this machine's)")
     p.add_argument("--seed-axis", nargs="+", default=["map"], choices=["map", "vmap"],
                    help="how the one seed's axis is added: map (seed_map, as runs do) or vmap; a row for each")
+    p.add_argument("--eval-workers", nargs="+", type=int, default=None, metavar="W",
+                   help="time the final evaluation's compilation instead, XLA compiling W programs at once")
     p.add_argument("--tag", default=None, help="suffix of the result file's name")
     p.add_argument("--logs", default=None, help="a dir for each child's stderr (XLA's log lines, with TF_CPP_VMODULE)")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
-        print(json.dumps(measure(args.algo, args.task, args.chunks, args.backend, parse_set(args.set), args.shape,
-                                 args.seed_axis[0])))
+        if args.eval_workers:
+            print(json.dumps(measure_eval(args.algo, args.task, args.eval_workers[0], args.backend,
+                                          parse_set(args.set), args.shape)))
+        else:
+            print(json.dumps(measure(args.algo, args.task, args.chunks, args.backend, parse_set(args.set),
+                                     args.shape, args.seed_axis[0])))
         return
     parse_set(args.set)  # bad input fails here, not in each child
     rows, machine = [], None
-    for flags, seed_axis in [(f, a) for f in args.flags.split("|") for a in args.seed_axis]:
+    ways = ([("--eval-workers", str(w)) for w in args.eval_workers] if args.eval_workers
+            else [("--seed-axis", a) for a in args.seed_axis])
+    for flags, way in [(f, w) for f in args.flags.split("|") for w in ways]:
         env = {**os.environ, "XLA_FLAGS": " ".join(x for x in (os.environ.get("XLA_FLAGS", ""), flags) if x)}
         cmd = [sys.executable, __file__, "--child", "--algo", args.algo, "--task", args.task,
-               "--chunks", str(args.chunks), "--backend", args.backend, "--shape", args.shape,
-               "--seed-axis", seed_axis, "--set", *args.set]
+               "--chunks", str(args.chunks), "--backend", args.backend, "--shape", args.shape, *way,
+               "--set", *args.set]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-        row = {"flags": flags, "seed_axis": seed_axis, "process_s": time.perf_counter() - t0,
-               "returncode": proc.returncode}
+        row = {"flags": flags, way[0][2:].replace("-", "_"): way[1] if way[0] == "--seed-axis" else int(way[1]),
+               "process_s": time.perf_counter() - t0, "returncode": proc.returncode}
         if args.logs:
             log = Path(args.logs) / f"compile_time-{args.algo}-{args.task}-{len(rows)}.log"
             log.parent.mkdir(parents=True, exist_ok=True)
@@ -140,7 +180,8 @@ def main(argv=None):
 
 def write(args, machine: dict, rows: list) -> None:
     tag = f"-{args.tag}" if args.tag else ""
-    path = Path(args.out) / f"compile_time-{args.algo}-{args.task}-{machine['tag']}{tag}.json"
+    what = "eval-" if args.eval_workers else ""  # the final evaluation's programs, else the chunk
+    path = Path(args.out) / f"compile_time-{what}{args.algo}-{args.task}-{machine['tag']}{tag}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"benchmark": "compile_time", "algo": args.algo, "task": args.task,
                                 "machine": machine, "command": " ".join(sys.argv), "changes": parse_set(args.set),

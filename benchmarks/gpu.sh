@@ -14,7 +14,8 @@
 #   compile-time  the PPO and HER Reach chunks' trace, lower and XLA compile, XLA's defaults against
 #                 --xla_gpu_autotune_level=0 (FLAGS='|<set>|<set>': other XLA flag sets, '|'-separated,
 #                 the empty one XLA's defaults, FLAGS= those alone; SEED_AXIS='map vmap': the chunk also under
-#                 jax.vmap), with XLA's compile timers logged (compile_time.py)
+#                 jax.vmap), with XLA's compile timers logged (compile_time.py); then the PPO run's final
+#                 evaluation compiled ahead with XLA on 1 and on all cores (EVAL_WORKERS='1 16'; empty: not)
 #   default-runs  `python train.py --algo ppo|her|her --msr --task reach` as typed, first run, start to
 #                 summary (default_runs.py); RUNS='...' gives other runs (each the rest of a `--algo`
 #                 command line) and TAG a suffix of the file name
@@ -133,11 +134,15 @@ panda_speed() {
 compile_time() {  # XLA's compile timers in the children's logs, archived
   local task=${dry:+point} small=${dry:+--shape accelerator --chunks 1} flags=${FLAGS-|--xla_gpu_autotune_level=0}
   local axis=(--seed-axis ${SEED_AXIS:-map})
-  TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1 \
+  # TF_CPP_MIN_LOG_LEVEL=0: without it the VMODULE lines (the HLO passes' and backend's timers) are dropped
+  TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=gpu_compiler=1,nvptx_compiler=1,gemm_fusion_autotuner=1,autotuner_util=1,gemm_algorithm_picker=1 \
     bench compile_time --algo ppo --task "${task:-reach}" --chunks 2 --flags "$flags" "${axis[@]}" \
     --logs /tmp/compile_time-logs ${TAG:+--tag "$TAG"} $small
   bench compile_time --algo her --task "${task:-reach}" --chunks 1 --flags "$flags" "${axis[@]}" ${TAG:+--tag "$TAG"} \
     $small
+  local workers=${EVAL_WORKERS-1 $(nproc)}
+  [ -z "$workers" ] || bench compile_time --algo ppo --task "${task:-reach}" --flags "" --eval-workers $workers \
+    ${TAG:+--tag "$TAG"} $small
   tar czf "$out/compile_time-logs-$tag.tgz" -C /tmp compile_time-logs
 }
 default_runs() {

@@ -104,10 +104,13 @@ def test_compiled_ahead_a_call_only_executes_and_gives_the_same_numbers():
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
     config = EvalConfig(num_episodes=48, num_goals=5, multipliers=(1.0, 2.0), batch=32, worst_steps=2)
     ahead = Evaluator(env, agent.act, agent.policy_dist, config)
-    ahead.compile(params)
-    planned = [program.jitted for program, _ in ahead._planned(params)]
+    ahead.compile(params, workers=3)  # XLA compiles three programs at once
+    plan = ahead._planned(params)
+    planned = [program.jitted for program, _ in plan]
     # rollout, keys, episode summary; per multiplier the grid, its KL and summary, the search and its summary
     assert len(planned) == 3 + 2 * 5
+    assert set(ahead.compile_seconds) == {program.key for program, _ in plan}  # what compile_time.py reports
+    assert all(set(t) == {"lower_s", "compile_s"} for t in ahead.compile_seconds.values())
     got = jax.device_get(ahead(params, keys))
     assert [jitted._cache_size() for jitted in planned] == [0] * len(planned)
     want = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, config)(params, keys))

@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 
 import jax
@@ -74,6 +76,7 @@ class Evaluator:
                              "on the host, which jax.grad cannot go through)")
         self.timings: dict = {}
         self._compiled: dict = {}
+        self.compile_seconds: dict = {}  # program key -> its lowering's and XLA compile's seconds in `compile`
         self._thread: threading.Thread | None = None
         self.on_call: Callable | None = None  # (rollout calls so far, None): progress
         self._calls = 0
@@ -339,18 +342,38 @@ class Evaluator:
                          (self._program("worst_summary", metrics.worst_summary), (worst_kl, per_goal, per_goal, valid))]
         return plan
 
-    def compile(self, params) -> None:
+    def compile(self, params, workers: int | None = None) -> None:
         """Compile every program of a call for `params`' shapes (`_planned`); later calls only
-        execute them."""
+        execute them. XLA compiles up to `workers` programs at once (default: one per host core)
+        while this thread lowers the next: lowering holds the GIL, XLA's compilation lets it go."""
+        todo, seen = [], set()
         for program, args in self._planned(params):
-            self._compile_one(program, args)
+            signature = _signature(args)
+            compiled = self._compiled.get(program.key, (None,))[0] == signature
+            if not compiled and (program.key, signature) not in seen:  # one run per multiplier compiles once
+                seen.add((program.key, signature))
+                todo.append((program, args, signature))
+        errors, done = [], []
+        with ThreadPoolExecutor(max(1, min(len(todo), workers or os.cpu_count() or 1)),
+                                thread_name_prefix="evaluator-xla") as pool:
+            for program, args, signature in todo:
+                try:  # one program that fails leaves the others to compile
+                    t0 = time.perf_counter()
+                    lowered = program.jitted.lower(*args)
+                    self.compile_seconds[program.key] = {"lower_s": time.perf_counter() - t0}
+                    done.append(pool.submit(self._compile_lowered, program.key, signature, lowered))
+                except Exception as e:  # noqa: BLE001 - raised below
+                    errors.append(e)
+        errors += [f.exception() for f in done if f.exception() is not None]
+        if errors:
+            raise errors[0]
 
-    def _compile_one(self, program, args) -> None:
-        signature = _signature(args)
-        if self._compiled.get(program.key, (None,))[0] != signature:  # a program run per multiplier compiles once
-            self._compiled[program.key] = (signature, program.jitted.lower(*args).compile(COMPILER_OPTIONS))
+    def _compile_lowered(self, key, signature, lowered) -> None:
+        t0 = time.perf_counter()
+        self._compiled[key] = (signature, lowered.compile(COMPILER_OPTIONS))
+        self.compile_seconds[key]["compile_s"] = time.perf_counter() - t0
 
-    def compile_in_background(self, params) -> threading.Thread:
+    def compile_in_background(self, params, workers: int | None = None) -> threading.Thread:
         """`compile` in a daemon thread (XLA compiles on the host while the accelerator
         trains); a program that fails to compile there compiles at its first call instead."""
         # The shapes now (the arrays may be donated to the next chunk); the plan's traces in the thread.
@@ -358,14 +381,9 @@ class Evaluator:
 
         def work():
             try:
-                plan = self._planned(params)
-            except Exception:  # noqa: BLE001 - the foreground call compiles instead
-                return
-            for program, args in plan:
-                try:
-                    self._compile_one(program, args)
-                except Exception:  # noqa: BLE001 - the foreground call compiles instead
-                    pass
+                self.compile(params, workers)
+            except Exception:  # noqa: BLE001 - the foreground call compiles what is missing
+                pass
 
         self._thread = threading.Thread(target=work, name="evaluator-compile", daemon=True)
         self._thread.start()
