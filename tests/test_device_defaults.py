@@ -95,14 +95,25 @@ def test_the_command_line_takes_every_default_of_the_shape_asked_for(shape):
     assert train.parse(["--algo", "ppo", "--task", "push", "--shape", shape, "--backend", "mjx"])[0].physics == "mjx"
 
 
-@pytest.mark.parametrize("when", ["with-chunk", "after-chunk"])
+@pytest.mark.parametrize("when", ["with-chunk", "after-lower", "after-chunk"])
 def test_the_evaluation_compiles_beside_the_chunk_or_after_it(when, tmp_path, monkeypatch):
-    """--eval-compile after-chunk (the accelerator's) starts the evaluation's compilation once the
-    chunk's has finished, while training runs; with-chunk (the CPU's) starts both together."""
+    """--eval-compile with-chunk (the CPU's) starts the evaluation's compilation with the chunk's;
+    after-lower once the chunk is lowered, beside its XLA compilation; after-chunk (the
+    accelerator's) once the chunk's has finished, while training runs."""
     from msr_jax.eval.evaluator import Evaluator
     from msr_jax.runner import background
 
-    events, result, start = [], background.Compiling.result, Evaluator.compile_in_background
+    events, result, start, init = [], background.Compiling.result, Evaluator.compile_in_background, \
+        background.Compiling.__init__
+
+    class Recorded:  # the chunk's jit, its lowering recorded
+        def __init__(self, jitted):
+            self.jitted = jitted
+
+        def lower(self, *args):
+            out = self.jitted.lower(*args)
+            events.append("chunk lowered")
+            return out
 
     def chunk_done(self):
         out = result(self)
@@ -113,11 +124,19 @@ def test_the_evaluation_compiles_beside_the_chunk_or_after_it(when, tmp_path, mo
         events.append("evaluation compiles")
         return start(self, params)
 
+    monkeypatch.setattr(background.Compiling, "__init__", lambda self, jitted, *a, **k: init(self, Recorded(jitted),
+                                                                                             *a, **k))
     monkeypatch.setattr(background.Compiling, "result", chunk_done)
     monkeypatch.setattr(Evaluator, "compile_in_background", eval_starts)
     out = train.main(["--task", "point", "--total-steps", "2000", "--algo.chunk-steps", "1000", "--eval-episodes",
                       "4", "--continuity-goals", "0", "--no-progress", "--log", "none", "--eval-compile", when,
                       "--run-dir", str(tmp_path / "r")])
     assert out["summary"]["steps"] == 2000
-    first = "evaluation compiles" if when == "with-chunk" else "chunk compiled"
-    assert events[0] == first and sorted(events) == ["chunk compiled", "evaluation compiles"]
+    assert sorted(events) == ["chunk compiled", "chunk lowered", "evaluation compiles"]
+    at = {event: events.index(event) for event in events}
+    if when == "with-chunk":
+        assert at["evaluation compiles"] < at["chunk compiled"]
+    elif when == "after-lower":
+        assert at["chunk lowered"] < at["evaluation compiles"] < at["chunk compiled"]
+    else:
+        assert at["chunk compiled"] < at["evaluation compiles"]

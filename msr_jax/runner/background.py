@@ -13,15 +13,19 @@ import time
 
 class Compiling:
     """`jitted.lower(*abstract).compile()` in a background thread; `result()` waits for the
-    executable (raising what the compilation raised), `seconds` is how long it took."""
+    executable (raising what the compilation raised), `seconds` is how long it took. `on_lowered()`
+    runs in that thread between the two: from there on XLA compiles, without holding the GIL."""
 
-    def __init__(self, jitted, *abstract):
+    def __init__(self, jitted, *abstract, on_lowered=None):
         self.seconds, self._out, self._err = 0.0, None, None
 
         def work():
             t0 = time.perf_counter()
             try:
-                self._out = jitted.lower(*abstract).compile()
+                lowered = jitted.lower(*abstract)
+                if on_lowered is not None:
+                    on_lowered()
+                self._out = lowered.compile()
             except BaseException as err:  # noqa: BLE001 - re-raised in the caller's thread
                 self._err = err
             self.seconds = time.perf_counter() - t0

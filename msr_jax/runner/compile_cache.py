@@ -3,6 +3,11 @@
 A second run of the same shapes then loads its executables instead of compiling
 them (executables holding host callbacks, i.e. the C MuJoCo backend and the VVC
 pool, are never cached by JAX). `JAX_COMPILATION_CACHE_DIR`, when set, wins.
+
+XLA:GPU's per-fusion autotuning results are kept in it too (JAX's default for
+`jax_persistent_cache_enable_xla_caches`): a program that changed but whose fusions did not
+skips their autotuning, 3.4-4.0 s of a Reach chunk's 18-20 s XLA compile on one H100
+(benchmarks/results/compile_time-*-reach-nvidia-h100-80gb-hbm3-compile-flags.json).
 """
 
 from __future__ import annotations

@@ -63,11 +63,12 @@ class RunConfig:
     eval_batch: Optional[int] = None
     """Episodes per compiled rollout of the evaluation (default by the shape: 1024 on a CPU, 4096
     on an accelerator); the results do not depend on it."""
-    eval_compile: Optional[Literal["with-chunk", "after-chunk"]] = None
+    eval_compile: Optional[Literal["with-chunk", "after-lower", "after-chunk"]] = None
     """When the final evaluation's programs compile: with-chunk, beside the training chunk's
-    compilation (a CPU's cores do both at once); after-chunk, once the chunk has compiled, while the
-    first chunks train (an accelerator trains while the host compiles, and the chunk's compilation
-    no longer shares the host's cores). Default by the shape (docs/devices.md)."""
+    compilation (a CPU's cores do both at once); after-lower, once the chunk is lowered, beside its
+    XLA compilation (the two tracings do not share the GIL); after-chunk, once the chunk has
+    compiled, while the first chunks train (an accelerator trains while the host compiles, and the
+    chunk's compilation no longer shares the host's cores). Default by the shape (docs/devices.md)."""
     eval_every: int = 0
     """Also evaluate (smaller) every this many chunks, into metrics.csv (0: only at the end)."""
     final_policy: Literal["last", "best"] = "last"

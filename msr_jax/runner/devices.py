@@ -37,7 +37,7 @@ class DeviceDefaults:
     panda_backend: str  # physics of reach/push where --backend is auto
     worst_case_steps: int  # the final evaluation's worst-case search (0: off)
     eval_batch: int  # episodes per compiled evaluation rollout
-    eval_compile: str  # "with-chunk" or "after-chunk": when the evaluation's programs compile
+    eval_compile: str  # "with-chunk", "after-lower" or "after-chunk": when the evaluation's programs compile
 
 
 # On a CPU, C MuJoCo steps the arm several times faster than MJX and compiles in seconds, the

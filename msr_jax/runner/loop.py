@@ -148,10 +148,11 @@ def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep,
     init, chunk_fn, chunk_jit, abstract, notes = programs(agent, env, cfg, init_args)
     for note in notes:
         rep.line(note)
-    chunk = Compiling(chunk_jit, abstract)
+    when = eval_compile(cfg)
+    chunk = Compiling(chunk_jit, abstract, on_lowered=(lambda: final.compile_in_background(agent.params_of(abstract)))
+                      if when == "after-lower" else None)
     from msr_jax.runner.checkpoint import restore_best  # orbax is heavy (2-7 s): loaded while the chunk compiles
-    after_chunk = eval_compile(cfg) == "after-chunk"
-    if not after_chunk:
+    if when == "with-chunk":
         final.compile_in_background(agent.params_of(abstract))
     state, start, ckpt = _initial(agent, env, cfg, init, init_args, chunk, at, rep)
     # Periodic evaluation (the paper's D_KL and J curves): small, so training stays fast.
@@ -167,7 +168,7 @@ def train_loop(agent, env, cfg: RunConfig, final: Evaluator, keys, sweep: Sweep,
         signals.phase("compiling", hook=False)  # again after a restore: the wait on the chunk's compilation
         compiled = chunk.result()
         signals.check()
-        if after_chunk:  # the host compiles the evaluation while the first chunks train
+        if when == "after-chunk":  # the host compiles the evaluation while the first chunks train
             final.compile_in_background(agent.params_of(abstract))
         trained.compile_time_s = chunk.seconds
         t_train = time.perf_counter()
