@@ -70,18 +70,21 @@ def interleaved(runners: dict, batch: int, steps: int, repeats: int) -> list[dic
 
 
 def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads: int = 0, host_call: str = "",
-               table_contacts: bool = True, cost: bool = False):
+               table_contacts: bool = True, cost: bool = False, prepare=None):
     """(backend name, call(i)): `steps` auto-reset env steps of random actions in one jitted scan
     (`threads`: the C MuJoCo backend's host threads, 0 for one per CPU; `host_call`: how XLA
     calls its step, "" for the backend's own choice, named in the result as "mujoco-<host_call>";
     `table_contacts` False: the Panda scene without robot–table contacts, named "<backend>-no-table";
-    `cost`: `call.cost` holds XLA's cost analysis of the compiled scan, per agent step)."""
+    `cost`: `call.cost` holds XLA's cost analysis of the compiled scan, per agent step; `prepare(task)`
+    changes the env's task before its step is traced)."""
     options = {"mujoco_threads": threads} if threads and task in PANDA else {}
     if not table_contacts:
         options["table_contacts"] = False
     env = AutoResetGoalEnv(make_env(task, backend=backend, **options))
     if host_call:
         env.env.task.sim.host.host_call = host_call  # read when the rollout is traced
+    if prepare is not None:
+        prepare(env.env.task)
 
     def rollout(state, key):
         def body(carry, k):

@@ -22,8 +22,10 @@ import pytest
 import envs.panda as panda
 from envs.core import State, VmapGoalEnv
 from envs.panda import model
-from envs.panda.push import PushConfig, PushTask, quat_rotate, quat_to_euler_xyz
+from envs.panda.kinematics import quat_rotate
+from envs.panda.push import PushConfig, PushTask, quat_to_euler_xyz
 from envs.panda.reach import ReachConfig, ReachTask
+from envs.panda.sim import PandaSim
 
 B, T = 16, 50
 LO, HI = (np.array(r, np.float64) for r in zip(*model.JOINT_RANGE))
@@ -533,6 +535,22 @@ def test_ee_observation_matches_c_mujoco(reach):
         np.testing.assert_allclose(out["qpos"][t, 0], d.qpos, atol=2e-4)
         np.testing.assert_allclose(out["qvel"][t, 0], d.qvel, atol=2e-2)
 
+
+
+@pytest.mark.parametrize("task", ["reach", "push"])
+def test_the_arm_chain_is_c_mujocos_kinematics(task):
+    """`ArmChain` (the MJX path's kinematics after a control step) gives C MuJoCo's mj_kinematics
+    grasp point, hinge axes and anchors to float32 round-off, over the joints' whole range."""
+    sim = PandaSim(task, backend="mujoco")
+    m, d = sim.mj_model, mujoco.MjData(sim.mj_model)
+    chain = jax.jit(sim.arm)
+    for q in np.random.default_rng(3).uniform(LO, HI, (64, 7)):
+        d.qpos[:7] = q
+        mujoco.mj_kinematics(m, d)
+        ee, axis, anchor = chain(jnp.asarray(d.qpos, jnp.float32))
+        np.testing.assert_allclose(ee, d.site_xpos[sim.ee_site], atol=2e-6)
+        np.testing.assert_allclose(axis, d.xaxis[sim.arm_jnt], atol=2e-6)
+        np.testing.assert_allclose(anchor, d.xanchor[sim.arm_jnt], atol=2e-6)
 
 # --- push: the cube --------------------------------------------------------------
 

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from envs.core import DistanceGoalTask, GoalSpec, State, make_state
+from envs.panda.kinematics import quat_rotate
 from envs.panda.model import CUBE_HALF, CUBE_START
 from envs.panda.sim import PandaGradient, PandaSim, PandaTaskConfig
 
@@ -51,13 +52,6 @@ def quat_to_euler_xyz(q):
     pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
     yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return jnp.stack([roll, pitch, yaw], axis=-1)
-
-
-def quat_rotate(q, v):
-    """Rotates vector v by unit quaternion q = (w, x, y, z)."""
-    w, u = q[..., :1], q[..., 1:]
-    t = 2 * jnp.cross(u, v)
-    return v + w * t + jnp.cross(u, t)
 
 
 class PushTask(PandaGradient, DistanceGoalTask):
@@ -109,7 +103,7 @@ class PushTask(PandaGradient, DistanceGoalTask):
 
     def step_one(self, state: State, action: jax.Array) -> State:
         sim, d = self.sim.control_step(state.sim, action)
-        obs, obj_pos = self._observe(self.sim.ee_pos(d), self.sim.ee_linvel(d), d.qpos, d.qvel)
+        obs, obj_pos = self._observe(d.ee_pos, d.ee_linvel, d.qpos, d.qvel)
         reward = self.compute_reward(obj_pos, state.desired_goal)
         success = self.is_success(obj_pos, state.desired_goal)
         return make_state(obs, obj_pos, state.desired_goal, reward, success, success, state.step_count + 1, sim=sim)

@@ -60,8 +60,8 @@ class ReachTask(PandaGradient, DistanceGoalTask):
 
     def step_one(self, state: State, action: jax.Array) -> State:
         sim, d = self.sim.control_step(state.sim, action)
-        ee = self.sim.ee_pos(d)
-        obs = jnp.concatenate([ee, self.sim.ee_linvel(d)]).astype(jnp.float32)
+        ee = d.ee_pos
+        obs = jnp.concatenate([ee, d.ee_linvel]).astype(jnp.float32)
         reward = self.compute_reward(ee, state.desired_goal)
         success = self.is_success(ee, state.desired_goal)
         return make_state(obs, ee, state.desired_goal, reward, success, success, state.step_count + 1, sim=sim)

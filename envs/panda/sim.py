@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.core import check_backend, check_distance_task_config
+from envs.panda.kinematics import ArmChain, ArmKinematics, linvel
 from envs.panda.model import JOINT_RANGE, NEUTRAL_Q, mjcf, xml_path
 from envs.panda.springs import TableSprings
 
@@ -109,11 +110,13 @@ class PandaSim:
         assert mm.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST and not mm.dof_damping.any()
         assert (mm.actuator_trnid[:, 0] == self.arm_jnt).all() and (mm.actuator_gear[:, 0] == 1).all()
         self.springs = TableSprings.of(mm, self.arm_jnt)
+        self.arm = ArmChain(mm, self.ee_site)
+        assert (self.arm.joints == self.arm_jnt).all()
         if self.backend == "mujoco":
             from envs.panda.host import HostPhysics
 
             self.host = HostPhysics(mm, self.substeps, threads, self.springs)
-            self._physics = self.host.advance
+            self._physics = self._host_physics
             return
         from mujoco import mjx
 
@@ -181,31 +184,31 @@ class PandaSim:
         return mjx.solve(self.mx, d)
 
     def control_step(self, sim, action):
-        """One 25 Hz control step: returns (new sim, data with fresh kinematics:
-        an `mjx.Data`, or `host.HostKinematics` with the fields the tasks read)."""
+        """One 25 Hz control step: returns (new sim, `ArmKinematics` at the new state)."""
         a = jnp.clip(jnp.asarray(action, jnp.float32), -1.0, 1.0)
         q = sim["qpos"][:7]
         target = jnp.clip(q + 0.05 * a, self.q_low, self.q_high)
         return self._physics(sim, target)
 
     def _mjx_physics(self, sim, target):
-        """`substeps` MJX steps with the joint targets held in ``ctrl``."""
-        from mujoco import mjx
+        """`mjx_substeps`, then the arm's kinematics at the new state (`ArmChain`: `mjx.kinematics`
+        of the whole scene was a quarter of a training chunk's program)."""
+        d = self.mjx_substeps(sim, target)
+        ee, axis, anchor = self.arm(d.qpos)
+        new = {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart}
+        return new, ArmKinematics(d.qpos, d.qvel, ee, linvel(d.qvel[:7], ee, axis, anchor))
 
+    def mjx_substeps(self, sim, target):
+        """The `mjx.Data` after `substeps` MJX steps with the joint targets held in ``ctrl`` (its
+        kinematics those of the last step's start)."""
         d = self.template.replace(
             qpos=sim["qpos"], qvel=sim["qvel"], qacc_warmstart=sim["qacc_warmstart"], ctrl=target
         )
-        d = jax.lax.fori_loop(0, self.substeps, lambda _, dd: self.substep(dd), d)
-        d = mjx.kinematics(self.mx, d)
-        new = {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart}
-        return new, d
+        return jax.lax.fori_loop(0, self.substeps, lambda _, dd: self.substep(dd), d)
 
-    def ee_pos(self, d):
-        return d.site_xpos[self.ee_site]
-
-    def ee_linvel(self, d):
-        """World-frame linear velocity of the grasp point (needs fresh kinematics)."""
-        p = d.site_xpos[self.ee_site]
-        axis = d.xaxis[self.arm_jnt]
-        anchor = d.xanchor[self.arm_jnt]
-        return jnp.sum(d.qvel[:7, None] * jnp.cross(axis, p - anchor), axis=0)
+    def _host_physics(self, sim, target):
+        """`host.HostPhysics.advance`, its kinematics (C MuJoCo's, of every site and joint) cut to the arm's."""
+        new, kin = self.host.advance(sim, target)
+        ee = kin.site_xpos[self.ee_site]
+        return new, ArmKinematics(kin.qpos, kin.qvel, ee, linvel(kin.qvel[:7], ee, kin.xaxis[self.arm_jnt],
+                                                               kin.xanchor[self.arm_jnt]))
