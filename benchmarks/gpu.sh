@@ -84,7 +84,7 @@ if [ -n "$dry" ]; then  # the sizes of a dry step's runs (train.py options)
   tiny_sac="--num-envs 4 --algo.chunk-steps 400 --total-steps 800 --algo.learning-starts 600 --algo.batch-size 256 \
 $tiny_eval"
   tiny_vvc="--algo.chunk-steps 128 --algo.learning-starts 64 --algo.batch-size 32 --algo.hidden 16 16 --eval-episodes 2"
-  SEEDS=${SEEDS:-1} TOTAL=${TOTAL:-256} KILL=${KILL:-590} ALGOS=${ALGOS:-her}
+  SEEDS=${SEEDS:-1} TOTAL=${TOTAL:-256} KILL=${KILL:-590} ALGOS=${ALGOS:-her} EVAL_WORKERS=${EVAL_WORKERS-2}
   # one row per table, each task's family and an algorithm default-runs leaves out
   case $step in reach-table) ROWS=${ROWS:-sac} ;; push-table) ROWS=${ROWS:-her-msr} ;; *) ROWS=${ROWS:-ppo} ;; esac
 fi
