@@ -47,22 +47,29 @@ def parse_set(items) -> dict:
     return out
 
 
+def _built(algo: str, task: str, backend: str, changes: dict | None, shape: str):
+    """(experiment, agent, env) of the fast preset with `changes` to its algo config, the
+    persistent compile cache off."""
+    import envs
+    from msr_jax.experiment import Experiment, build
+    from msr_jax.runner import compile_cache
+
+    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
+    compile_cache.enable(False)
+    exp = Experiment.from_preset(algo, task, "fast", backend=backend, shape=shape).with_algo(**(changes or {}))
+    return (exp, *build(exp))
+
+
 def measure(algo: str, task: str, chunks: int, backend: str = "auto", changes: dict | None = None,
             shape: str = "auto", seed_axis: str = "map") -> dict:
     """In this process: (trace+lower and compile seconds, steps/s of the chunks after it); the
     seed axis as runs add it (`seed_axis` "map": `seed_map`) or by `jax.vmap` ("vmap")."""
     import jax
 
-    import envs
     from msr_jax.agents.common import seed_map
-    from msr_jax.experiment import Experiment, build
-    from msr_jax.runner import compile_cache
     from msr_jax.runner.devices import TraceCounter, device_tag, machine_info
 
-    envs.setup()  # the XLA:CPU flags, before anything starts a JAX backend
-    compile_cache.enable(False)
-    exp = Experiment.from_preset(algo, task, "fast", backend=backend, shape=shape).with_algo(**(changes or {}))
-    agent, env = build(exp)
+    exp, agent, env = _built(algo, task, backend, changes, shape)
     mapped = seed_map if seed_axis == "map" else jax.vmap
     state = jax.jit(mapped(agent.init))(jax.random.split(jax.random.PRNGKey(0), 1))
     chunk = jax.jit(TraceCounter(mapped(agent.train_chunk)), donate_argnums=0)
@@ -92,24 +99,18 @@ def measure_eval(algo: str, task: str, workers: int, backend: str = "auto", chan
     XLA compiling `workers` programs at once, and how many programs it compiled."""
     import jax
 
-    import envs
     from msr_jax.agents.common import seed_map
-    from msr_jax.experiment import Experiment, build
-    from msr_jax.runner import compile_cache
     from msr_jax.runner.devices import device_tag, machine_info
     from msr_jax.runner.evaluation import final_evaluator
 
-    envs.setup()
-    compile_cache.enable(False)
-    exp = Experiment.from_preset(algo, task, "fast", backend=backend, shape=shape).with_algo(**(changes or {}))
-    agent, env = build(exp)
+    exp, agent, env = _built(algo, task, backend, changes, shape)
     state = jax.eval_shape(seed_map(agent.init), jax.random.split(jax.random.PRNGKey(0), 1))
     final = final_evaluator(agent, env, exp.run)
     t0 = time.perf_counter()
     final.compile(agent.params_of(state), workers)
     seconds = time.perf_counter() - t0
     env.close()
-    return {"eval_compile_s": seconds, "eval_workers": workers, "eval_programs": len(final._compiled),
+    return {"eval_compile_s": seconds, "eval_workers": workers, "eval_programs": len(final.compile_seconds),
             "programs": {"/".join(map(str, k)): v for k, v in final.compile_seconds.items()},
             "worst_case_steps": final.worst_steps, "eval_batch": final.batch, "shape": exp.shape,
             "machine": {**machine_info(), "tag": device_tag()}}
@@ -145,17 +146,17 @@ def main(argv=None):
         return
     parse_set(args.set)  # bad input fails here, not in each child
     rows, machine = [], None
-    ways = ([("--eval-workers", str(w)) for w in args.eval_workers] if args.eval_workers
-            else [("--seed-axis", a) for a in args.seed_axis])
-    for flags, way in [(f, w) for f in args.flags.split("|") for w in ways]:
+    # (the row's key, its value): each a child of its own
+    ways = ([("eval_workers", w) for w in args.eval_workers] if args.eval_workers
+            else [("seed_axis", a) for a in args.seed_axis])
+    for flags, (key, value) in [(f, w) for f in args.flags.split("|") for w in ways]:
         env = {**os.environ, "XLA_FLAGS": " ".join(x for x in (os.environ.get("XLA_FLAGS", ""), flags) if x)}
         cmd = [sys.executable, __file__, "--child", "--algo", args.algo, "--task", args.task,
-               "--chunks", str(args.chunks), "--backend", args.backend, "--shape", args.shape, *way,
-               "--set", *args.set]
+               "--chunks", str(args.chunks), "--backend", args.backend, "--shape", args.shape,
+               "--" + key.replace("_", "-"), str(value), "--set", *args.set]
         t0 = time.perf_counter()
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-        row = {"flags": flags, way[0][2:].replace("-", "_"): way[1] if way[0] == "--seed-axis" else int(way[1]),
-               "process_s": time.perf_counter() - t0, "returncode": proc.returncode}
+        row = {"flags": flags, key: value, "process_s": time.perf_counter() - t0, "returncode": proc.returncode}
         if args.logs:
             log = Path(args.logs) / f"compile_time-{args.algo}-{args.task}-{len(rows)}.log"
             log.parent.mkdir(parents=True, exist_ok=True)

@@ -25,7 +25,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax
 
 import envs
-from envs.panda.kinematics import ArmKinematics, linvel
 from msr_jax.runner.devices import device_tag, machine_info
 from throughput import RESULTS, interleaved, jax_runner
 
@@ -38,10 +37,7 @@ def scene_kinematics(task) -> None:
 
     def physics(state, target):
         d = mjx.kinematics(sim.mx, sim.mjx_substeps(state, target))
-        ee = d.site_xpos[sim.ee_site]
-        new = {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart}
-        return new, ArmKinematics(d.qpos, d.qvel, ee, linvel(d.qvel[:7], ee, d.xaxis[sim.arm_jnt],
-                                                             d.xanchor[sim.arm_jnt]))
+        return sim.sim_of(d), sim.arm_of_scene(d)
 
     sim._physics = physics
 

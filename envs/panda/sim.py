@@ -195,8 +195,12 @@ class PandaSim:
         of the whole scene was a quarter of a training chunk's program)."""
         d = self.mjx_substeps(sim, target)
         ee, axis, anchor = self.arm(d.qpos)
-        new = {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart}
-        return new, ArmKinematics(d.qpos, d.qvel, ee, linvel(d.qvel[:7], ee, axis, anchor))
+        return self.sim_of(d), ArmKinematics(d.qpos, d.qvel, ee, linvel(d.qvel[:7], ee, axis, anchor))
+
+    @staticmethod
+    def sim_of(d) -> dict:
+        """The per-env state kept in `State.sim`, from an `mjx.Data`."""
+        return {"qpos": d.qpos, "qvel": d.qvel, "qacc_warmstart": d.qacc_warmstart}
 
     def mjx_substeps(self, sim, target):
         """The `mjx.Data` after `substeps` MJX steps with the joint targets held in ``ctrl`` (its
@@ -209,6 +213,11 @@ class PandaSim:
     def _host_physics(self, sim, target):
         """`host.HostPhysics.advance`, its kinematics (C MuJoCo's, of every site and joint) cut to the arm's."""
         new, kin = self.host.advance(sim, target)
+        return new, self.arm_of_scene(kin)
+
+    def arm_of_scene(self, kin) -> ArmKinematics:
+        """`ArmKinematics` from the kinematics of the whole scene (`kin`: an `mjx.Data` or a
+        `host.HostKinematics`: their ``site_xpos``, ``xaxis`` and ``xanchor``)."""
         ee = kin.site_xpos[self.ee_site]
-        return new, ArmKinematics(kin.qpos, kin.qvel, ee, linvel(kin.qvel[:7], ee, kin.xaxis[self.arm_jnt],
-                                                               kin.xanchor[self.arm_jnt]))
+        return ArmKinematics(kin.qpos, kin.qvel, ee, linvel(kin.qvel[:7], ee, kin.xaxis[self.arm_jnt],
+                                                             kin.xanchor[self.arm_jnt]))
