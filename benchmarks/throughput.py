@@ -17,6 +17,7 @@ arm passed through the table, runner "<backend>-no-table"), side by side, and gi
 their ratio per batch.
 `--cost` adds XLA's cost analysis of each compiled step (FLOPs and bytes per agent step, and
 their ratio with and without the table contacts): what a GPU computes too, read on a CPU.
+The step is then compiled once, ahead of its calls, and `compile_s` is that compile's time.
 `--threads 1 2 4 8 16` times the C MuJoCo backend and the raw physics on that many
 host threads each (default: one per CPU) and reports each one's parallel efficiency
 (steps/s on T threads over T × steps/s on the first count given).
@@ -103,10 +104,14 @@ def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads
         state, r = run(state, jax.random.PRNGKey(1 + i))
         jax.block_until_ready(r)
 
-    if cost:
-        analysis = run.lower(state, jax.random.PRNGKey(0)).compile().cost_analysis()
+    if cost:  # compiled once, ahead: the calls run the executable the analysis is of
+        t0 = time.perf_counter()
+        run = run.lower(state, jax.random.PRNGKey(0)).compile()
+        compile_s = time.perf_counter() - t0
+        analysis = run.cost_analysis()
         analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
-        call.cost = {"flops_per_agent_step": float(analysis.get("flops", float("nan"))) / (batch * steps),
+        call.cost = {"compile_s": compile_s,
+                     "flops_per_agent_step": float(analysis.get("flops", float("nan"))) / (batch * steps),
                      "bytes_per_agent_step": float(analysis.get("bytes accessed", float("nan"))) / (batch * steps)}
     name = env.env.task.sim.backend if task in PANDA else "jax"
     name = f"{name}-{host_call}" if host_call else name
