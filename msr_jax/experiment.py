@@ -178,10 +178,10 @@ def _check_sweep(sweep, msr: MSRConfig, num_seeds: int) -> None:
 # change is refused. A larger --total-steps trains the run on (PPO's decaying learning rate, where
 # on, is then stretched over the new total).
 RESUMABLE = ("algo.total_steps", "run.progress", "run.time_budget", "run.compile_cache", "run.eval_episodes",
-             "run.continuity_goals", "run.eval_every", "run.checkpoint_every", "run.keep_checkpoints",
-             "run.target_success", "run.log", "run.devices", "run.kl_direction", "run.final_policy",
-             "run.worst_case_steps", "run.worst_case_restarts", "run.return_attack", "run.eval_batch",
-             "run.eval_compile")
+             "run.continuity_goals", "run.continuity_grid", "run.eval_every", "run.checkpoint_every",
+             "run.keep_checkpoints", "run.target_success", "run.log", "run.devices", "run.kl_direction",
+             "run.final_policy", "run.worst_case_steps", "run.worst_case_restarts", "run.return_attack",
+             "run.eval_batch", "run.eval_compile")
 
 
 def rounded_steps(exp: Experiment, num_chunks: int, steps_per_chunk: int) -> str:

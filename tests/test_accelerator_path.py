@@ -21,16 +21,22 @@ CASES = {
                   "--total-steps", "1600", "--algo.learning-starts", "800", "--algo.batch-size", "256"],
     "vvc-ppo": ["--algo", "ppo", "--task", "vvc", "--num-envs", "4", "--algo.n-steps", "32",
                 "--algo.minibatch-size", "64", "--algo.chunk-steps", "128", "--total-steps", "256",
-                "--continuity-goals", "1"],
+                "--continuity-goals", "1", "--continuity-grid", "3"],  # 3 × 3 grids: the host pool's episodes
 }
+# Episodes the evaluation plans per seed, worked out by hand: the episodes, then per achievable goal
+# one to find it and, per grid multiplier, the grid's cells, the worst-case neighbour's episode and
+# (point: the return attack) the attack's.
+PLANNED = {"point-sac": 4 + 2 * (1 + 1 * (11**2 + 1 + 1)), "vvc-ppo": 4 + 1 * (1 + 3 * (3**2 + 1))}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
-def test_the_accelerator_shape_trains_and_evaluates_with_the_worst_case_search(tmp_path, case):
+def test_the_accelerator_shape_trains_and_evaluates_with_the_worst_case_search(tmp_path, case, capsys):
     run_dir = tmp_path / "run"
     train.main(["--shape", "accelerator", *EVAL, *CASES[case], "--run-dir", str(run_dir)])
     summary = json.loads((run_dir / "summary.json").read_text())
+    assert f"(up to {PLANNED[case]:,} episodes of" in capsys.readouterr().out
+    assert summary["continuity_grid"] == (3 if case == "vvc-ppo" else 11)
     experiment = json.loads((run_dir / "config.json").read_text())["experiment"]
     assert experiment["shape"] == "accelerator" and experiment["run"]["eval_batch"] == 8
     assert summary["worst_case_steps"] == ACCELERATOR.worst_case_steps > 0

@@ -40,6 +40,8 @@ BAD_OPTIONS = [
     (["--algo.batch-size", "300000"], "batch_size"),
     (["--algo", "ppo", "--algo.minibatch-size", "1000"], "minibatch_size"),
     (["--time-budget", "0"], "time-budget"),
+    (["--continuity-grid", "4"], "--continuity-grid: must be odd and >= 3 (g at the centre), got 4"),
+    (["--continuity-grid", "1"], "--continuity-grid: must be odd and >= 3"),
     # Each of these passed the checks above once and failed only after compiling:
     (["--algo.activation", "foo"], "'--algo.activation'. Expected one of ('relu', 'tanh'"),
     (["--algo.lr", "inf"], "lr: must be a finite number"),

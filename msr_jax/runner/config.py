@@ -43,6 +43,9 @@ class RunConfig:
     continuity_goals: int = 100
     """Achievable goals whose adjacent grids give D_KL, return gap and adjacent success (0: skip;
     vvc's default: 2, each 3 grids of 121 episodes in the simulator pool)."""
+    continuity_grid: int = 11
+    """Cells per side of each adjacent grid: the paper's 11 × 11 (odd, so that g itself is its centre);
+    a smaller grid measures the same quantities coarser, in fewer episodes."""
     kl_direction: Literal["perturbed||clean", "clean||perturbed"] = "perturbed||clean"
     """The grid's D_KL: KL(π_{g+ε} ‖ π_g), the paper's notation, or KL(π_g ‖ π_{g+ε}), what the authors'
     evaluation code computes."""
@@ -113,6 +116,8 @@ class RunConfig:
         for name in ("continuity_goals", "eval_every", "seed", "worst_case_steps"):
             if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ValueError(f"run.{name}: must be >= 0, got {getattr(self, name)}")
+        if self.continuity_grid < 3 or self.continuity_grid % 2 == 0:
+            raise ValueError(f"--continuity-grid: must be odd and >= 3 (g at the centre), got {self.continuity_grid}")
         logger.check(self.log)
         if self.run_dir is not None and not self.run_dir.strip():
             raise ValueError("--run-dir: must name a directory, got an empty path")

@@ -41,7 +41,7 @@ def return_attack(cfg: RunConfig, env) -> bool:
 def final_evaluator(agent, env, cfg: RunConfig) -> Evaluator:
     """The Evaluator of the run's final evaluation (its periodic one is `resized` from it)."""
     config = EvalConfig(num_episodes=cfg.eval_episodes, num_goals=cfg.continuity_goals,
-                        multipliers=env.spec.grid_multipliers, kl_direction=cfg.kl_direction,
+                        multipliers=env.spec.grid_multipliers, size=cfg.continuity_grid, kl_direction=cfg.kl_direction,
                         worst_steps=worst_case_steps(cfg), worst_restarts=cfg.worst_case_restarts,
                         batch=eval_batch(cfg), return_attack=return_attack(cfg, env))
     return Evaluator(env, agent.act, agent.policy_dist, config)
@@ -52,7 +52,7 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, chunk_s: list
     size and an estimate of its time shown first (`chunk_s`: the chunks trained here, in seconds);
     Ctrl-C stops it in one line (the state is saved)."""
     T = env.max_episode_steps
-    per_goal = 1 + (121 + (final.worst_steps > 0) * (1 + (final.gradient_env is not None))) * len(
+    per_goal = 1 + (final.size**2 + (final.worst_steps > 0) * (1 + (final.gradient_env is not None))) * len(
         env.spec.grid_multipliers)
     episodes = cfg.eval_episodes + cfg.continuity_goals * per_goal
     # Host simulators bound training and evaluation alike, so the training rate predicts the

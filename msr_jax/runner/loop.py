@@ -121,6 +121,7 @@ def _run(agent, env, cfg: RunConfig, config, sweep: Sweep, lock, log, at: Chunks
             summary = summarize(agent, cfg, trained, results, eval_time_s=time.perf_counter() - t_eval,
                                 wall_time_s=time.perf_counter() - at.t_start, before=before)
             summary.update(eval_timings={"compile_wait_s": waited, **final.timings}, worst_case_steps=final.worst_steps,
+                           continuity_grid=final.size,
                            return_attack=final.gradient_env is not None,
                            host_faults=env.fault_counts())  # each fault was said when it happened
             if sweep.groups:

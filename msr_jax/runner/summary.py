@@ -65,9 +65,10 @@ def write_plots(path: Path, grids, seeds: dict | None = None, spec=None, groups:
         for seed, name in seeds.items():
             one = jax.tree.map(lambda x: np.asarray(x)[seed], g)  # noqa: B023 - called here, in this iteration
             if int(one["num_achievable"]) > 0:
+                n = np.shape(one["axes"])[-1]
                 worst = one["worst_epsilon"][one["valid"]][:, list(dims)] if "worst_epsilon" in one else None
                 plots.heatmaps(one, one["axes"], path / heatmap_name(seed, m, len(grids), tuple(seeds)), worst=worst,
-                               title=f"{name} (run {seed}): goals g + ε, ε on an 11 × 11 grid of ±{m:g}·δ "
+                               title=f"{name} (run {seed}): goals g + ε, ε on a {n} × {n} grid of ±{m:g}·δ "
                                      f"in goal dims {dims[0]}, {dims[1]}{delta}; mean over achievable g",
                                dim_names=(f"ε[{dims[0]}]", f"ε[{dims[1]}]"))
     for where, title in ([(path / g, f"{path.name}: {g}") for g in groups] if groups else [(path, path.name)]):
