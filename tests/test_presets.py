@@ -3,6 +3,9 @@ preset is the paper's everywhere, and config.json records the shape; the compile
 
 import dataclasses
 import json
+import os
+import subprocess
+import sys
 
 import jax
 import pytest
@@ -94,6 +97,17 @@ def test_the_compile_cache_goes_to_a_user_dir_unless_jax_is_told_otherwise(tmp_p
     finally:
         jax.config.update("jax_enable_compilation_cache", True)
         jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_the_compile_cache_keeps_programs_that_compile_in_milliseconds(tmp_path):
+    """A run's dozens of small helpers are loaded on the next run, not recompiled (JAX alone
+    keeps only programs of a second or more)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_")} | {"XDG_CACHE_HOME": str(tmp_path)}
+    code = ("from msr_jax.runner import compile_cache; compile_cache.enable(); import jax; "
+            "print(float(jax.jit(lambda x: x * 3 + 1)(2.0)))")
+    p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.split() == ["7.0"], p.stderr[-2000:]
+    assert [f for f in (tmp_path / "msr-jax" / "xla").iterdir() if f.name.startswith("jit_")], "nothing cached"
     exp, _ = train.parse(["--no-compile-cache"])
     assert exp.run.compile_cache is False
 

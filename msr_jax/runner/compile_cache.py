@@ -1,7 +1,7 @@
 """JAX's persistent compilation cache, on by default for train.py and reproduce.
 
-A second run of the same shapes then loads its executables instead of compiling
-them (executables holding host callbacks, i.e. the C MuJoCo backend and the VVC
+A second run of the same shapes then loads its executables, every one however small,
+instead of compiling them (executables holding host callbacks, i.e. the C MuJoCo backend and the VVC
 pool, are never cached by JAX). `JAX_COMPILATION_CACHE_DIR`, when set, wins.
 
 XLA:GPU's per-fusion autotuning results are kept in it too (JAX's default for
@@ -35,7 +35,9 @@ def enable(on: bool = True) -> str | None:
     except OSError:
         return None  # an unwritable home: run without the cache rather than fail
     jax.config.update("jax_compilation_cache_dir", path)
-    # Cache what takes a second or more to compile (the chunk, the evaluation), not every helper.
+    # Every program, the small ones too (JAX's default keeps only those of a second or more): a run
+    # compiles dozens of helpers under a second each, and loading them instead took a warm PPO
+    # `point` run from 7.5 to 5.5 s on 2 CPU cores, for ~0.2 MB more in the cache.
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return path
