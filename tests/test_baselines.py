@@ -12,8 +12,14 @@ pytestmark = pytest.mark.baselines
 @pytest.fixture(scope="module")
 def sb3():
     import stable_baselines3
+    import torch
 
-    return stable_baselines3
+    # One intra-op thread: beside a busy core (the suite's other worker) torch's spinning OpenMP
+    # threads made the SAC test 2.6x slower (37 s against 14 s), and its small nets gain nothing.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield stable_baselines3
+    torch.set_num_threads(threads)
 
 
 def test_vec_env_follows_sb3_conventions(sb3):
