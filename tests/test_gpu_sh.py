@@ -63,9 +63,9 @@ def test_every_step_has_a_dry_run_here():
     assert set(_steps()) == set(BRINGS)
 
 
-# default-runs and panda-speed run the same train.py commands: on one worker, the second takes the
-# first's programs from the compile cache.
-SHARED = {"default-runs": "reach-default-runs", "panda-speed": "reach-default-runs"}
+# default-runs and panda-speed run the same train.py commands, and panda-speed steps the MJX scenes that
+# throughput steps: on one worker, in that order, each takes the programs before it from the compile cache.
+SHARED = {"throughput": "reach-default-runs", "default-runs": "reach-default-runs", "panda-speed": "reach-default-runs"}
 
 
 @pytest.mark.slow
