@@ -41,7 +41,7 @@ ADDED = {"shape": "cpu", "vvc": None, "vvc.timeout": None, "vvc.relabel": None, 
          "run.compile_cache": None, "sweep": None, "algo.msr.batch_fraction": 1.0, "algo.msr.sampler": None,
          "algo.msr.adversarial_steps": None, "run.worst_case_steps": None, "run.worst_case_restarts": None,
          "run.final_policy": None, "run.return_attack": None, "run.eval_batch": None,
-         "run.eval_compile": None}
+         "run.eval_compile": None, "run.continuity_grid": 11}
 
 
 _PLURAL = {bool: "true or false values", int: "integers", float: "numbers", str: "strings"}
