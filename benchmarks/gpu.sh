@@ -125,7 +125,7 @@ panda_speed() {
   bench throughput --task push --backend mjx --batches "${b:-4096}" --steps 25 --repeats 3 --table-contacts on off \
     --cost --tag "$tag-table-contacts-cost" $tiny_timing
   local runs=("ppo" "her")
-  [ -n "$dry" ] && runs=("ppo $tiny_ppo" "her $tiny_sac")
+  [ -n "$dry" ] && runs=("ppo $tiny_ppo")  # its command line; default-runs runs both dry
   bench default_runs --task reach --runs "${runs[@]}" --timeout 240 --tag "$tag-panda-speed" \
     ${dry:+--timeout 600 --cache}
   bench time_to_success --task reach --rows ppo,her --tag "$tag-panda-speed" \

@@ -63,9 +63,10 @@ def test_every_step_has_a_dry_run_here():
     assert set(_steps()) == set(BRINGS)
 
 
-# default-runs and panda-speed run the same train.py commands, and panda-speed steps the MJX scenes that
-# throughput steps: on one worker, in that order, each takes the programs before it from the compile cache.
-SHARED = {"throughput": "reach-default-runs", "default-runs": "reach-default-runs", "panda-speed": "reach-default-runs"}
+# default-runs and panda-speed run the same train.py commands, panda-speed steps the MJX scenes that
+# throughput steps, and reach-table's GC-SAC evaluates as HER does: on one worker, in that order, each
+# takes the programs before it from the compile cache.
+SHARED = dict.fromkeys(("throughput", "default-runs", "panda-speed", "reach-table"), "reach-default-runs")
 
 
 @pytest.mark.slow

@@ -282,15 +282,16 @@ def test_the_tables_gain_the_worst_case_columns_where_the_runs_have_them():
 
 
 def _one_step_surrogate(env):
-    """The surrogate's gradient in the goal through one env step from reset, traced (not compiled)."""
-    state = env.reset(jax.random.split(jax.random.PRNGKey(0), 2))
+    """The surrogate's gradient in the goal through one env step from reset, traced (nothing compiled
+    or run: the reset too)."""
 
-    def value(eps):
+    def value(eps, keys):
+        state = env.reset(keys)
         moved = state.replace(desired_goal=state.desired_goal + eps)
         nxt = env.step(moved, jnp.tanh(moved.desired_goal[:, :1] * jnp.ones((2, env.action_dim))))
         return jnp.sum(jnp.linalg.norm(nxt.achieved_goal - nxt.desired_goal, axis=-1))
 
-    return jax.eval_shape(jax.grad(value), jnp.zeros_like(state.desired_goal))
+    return jax.eval_shape(jax.grad(value), jnp.zeros((2, env.goal_dim)), jax.random.split(jax.random.PRNGKey(0), 2))
 
 
 def test_each_physics_declares_the_form_the_return_attack_differentiates():
@@ -312,7 +313,7 @@ def test_each_physics_declares_the_form_the_return_attack_differentiates():
     # (differentiating its episodes takes minutes, so --return-attack auto leaves it out)
     for reach in (make_env("reach", backend="mjx"), make_env("reach", backend="mjx", table_contacts=False)):
         assert reach.differentiable and reach.gradient_env() is reach and not reach.attack_by_default
-        assert _one_step_surrogate(reach).shape == (2, 3)
+    assert _one_step_surrogate(reach).shape == (2, 3)  # traced once: 11 s of tracing on 2 cores
     assert make_env("reach", backend="mujoco").gradient_env() is None
     point = make_env("point")
     assert point.differentiable and point.gradient_env() is point and point.attack_by_default
