@@ -311,9 +311,10 @@ def test_each_physics_declares_the_form_the_return_attack_differentiates():
     assert _one_step_surrogate(twin).shape == (2, 3)
     # Reach's solver has only its joint limits (the table top pushes through springs): one iteration
     # (differentiating its episodes takes minutes, so --return-attack auto leaves it out)
-    for reach in (make_env("reach", backend="mjx"), make_env("reach", backend="mjx", table_contacts=False)):
-        assert reach.differentiable and reach.gradient_env() is reach and not reach.attack_by_default
-    assert _one_step_surrogate(reach).shape == (2, 3)  # traced once: 11 s of tracing on 2 cores
+    reach = make_env("reach", backend="mjx")
+    for scene in (reach, make_env("reach", backend="mjx", table_contacts=False)):
+        assert scene.differentiable and scene.gradient_env() is scene and not scene.attack_by_default
+    assert _one_step_surrogate(reach).shape == (2, 3)  # the default scene alone: 11 s of tracing on 2 cores
     assert make_env("reach", backend="mujoco").gradient_env() is None
     point = make_env("point")
     assert point.differentiable and point.gradient_env() is point and point.attack_by_default
