@@ -98,21 +98,22 @@ def jax_runner(task: str, batch: int, steps: int, backend: str = "auto", threads
 
     run = jax.jit(rollout, donate_argnums=0)
     state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(0), batch))
+    measured = {}
+    if cost:  # compiled once, ahead: the calls run the executable the analysis is of
+        t0 = time.perf_counter()
+        run = run.lower(state, jax.random.PRNGKey(0)).compile()
+        analysis = run.cost_analysis()
+        analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
+        measured = {"compile_s": time.perf_counter() - t0,
+                    "flops_per_agent_step": float(analysis.get("flops", float("nan"))) / (batch * steps),
+                    "bytes_per_agent_step": float(analysis.get("bytes accessed", float("nan"))) / (batch * steps)}
 
     def call(i):
         nonlocal state
         state, r = run(state, jax.random.PRNGKey(1 + i))
         jax.block_until_ready(r)
 
-    if cost:  # compiled once, ahead: the calls run the executable the analysis is of
-        t0 = time.perf_counter()
-        run = run.lower(state, jax.random.PRNGKey(0)).compile()
-        compile_s = time.perf_counter() - t0
-        analysis = run.cost_analysis()
-        analysis = analysis[0] if isinstance(analysis, (list, tuple)) else analysis
-        call.cost = {"compile_s": compile_s,
-                     "flops_per_agent_step": float(analysis.get("flops", float("nan"))) / (batch * steps),
-                     "bytes_per_agent_step": float(analysis.get("bytes accessed", float("nan"))) / (batch * steps)}
+    call.cost = measured  # {} without --cost
     name = env.env.task.sim.backend if task in PANDA else "jax"
     name = f"{name}-{host_call}" if host_call else name
     return (name if table_contacts else f"{name}-no-table"), call

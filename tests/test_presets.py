@@ -97,6 +97,8 @@ def test_the_compile_cache_goes_to_a_user_dir_unless_jax_is_told_otherwise(tmp_p
     finally:
         jax.config.update("jax_enable_compilation_cache", True)
         jax.config.update("jax_compilation_cache_dir", before)
+    exp, _ = train.parse(["--no-compile-cache"])
+    assert exp.run.compile_cache is False
 
 
 def test_the_compile_cache_keeps_programs_that_compile_in_milliseconds(tmp_path):
@@ -108,8 +110,6 @@ def test_the_compile_cache_keeps_programs_that_compile_in_milliseconds(tmp_path)
     p = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert p.returncode == 0 and p.stdout.split() == ["7.0"], p.stderr[-2000:]
     assert [f for f in (tmp_path / "msr-jax" / "xla").iterdir() if f.name.startswith("jit_")], "nothing cached"
-    exp, _ = train.parse(["--no-compile-cache"])
-    assert exp.run.compile_cache is False
 
 
 def test_a_run_shorter_than_a_chunk_is_one_chunk_of_its_own_length():

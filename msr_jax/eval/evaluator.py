@@ -83,6 +83,13 @@ class Evaluator:
         self._programs: dict = {}
         self._rollout = self._program("rollout", self._rollout_one)
 
+    @property
+    def planned_episodes(self) -> int:
+        """Episodes per seed at most: the sampled ones, then per achievable goal one to find it and,
+        per grid multiplier, the grid's cells, the worst-case neighbour's and the return attack's."""
+        searched = (self.worst_steps > 0) * (1 + (self.gradient_env is not None))
+        return self.num_episodes + self.num_goals * (1 + (self.size**2 + searched) * len(self.multipliers))
+
     def resized(self, num_episodes: int, num_goals: int) -> Evaluator:
         """The same evaluation with fewer episodes and goals, sharing the compiled programs
         (the periodic evaluation during training)."""

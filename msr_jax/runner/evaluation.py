@@ -51,10 +51,7 @@ def final_evaluation(agent, env, cfg: RunConfig, final: Evaluator, chunk_s: list
     """(results per seed, the adjacent grids) of the deterministic policies `params` on `keys`, its
     size and an estimate of its time shown first (`chunk_s`: the chunks trained here, in seconds);
     Ctrl-C stops it in one line (the state is saved)."""
-    T = env.max_episode_steps
-    per_goal = 1 + (final.size**2 + (final.worst_steps > 0) * (1 + (final.gradient_env is not None))) * len(
-        env.spec.grid_multipliers)
-    episodes = cfg.eval_episodes + cfg.continuity_goals * per_goal
+    T, episodes = env.max_episode_steps, final.planned_episodes
     # Host simulators bound training and evaluation alike, so the training rate predicts the
     # evaluation's time there; a JAX env evaluates far faster than it trains (no gradients).
     rate = agent.steps_per_chunk * cfg.num_seeds / np.mean(chunk_s) if chunk_s and env.host_pool else None
