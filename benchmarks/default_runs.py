@@ -1,5 +1,6 @@
 """What a new user waits for: `python train.py` runs as typed, timed from the process start
-to its exit (summary.json written), with the run's own split of that time.
+to its exit (summary.json written), with the run's own split of that time and what its clock
+leaves out: the start before its "compiling:" line and the exit after its "results in" line.
 
     python benchmarks/default_runs.py --task reach --runs "ppo" "her" "her --msr"
 
@@ -18,6 +19,7 @@ import shlex
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -25,17 +27,44 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+def _timed(cmd: list, timeout: float) -> tuple[int, list, str, float]:
+    """Run `cmd`: its exit code, its stdout lines each with the second it came at, its stderr
+    and its wall time (a run past `timeout` is killed: code -9)."""
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0, lines, err = time.perf_counter(), [], []
+    readers = [threading.Thread(target=lambda: lines.extend((time.perf_counter() - t0, x) for x in p.stdout)),
+               threading.Thread(target=lambda: err.extend(p.stderr))]
+    for r in readers:
+        r.start()
+    try:
+        p.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+    wall = time.perf_counter() - t0
+    for r in readers:
+        r.join()
+    return p.returncode, lines, "".join(err), wall
+
+
+def outside_the_run(lines: list, wall: float) -> dict:
+    """What the run's own clock leaves out: from the process start to its plan line (imports,
+    the backend's start, the env built) and from its last line ("results in ...") to its exit."""
+    plan = next((t for t, x in lines if x.startswith("compiling:")), None)
+    last = next((t for t, x in reversed(lines) if x.startswith("results in ")), None)
+    return {"start_s": plan, "exit_s": None if last is None else wall - last}
+
+
 def one(task: str, rest: str, run_dir: Path, cache: bool, timeout: float) -> dict:
     cmd = [sys.executable, str(ROOT / "train.py"), "--algo", *shlex.split(rest), "--task", task, "--no-progress",
            "--run-dir", str(run_dir)] + ([] if cache else ["--no-compile-cache"])
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-    wall = time.perf_counter() - t0
-    print(p.stdout[-2000:], p.stderr[-2000:], sep="\n", flush=True)
-    out = {"command": "python train.py --algo " + rest + f" --task {task}", "returncode": p.returncode,
-           "wall_s": wall}
-    if p.returncode != 0 or not (run_dir / "summary.json").exists():
-        return {**out, "error": p.stderr.strip().splitlines()[-1:] or ["no summary.json"]}
+    code, lines, stderr, wall = _timed(cmd, timeout)
+    stdout = "".join(x for _, x in lines)
+    print(stdout[-2000:], stderr[-2000:], sep="\n", flush=True)
+    out = {"command": "python train.py --algo " + rest + f" --task {task}", "returncode": code, "wall_s": wall,
+           **outside_the_run(lines, wall)}
+    if code != 0 or not (run_dir / "summary.json").exists():
+        return {**out, "error": stderr.strip().splitlines()[-1:] or ["no summary.json"]}
     s = json.loads((run_dir / "summary.json").read_text())
     exp = json.loads((run_dir / "config.json").read_text())["experiment"]
     keys = ("success_rate", "return_mean", "kl_adjacent", "adjacent_success_rate", "num_achievable", "kl_worst",

@@ -215,14 +215,8 @@ def _untouched(run_dir: str, resume: bool) -> str:
 
 def command() -> None:
     """`python train.py` and `msr-train`: `main` as a process, exit status 0 (not the summary
-    it returns). After a signal the process ends at once, its line said: a compilation in
-    flight (XLA's threads) would otherwise hold the exit for as long as it runs."""
-    try:
-        main()
-    except SystemExit as exit_:
-        if signals.received():
-            signals.exit_now(exit_.code if isinstance(exit_.code, int) else 1)
-        raise
+    it returns); see `signals.as_process` for how it ends."""
+    signals.as_process(main)
 
 
 train_command = command  # the console command's name in pyproject.toml
@@ -232,4 +226,4 @@ def reproduce_command() -> None:
     """`msr-reproduce`: `python -m msr_jax.reproduce` as a console command."""
     from msr_jax import reproduce
 
-    reproduce.main()
+    signals.as_process(reproduce.main)

@@ -34,7 +34,7 @@ import envs
 from msr_jax import tyro_parse
 from msr_jax.eval import table as tables
 from msr_jax.plan import Plan, PlanConfig, copy_figures, make_plan, rounding_note, row_result
-from msr_jax.runner import compile_cache, distributed
+from msr_jax.runner import compile_cache, distributed, signals
 from msr_jax.runner.devices import device_tag, machine_info
 from msr_jax.runner.loop import TrainingDiverged
 
@@ -186,4 +186,4 @@ def _train_all(console: Console, plan: Plan, statuses: list[str], force: bool, o
     return results, errors
 
 if __name__ == "__main__":
-    main()
+    signals.as_process(main)

@@ -93,3 +93,5 @@ def test_each_step_runs_dry_on_this_machine(tmp_path, step):
         for r in runs:
             assert r["returncode"] == 0 and r["success_rate"] is not None, r
             assert r["shape"] == "accelerator" and r["worst_case_steps"] == 20, r
+            # its start and exit, timed off its lines, leave the run's own clock between them
+            assert abs(r["wall_s"] - r["start_s"] - r["exit_s"] - r["wall_time_s"]) < 3.0, r

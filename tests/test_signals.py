@@ -152,3 +152,38 @@ def test_the_phase_a_signal_names_is_the_one_last_shown(tmp_path, monkeypatch):
         train.main([*SAC, "--run-dir", str(tmp_path / "r"), "--log", "none"])
     assert [name for name, _ in seen] == ["compiling", "training", "evaluating", "writing results"]
     assert all(name == named for name, named in seen), seen
+
+
+# A command's process: `main` ends, its exit handlers and non-daemon threads finish, its output
+# is flushed, and then it is gone, without the teardown that finalises every object still alive
+# (the same script run plainly does finalise it, so the check can tell the two apart).
+LEAVER = """
+import atexit, sys, threading, time
+from pathlib import Path
+from msr_jax.runner import signals
+out, code, plain = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == "plain"
+class Finalised:
+    def __del__(self):
+        (out / "finalised").write_text("")
+kept = Finalised()
+def main():
+    atexit.register(lambda: (out / "atexit").write_text(""))
+    threading.Thread(target=lambda: (time.sleep(0.3), (out / "thread").write_text(""))).start()
+    print("unflushed", end="")
+    if code:
+        raise SystemExit(code)
+main() if plain else signals.as_process(main)
+"""
+
+
+@pytest.mark.parametrize("code", [0, 3])
+def test_a_command_leaves_after_its_exit_handlers_without_the_interpreters_teardown(tmp_path, code):
+    runs = {}
+    for how in ("plain", "command"):
+        out = tmp_path / how
+        out.mkdir()
+        p = subprocess.run([sys.executable, "-c", LEAVER, str(out), str(code), how], capture_output=True, text=True,
+                           timeout=60)
+        runs[how] = p.returncode, p.stdout, sorted(f.name for f in out.iterdir())
+    assert runs["plain"] == (code, "unflushed", ["atexit", "finalised", "thread"])
+    assert runs["command"] == (code, "unflushed", ["atexit", "thread"])

@@ -19,6 +19,7 @@ Standard library only: it is in place before the rest of the package (and JAX) i
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import gc
 import os
@@ -134,6 +135,33 @@ def phase(name: str, hook: bool = True) -> None:
             gc.callbacks.remove(callback)
     else:
         signal.raise_signal(signum)
+
+
+def as_process(main) -> None:
+    """Run a command's `main()` as the process: its exit status is 0 or the SystemExit's code.
+    After a signal the process ends at once, its line said: a compilation in flight (XLA's
+    threads) would otherwise hold the exit for as long as it runs. Otherwise it `leave`s."""
+    try:
+        main()
+    except SystemExit as exit_:
+        if not isinstance(exit_.code, (int, type(None))):
+            raise  # SystemExit("message"): Python's own exit prints it
+        if received():
+            exit_now(exit_.code or 0)
+        leave(exit_.code or 0)
+    leave(0)
+
+
+def leave(code: int) -> None:
+    """End a finished command with `code`: the exit handlers run (JAX's, logging's, the
+    multiprocessing pool's) and the output is flushed, but the interpreter is not torn down
+    object by object: freeing every compiled program and module that way took 1.4 s of a
+    cold Reach run's exit on a 2-core CPU, with nothing left to write."""
+    for thread in threading.enumerate():  # as Python's own exit: its non-daemon threads end first
+        if not thread.daemon and thread is not threading.current_thread():
+            thread.join()
+    atexit._run_exitfuncs()
+    exit_now(code)
 
 
 def exit_now(code: int) -> None:
