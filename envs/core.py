@@ -338,8 +338,10 @@ class VmapGoalEnv(GoalEnv):
         self.terminate_on_success = task.terminate_on_success
         self.differentiable = task.gradient_task() is task
         self.attack_by_default = self.differentiable and task.physics == "jax"
-        self._reset = jax.vmap(task.reset_one)
-        self._step = jax.vmap(lambda s, a: task.with_time_limit(task.step_one(s, a)))
+        # Jitted (and inlined where traced): the evaluation's rollout, at a training chunk's batch,
+        # takes the chunk's trace of the step from JAX's cache (an MJX step: seconds to trace).
+        self._reset = jax.jit(jax.vmap(task.reset_one), inline=True)
+        self._step = jax.jit(jax.vmap(lambda s, a: task.with_time_limit(task.step_one(s, a))), inline=True)
 
     def __getattr__(self, name):
         if name == "task":

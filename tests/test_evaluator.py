@@ -132,3 +132,23 @@ def test_evaluator_gives_evaluate_fulls_numbers_on_reach_with_host_physics():
     got, _ = jax.device_get(Evaluator(env, agent.act, agent.policy_dist, EvalConfig(num_episodes=64, num_goals=4,
                                       batch=128))(params, keys))
     _compare(ref, got)
+
+
+@pytest.mark.parametrize("batch, traces", [(16, 1), (32, 2)])
+def test_the_rollout_at_a_chunks_batch_takes_the_chunks_trace_of_the_env_step(monkeypatch, batch, traces):
+    """The env's step is traced once for a training chunk and an evaluation rollout of the same
+    batch (an MJX step takes seconds to trace); another batch traces its own."""
+    from envs.point import PointTask
+    from msr_jax.agents.common import seed_map
+
+    step_one, traced = PointTask.step_one, []
+    monkeypatch.setattr(PointTask, "step_one", lambda self, s, a: (traced.append(s.obs.shape), step_one(self, s, a))[1])
+    exp = Experiment.from_preset("ppo", "point", "fast").with_algo(hidden=(16, 16), num_envs=16)
+    env = make_env("point")
+    agent = make_train(exp.algo, env)
+    state = jax.eval_shape(seed_map(agent.init), jax.random.split(jax.random.PRNGKey(0), 1))
+    jax.jit(seed_map(agent.train_chunk)).trace(state)
+    assert len(traced) == 1
+    config = EvalConfig(num_episodes=48, num_goals=3, batch=batch)
+    Evaluator(env, agent.act, agent.policy_dist, config)._planned(agent.params_of(state))
+    assert len(traced) == traces, traced
