@@ -159,16 +159,19 @@ def test_the_phase_a_signal_names_is_the_one_last_shown(tmp_path, monkeypatch):
 # (the same script run plainly does finalise it, so the check can tell the two apart).
 LEAVER = """
 import atexit, sys, threading, time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from msr_jax.runner import signals
 out, code, plain = Path(sys.argv[1]), int(sys.argv[2]), sys.argv[3] == "plain"
 class Finalised:
     def __del__(self):
         (out / "finalised").write_text("")
-kept = Finalised()
+kept, pools = Finalised(), []
 def main():
     atexit.register(lambda: (out / "atexit").write_text(""))
     threading.Thread(target=lambda: (time.sleep(0.3), (out / "thread").write_text(""))).start()
+    pools.append(ThreadPoolExecutor(1))  # kept, never shut down: its idle worker must not hold the exit
+    pools[0].submit(lambda: None)
     print("unflushed", end="")
     if code:
         raise SystemExit(code)

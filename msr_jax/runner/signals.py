@@ -157,9 +157,7 @@ def leave(code: int) -> None:
     multiprocessing pool's) and the output is flushed, but the interpreter is not torn down
     object by object: freeing every compiled program and module that way took 1.4 s of a
     cold Reach run's exit on a 2-core CPU, with nothing left to write."""
-    for thread in threading.enumerate():  # as Python's own exit: its non-daemon threads end first
-        if not thread.daemon and thread is not threading.current_thread():
-            thread.join()
+    threading._shutdown()  # as Python's own exit does first: idle pools told to stop, non-daemon threads joined
     atexit._run_exitfuncs()
     exit_now(code)
 
