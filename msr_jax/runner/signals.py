@@ -155,8 +155,9 @@ def as_process(main) -> None:
 def leave(code: int) -> None:
     """End a finished command with `code`: the exit handlers run (JAX's, logging's, the
     multiprocessing pool's) and the output is flushed, but the interpreter is not torn down
-    object by object: freeing every compiled program and module that way took 1.4 s of a
-    cold Reach run's exit on a 2-core CPU, with nothing left to write."""
+    object by object: freeing every compiled program and module that way took 0.9 s of a small
+    MJX Reach run's exit on 2 CPU cores, against 0.25-0.27 s in all this way
+    (benchmarks/process_exit.py), with nothing left to write."""
     threading._shutdown()  # as Python's own exit does first: idle pools told to stop, non-daemon threads joined
     atexit._run_exitfuncs()
     exit_now(code)
