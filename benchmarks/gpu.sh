@@ -79,7 +79,7 @@ shift 2
 [ -n "${NO_WHEELS:-}" ] || source "$(dirname "$0")/device_env.sh"  # NO_WHEELS: this machine's packages
 dry=${DRY:+1}
 if [ -n "$dry" ]; then  # the sizes of a dry step's runs (train.py options)
-  tiny_eval="--shape accelerator --eval-episodes 4 --continuity-goals 2 --eval-batch 8 --log none"
+  tiny_eval="--shape accelerator --eval-episodes 4 --continuity-goals 2 --continuity-grid 3 --eval-batch 8 --log none"
   tiny_ppo="--num-envs 8 --algo.chunk-steps 256 --total-steps 512 $tiny_eval"
   tiny_sac="--num-envs 4 --algo.chunk-steps 400 --total-steps 800 --algo.learning-starts 600 --algo.batch-size 256 \
 $tiny_eval"
