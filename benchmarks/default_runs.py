@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def _timed(cmd: list, timeout: float) -> tuple[int, list, str, float]:
+def timed(cmd: list, timeout: float) -> tuple[int, list, str, float]:
     """Run `cmd`: its exit code, its stdout lines each with the second it came at, its stderr
     and its wall time (a run past `timeout` is killed: code -9)."""
     p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -48,17 +48,18 @@ def _timed(cmd: list, timeout: float) -> tuple[int, list, str, float]:
 
 
 def outside_the_run(lines: list, wall: float) -> dict:
-    """What the run's own clock leaves out: from the process start to its plan line (imports,
-    the backend's start, the env built) and from its last line ("results in ...") to its exit."""
-    plan = next((t for t, x in lines if x.startswith("compiling:")), None)
+    """What the run's own clock leaves out: from the process start to its "compiling:" line
+    (imports, the backend's start, the env built) and from its last line ("results in ...") to
+    its exit; None where the line is missing."""
+    compiling = next((t for t, x in lines if x.startswith("compiling:")), None)
     last = next((t for t, x in reversed(lines) if x.startswith("results in ")), None)
-    return {"start_s": plan, "exit_s": None if last is None else wall - last}
+    return {"start_s": compiling, "exit_s": None if last is None else wall - last}
 
 
 def one(task: str, rest: str, run_dir: Path, cache: bool, timeout: float) -> dict:
     cmd = [sys.executable, str(ROOT / "train.py"), "--algo", *shlex.split(rest), "--task", task, "--no-progress",
            "--run-dir", str(run_dir)] + ([] if cache else ["--no-compile-cache"])
-    code, lines, stderr, wall = _timed(cmd, timeout)
+    code, lines, stderr, wall = timed(cmd, timeout)
     stdout = "".join(x for _, x in lines)
     print(stdout[-2000:], stderr[-2000:], sep="\n", flush=True)
     out = {"command": "python train.py --algo " + rest + f" --task {task}", "returncode": code, "wall_s": wall,

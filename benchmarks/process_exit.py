@@ -21,11 +21,10 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from default_runs import _timed, outside_the_run  # noqa: E402
+from default_runs import ROOT, outside_the_run, timed  # noqa: E402 (default_runs puts the checkout on the path)
 
-RESULTS = Path(__file__).resolve().parent / "results"
+RESULTS = ROOT / "benchmarks" / "results"
 TINY_REACH = ("--algo ppo --task reach --shape accelerator --num-envs 64 --total-steps 8192 --algo.minibatch-size 512 "
               "--eval-episodes 64 --continuity-goals 2 --continuity-grid 3 --worst-case-steps 2 --eval-batch 64 "
               "--log none --no-progress")
@@ -48,14 +47,14 @@ def main(argv=None):
 
     envs.setup()
     tag = args.tag or device_tag()
-    ways = {"leave": [sys.executable, str(Path(__file__).resolve().parents[1] / "train.py")],
+    ways = {"leave": [sys.executable, str(ROOT / "train.py")],
             "teardown": [sys.executable, "-c", TEARDOWN]}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeats):
             for way, head in ways.items():
                 cmd = [*head, *shlex.split(args.run), "--run-dir", f"{tmp}/{way}{i}"]
-                code, lines, stderr, wall = _timed(cmd, args.timeout)
+                code, lines, stderr, wall = timed(cmd, args.timeout)
                 if code != 0:
                     raise SystemExit(f"{way}: exit {code}: {stderr.strip().splitlines()[-1:]}")
                 rows.append({"way": way, "repeat": i, "wall_s": wall, **outside_the_run(lines, wall)})

@@ -146,9 +146,7 @@ def as_process(main) -> None:
     except SystemExit as exit_:
         if not isinstance(exit_.code, (int, type(None))):
             raise  # SystemExit("message"): Python's own exit prints it
-        if received():
-            exit_now(exit_.code or 0)
-        leave(exit_.code or 0)
+        (exit_now if received() else leave)(exit_.code or 0)
     leave(0)
 
 
